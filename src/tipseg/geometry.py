@@ -1,0 +1,181 @@
+"""Poses, rigid transforms and the pinhole camera (conventions: docs/data-format.md).
+
+Units are metres. A :class:`Pose` ``(p, q)`` maps points of a part frame into the robot world frame,
+``x_world = R(q) x_part + p``; quaternions are stored scalar-last (``qx, qy, qz, qw``, scipy's order).
+Camera frames follow OpenCV: x right, y down, z forward. Rotations go through
+:class:`scipy.spatial.transform.Rotation`; nothing here re-implements quaternion algebra.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from tipseg.errors import QuaternionError
+
+#: A quaternion further than this from unit norm is an error; closer, it is normalised.
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+def normalize_quaternion(q, tol: float = QUATERNION_NORM_TOLERANCE, where: str | None = None) -> np.ndarray:
+    """Return ``q / |q|`` if ``| |q| - 1 | <= tol``, else raise :class:`QuaternionError` naming ``where``."""
+    q = np.asarray(q, dtype=np.float64).reshape(4)
+    norm = float(np.linalg.norm(q))
+    if not np.isfinite(norm) or abs(norm - 1.0) > tol:
+        raise QuaternionError(f"quaternion {np.round(q, 6).tolist()} has norm {norm:.6f}, not 1 (tolerance {tol})", where)
+    return q / norm
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid transform ``T = [R(q) | p]`` from a local frame to a parent (world) frame."""
+
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    quaternion: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
+
+    def __post_init__(self):
+        object.__setattr__(self, "position", np.asarray(self.position, dtype=np.float64).reshape(3))
+        object.__setattr__(self, "quaternion", normalize_quaternion(self.quaternion))
+
+    # construction -----------------------------------------------------------------------------------
+    @classmethod
+    def identity(cls) -> Pose:
+        return cls()
+
+    @classmethod
+    def from_matrix(cls, T) -> Pose:
+        T = np.asarray(T, dtype=np.float64)
+        return cls(T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat())
+
+    @classmethod
+    def from_rotation(cls, rotation: Rotation, position=(0.0, 0.0, 0.0)) -> Pose:
+        return cls(position, rotation.as_quat())
+
+    @classmethod
+    def from_row(cls, x, y, z, qx, qy, qz, qw, where: str | None = None) -> Pose:
+        """A pose from a kinematics row; a near-unit quaternion is normalised, a far one raises."""
+        return cls((x, y, z), normalize_quaternion((qx, qy, qz, qw), where=where))
+
+    # views ------------------------------------------------------------------------------------------
+    @property
+    def rotation(self) -> Rotation:
+        return Rotation.from_quat(self.quaternion)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.rotation.as_matrix()
+        T[:3, 3] = self.position
+        return T
+
+    def as_row(self) -> tuple[float, ...]:
+        """``(x, y, z, qx, qy, qz, qw)``, the kinematics.csv column order."""
+        return (*map(float, self.position), *map(float, self.quaternion))
+
+    # algebra ----------------------------------------------------------------------------------------
+    def __matmul__(self, other: Pose) -> Pose:
+        """Composition ``self ∘ other``: ``(A @ B).matrix == A.matrix @ B.matrix``."""
+        return Pose(self.rotation.apply(other.position) + self.position, (self.rotation * other.rotation).as_quat())
+
+    def inverse(self) -> Pose:
+        inv = self.rotation.inv()
+        return Pose(-inv.apply(self.position), inv.as_quat())
+
+    def transform_points(self, points) -> np.ndarray:
+        """Map an (N, 3) array of local points into the parent frame."""
+        return self.rotation.apply(np.asarray(points, dtype=np.float64).reshape(-1, 3)) + self.position
+
+    def distance_to(self, other: Pose) -> tuple[float, float]:
+        """(translation distance in metres, rotation angle in radians) between two poses."""
+        dt = float(np.linalg.norm(self.position - other.position))
+        dr = float((self.rotation.inv() * other.rotation).magnitude())
+        return dt, dr
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> Pose:
+    """Camera pose (OpenCV axes) at ``eye`` looking at ``target``; image 'up' is as close to ``up`` as possible."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along `up`: pick any perpendicular
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return Pose(eye, Rotation.from_matrix(np.stack([x, y, z], axis=1)).as_quat())
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """Pinhole intrinsics ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` for a ``width x height`` image.
+
+    A camera-frame point ``X = (x, y, z)`` projects to ``u = fx x / z + cx``, ``v = fy y / z + cy``;
+    pixel centres are at integer + 0.5 coordinates (pixel (0, 0) covers [0, 1) x [0, 1)).
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self):
+        if not (self.fx > 0 and self.fy > 0 and self.width > 0 and self.height > 0):
+            raise ValueError(f"invalid camera: fx, fy, width, height must be positive ({self})")
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, factor: float) -> PinholeCamera:
+        """The same camera for an image resized by ``factor`` (0.5 = half size)."""
+        w, h = max(1, round(self.width * factor)), max(1, round(self.height * factor))
+        sx, sy = w / self.width, h / self.height
+        return PinholeCamera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, w, h)
+
+    def project(self, points_cam) -> tuple[np.ndarray, np.ndarray]:
+        """Project (N, 3) camera-frame points: returns ``(uv (N, 2), z (N,))``; uv is NaN where z <= 0."""
+        p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=1)
+        uv[z <= 0] = np.nan
+        return uv, z
+
+    def pixel_rays(self, pose: Pose | None = None, pixels: np.ndarray | None = None) -> np.ndarray:
+        """Rays ``(ox, oy, oz, dx, dy, dz)`` through pixel centres, in the world frame if ``pose`` is given.
+
+        ``pixels`` is an optional (N, 2) integer array of (u, v) to cast; default: every pixel, returned
+        as (H, W, 6). Directions are not normalised (z = 1 in the camera frame), so a ray's hit
+        distance ``t`` is the depth ``z`` of the hit point.
+        """
+        if pixels is None:
+            v, u = np.mgrid[0 : self.height, 0 : self.width]
+            shape = (self.height, self.width, 6)
+        else:
+            u, v = pixels[:, 0], pixels[:, 1]
+            shape = (len(pixels), 6)
+        d = np.stack([(u + 0.5 - self.cx) / self.fx, (v + 0.5 - self.cy) / self.fy, np.ones(u.shape)], axis=-1)
+        d = d.reshape(-1, 3)
+        o = np.zeros_like(d)
+        if pose is not None:
+            d = pose.rotation.apply(d)
+            o = o + pose.position
+        return np.concatenate([o, d], axis=1).reshape(shape).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"fx": float(self.fx), "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy),
+                "width": int(self.width), "height": int(self.height)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PinholeCamera:
+        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+
+
+def default_endoscope_camera(width: int = 1280, height: int = 960) -> PinholeCamera:
+    """A da Vinci-like endoscope: about 70 degrees horizontal field of view, principal point centred."""
+    fx = (width / 2) / np.tan(np.deg2rad(70.0) / 2)
+    return PinholeCamera(fx, fx, width / 2, height / 2, width, height)
