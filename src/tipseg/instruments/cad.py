@@ -1,0 +1,131 @@
+"""User CAD instruments: ``instruments/<type>/instrument.yaml`` plus one mesh file per part.
+
+```yaml
+name: my_needle_driver
+units: mm                 # m | cm | mm: the meshes' units; converted to metres on load
+parts:
+  base: base.stl          # each mesh in its part frame (see tipseg.instruments.kinematics)
+  wrist: wrist.ply
+  tip: tip.obj            # a rigid tip, or a hinged jaw pair:
+  # tip: {upper: jaw_upper.stl, lower: jaw_lower.stl, hub: hinge.stl}   (hub optional)
+materials: {base: shaft}  # optional, for the synthetic renderer: shaft | metal | dark
+```
+Meshes are read with Open3D (STL, OBJ, PLY, OFF, GLTF).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+import yaml
+
+from tipseg.config import StrictModel, load_yaml_config
+from tipseg.errors import TipsegError
+from tipseg.instruments.builtin import BUILTIN_MODELS, builtin_model
+from tipseg.instruments.model import PARTS, InstrumentModel, MeshPiece
+
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+class JawPair(StrictModel):
+    """Two jaws hinged about the tip frame's x axis, and optionally a rigid hub."""
+
+    upper: str
+    lower: str
+    hub: str | None = None
+
+
+class PartFiles(StrictModel):
+    base: str
+    wrist: str
+    tip: str | JawPair
+
+
+class InstrumentSpec(StrictModel):
+    """The contents of ``instrument.yaml``."""
+
+    name: str
+    units: Literal["m", "cm", "mm"] = "m"
+    parts: PartFiles
+    materials: dict[Literal["base", "wrist", "tip"], Literal["shaft", "metal", "dark"]] = {}
+
+
+def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
+    """Read a triangle mesh, scaled to metres; a missing, unreadable or empty file raises TipsegError."""
+    if not path.is_file():
+        raise TipsegError("mesh file not found", path)
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.triangles) == 0:
+        raise TipsegError("mesh has no triangles (unreadable or empty file)", path)
+    mesh.scale(scale, center=np.zeros(3))
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def load_cad_instrument(folder: str | Path) -> InstrumentModel:
+    """Load an instrument folder (``instrument.yaml`` + meshes)."""
+    folder = Path(folder)
+    spec = load_yaml_config(InstrumentSpec, folder / "instrument.yaml")
+    scale = UNITS[spec.units]
+    default_material = {"base": "shaft", "wrist": "metal", "tip": "metal"}
+    pieces = []
+    for part in PARTS:
+        material = spec.materials.get(part, default_material[part])
+        files = getattr(spec.parts, part)
+        if isinstance(files, JawPair):
+            pieces.append(MeshPiece(part, read_mesh(folder / files.upper, scale), hinge=+1, material=material))
+            pieces.append(MeshPiece(part, read_mesh(folder / files.lower, scale), hinge=-1, material=material))
+            if files.hub:
+                pieces.append(MeshPiece(part, read_mesh(folder / files.hub, scale), material=material))
+        else:
+            pieces.append(MeshPiece(part, read_mesh(folder / files, scale), material=material))
+    return InstrumentModel(spec.name, pieces, f"CAD model from {folder}")
+
+
+def write_cad_instrument(model: InstrumentModel, folder: str | Path, units: str = "mm") -> Path:
+    """Write ``model`` as an instrument folder (PLY meshes), e.g. to start a CAD model from a built-in one."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    scale = 1.0 / UNITS[units]
+    parts: dict = {}
+    for part in PARTS:
+        groups = {key: [pc.mesh for pc in model.pieces if pc.part == part and pc.hinge == h]
+                  for key, h in (("", 0), ("_upper", 1), ("_lower", -1))}
+        names = {key: _write_merged(folder / f"{part}{key}.ply", meshes, scale)
+                 for key, meshes in groups.items() if meshes}
+        if "_upper" in names:
+            parts[part] = {"upper": names["_upper"], "lower": names["_lower"]} | ({"hub": names[""]} if "" in names else {})
+        else:
+            parts[part] = names[""]
+    materials = {pc.part: pc.material for pc in model.pieces}
+    doc = {"name": model.name, "units": units, "parts": parts, "materials": materials}
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return folder
+
+
+def _write_merged(path: Path, meshes: list[o3d.geometry.TriangleMesh], scale: float) -> str:
+    mesh = o3d.geometry.TriangleMesh()
+    for m in meshes:
+        mesh += m
+    mesh.scale(scale, center=np.zeros(3))
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    return path.name
+
+
+def load_instrument(spec: str, dataset_root: str | Path | None = None) -> InstrumentModel:
+    """Resolve a ``dataset.yaml`` instrument entry: ``builtin:<model>`` or a folder relative to the dataset."""
+    if spec.startswith("builtin:"):
+        return builtin_model(spec.split(":", 1)[1])
+    if dataset_root is None:
+        raise TipsegError(f"instrument {spec!r} is a folder but no dataset root was given")
+    folder = (Path(dataset_root) / spec).resolve()
+    root = Path(dataset_root).resolve()
+    if root not in folder.parents and folder != root:
+        raise TipsegError(f"instrument folder {spec!r} lies outside the dataset", Path(dataset_root) / "dataset.yaml")
+    if not (folder / "instrument.yaml").is_file():
+        hint = f" (built-ins: {', '.join('builtin:' + n for n in BUILTIN_MODELS)})"
+        raise TipsegError(f"instrument {spec!r}: no instrument.yaml in {folder}{hint}", Path(dataset_root) / "dataset.yaml")
+    return load_cad_instrument(folder)
