@@ -52,3 +52,24 @@ def main() -> None:
 # ---------------------------------------------------------------------------------------------------
 # Verbs. Each is thin: parse, call the library, print. Heavy imports happen inside the verb.
 # ---------------------------------------------------------------------------------------------------
+
+
+@app.command("validate")
+def validate_cmd(
+    dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
+    tolerance: float = typer.Option(0.15, "--tolerance", min=0.0, help="Max frame-kinematics time gap in seconds."),
+    no_instruments: bool = typer.Option(False, "--no-instruments", help="Skip loading the instrument models."),
+):
+    """Check a dataset and list every problem (file and line / field), exit 2; else print a summary.
+
+    Example: tipseg validate data/synthetic
+    """
+    from tipseg.data.validate import validate_dataset
+
+    report = validate_dataset(dataset, tolerance_s=tolerance, check_instruments=not no_instruments)
+    if not report.ok:
+        for p in report.problems:
+            typer.echo(str(p))
+        typer.echo(f"{len(report.problems)} problem(s) in {dataset}", err=True)
+        raise typer.Exit(2)
+    typer.echo("\n".join(report.summary_lines()))

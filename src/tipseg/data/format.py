@@ -1,0 +1,689 @@
+"""The on-disk dataset (docs/data-format.md): dataclasses, reader and writer.
+
+Reading parses only the small text files (dataset.yaml, camera.yaml, frames.csv); kinematics.csv is
+parsed once per procedure on first use and cached; images and labels are read per frame by
+:meth:`Procedure.load_frame`.
+
+Writing goes through :class:`DatasetWriter`, which builds the dataset in a hidden folder next to the
+target and renames it into place only when its ``with`` block succeeds, so a failed run leaves nothing
+half-written. Procedures are written by :class:`ProcedureWriter`, in the same process or in worker
+processes (each writes only its own procedure folder and marks it complete on :meth:`~ProcedureWriter.close`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import re
+import shutil
+import uuid
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from tipseg.data.kinematics import (
+    DEFAULT_TOLERANCE_S, PARTS, FrameKinematics, KinematicsRow, KinematicsTable, check_row_fields, read_kinematics,
+    write_kinematics,
+)
+from tipseg.data.labelme import label_map_to_labelme, labelme_to_label_map, write_labelme
+from tipseg.data.problems import ProblemLog, at_line, strict
+from tipseg.errors import DataFormatError, TipsegError
+from tipseg.geometry import PinholeCamera, Pose
+
+DATASET_YAML = "dataset.yaml"
+CAMERA_YAML = "camera.yaml"
+FRAMES_CSV = "frames.csv"
+KINEMATICS_CSV = "kinematics.csv"
+INSTRUMENTS_DIR = "instruments"
+COMPLETE_MARKER = ".complete"
+FRAME_COLUMNS: tuple[str, ...] = ("frame", "timestamp_s", "left", "right", "label")
+REQUIRED_FRAME_COLUMNS: tuple[str, ...] = ("frame", "timestamp_s", "left")
+OPTIONAL_FRAME_COLUMNS: tuple[str, ...] = ("mask",)
+DATASET_KEYS = ("name", "parts", "procedures", "instruments", "meta")
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def check_name(name: str, what: str) -> str | None:
+    """Problem with a frame / procedure / instrument name used as a file name (None when fine)."""
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        return f"{what} {name!r} must start with a letter or digit and use only letters, digits, '_', '.', '-'"
+    return None
+
+
+# ---------------------------------------------------------------------------------------------------
+# records
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FrameRecord:
+    """One row of frames.csv; paths are resolved against the procedure folder (None = not given)."""
+
+    frame_id: str
+    timestamp_s: float
+    left: Path
+    right: Path | None
+    label: Path | None
+    mask: Path | None
+    line: int  #: line in frames.csv (header = 1), for messages
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A loaded frame."""
+
+    procedure: str
+    frame_id: str
+    timestamp_s: float
+    left: np.ndarray  #: (H, W, 3) uint8 RGB
+    right: np.ndarray | None  #: (H, W, 3) uint8 RGB
+    labels: np.ndarray | None  #: (H, W) uint8 0..3 from the LabelMe file
+    instances: np.ndarray | None  #: (H, W) int64, arm index (LabelMe group_id), -1 = none
+    kinematics: FrameKinematics
+
+
+def read_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB; ``size`` = (width, height) it must have."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataFormatError("cannot read image (missing or not an image file)", path)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise DataFormatError(f"image is {img.shape[1]}x{img.shape[0]}, camera.yaml says {size[0]}x{size[1]}", path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: Path, size: tuple[int, int] | None = None, max_value: int | None = None) -> np.ndarray:
+    """A single-channel uint8 PNG (masks/<frame>.png or <frame>_arm.png)."""
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise DataFormatError("cannot read mask image", path)
+    if m.ndim != 2 or m.dtype != np.uint8:
+        raise DataFormatError(f"mask must be a single-channel 8-bit PNG, got shape {m.shape} {m.dtype}", path)
+    if size is not None and (m.shape[1], m.shape[0]) != tuple(size):
+        raise DataFormatError(f"mask is {m.shape[1]}x{m.shape[0]}, camera.yaml says {size[0]}x{size[1]}", path)
+    if max_value is not None and m.size and int(m.max()) > max_value:
+        raise DataFormatError(f"mask values must be 0..{max_value}, found {int(m.max())}", path)
+    return m
+
+
+def arm_mask_path(mask: Path) -> Path:
+    """masks/<frame>.png -> masks/<frame>_arm.png."""
+    return mask.with_name(mask.stem + "_arm" + mask.suffix)
+
+
+class Procedure:
+    """One procedure folder: cameras, frame records and (lazily parsed, cached) kinematics."""
+
+    def __init__(self, name: str, folder: Path, dataset_root: Path, camera_left: PinholeCamera | None,
+                 camera_right: PinholeCamera | None, T_left_right: np.ndarray | None, frames: list[FrameRecord],
+                 instrument_types: tuple[str, ...] | None):
+        self.name = name
+        self.folder = folder
+        self.dataset_root = dataset_root
+        self.camera_left = camera_left
+        self.camera_right = camera_right
+        self.T_left_right = T_left_right
+        self.frames = frames
+        self.instrument_types = instrument_types
+        self._index = {f.frame_id: i for i, f in enumerate(frames)}
+
+    def __repr__(self) -> str:
+        return f"Procedure({self.name!r}, {len(self.frames)} frames)"
+
+    @cached_property
+    def kinematics(self) -> KinematicsTable:
+        """The parsed kinematics.csv (parsed on first use, then cached)."""
+        return read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
+
+    @property
+    def arms(self) -> tuple[str, ...]:
+        """Arm names in name order; arm index i (LabelMe group_id, instance id) is ``arms[i]``."""
+        return self.kinematics.arm_names
+
+    def record(self, frame: int | str) -> FrameRecord:
+        """A frame record by index (int) or frame id (str)."""
+        if isinstance(frame, str):
+            if frame not in self._index:
+                raise TipsegError(f"procedure {self.name} has no frame {frame!r}", self.folder / FRAMES_CSV)
+            return self.frames[self._index[frame]]
+        try:
+            return self.frames[frame]
+        except IndexError:
+            raise TipsegError(f"procedure {self.name} has {len(self.frames)} frames, no index {frame}",
+                              self.folder / FRAMES_CSV) from None
+
+    def frame_kinematics(self, timestamp_s: float, tolerance_s: float = DEFAULT_TOLERANCE_S,
+                         where: str | None = None) -> FrameKinematics:
+        return self.kinematics.match(timestamp_s, tolerance_s, where)
+
+    def _where(self, rec: FrameRecord) -> str:
+        return f"{at_line(self.folder / FRAMES_CSV, rec.line)} (frame {rec.frame_id})"
+
+    def load_frame(self, frame: int | str, tolerance_s: float = DEFAULT_TOLERANCE_S, *, load_right: bool = True,
+                   load_labels: bool = True) -> Frame:
+        """Images, LabelMe labels and matched kinematics of one frame (by index or frame id)."""
+        rec = self.record(frame)
+        kin = self.frame_kinematics(rec.timestamp_s, tolerance_s, self._where(rec))
+        cam = self.camera_left
+        left = read_image(rec.left, (cam.width, cam.height))
+        right = None
+        if load_right and rec.right is not None:
+            rcam = self.camera_right or cam
+            right = read_image(rec.right, (rcam.width, rcam.height))
+        labels = instances = None
+        if load_labels and rec.label is not None:
+            labels, instances = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=self.dataset_root)
+        return Frame(self.name, rec.frame_id, rec.timestamp_s, left, right, labels, instances, kin)
+
+    def load_mask(self, frame: int | str) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The optional exact masks ``(labels uint8, instances int64 with -1 = none)``; None if not written."""
+        rec = self.record(frame)
+        if rec.mask is None:
+            return None
+        size = (self.camera_left.width, self.camera_left.height)
+        labels = read_mask(rec.mask, size, max_value=3)
+        arm = arm_mask_path(rec.mask)
+        inst = read_mask(arm, size).astype(np.int64) - 1 if arm.exists() else None
+        return labels, inst
+
+
+@dataclass
+class Dataset:
+    name: str
+    root: Path
+    instruments: dict[str, str]
+    procedures: dict[str, Procedure] = field(default_factory=dict)
+    parts: tuple[str, ...] = PARTS
+    meta: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        return f"Dataset({self.name!r}, procedures={list(self.procedures)})"
+
+
+# ---------------------------------------------------------------------------------------------------
+# reading
+# ---------------------------------------------------------------------------------------------------
+def _load_yaml(path: Path, log: ProblemLog) -> dict | None:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        log.error("file not found", path)
+        return None
+    except OSError as err:
+        log.error(f"cannot read ({err.strerror or err})", path)
+        return None
+    except yaml.YAMLError as err:
+        log.error(f"not valid YAML ({' '.join(str(err).split())})", path)
+        return None
+    if not isinstance(data, dict):
+        log.error("expected a mapping at the top level", path)
+        return None
+    return data
+
+
+def _camera(d, key: str, path: Path, log: ProblemLog) -> PinholeCamera | None:
+    if not isinstance(d, dict):
+        log.error(f"{key}: expected a mapping with fx, fy, cx, cy, width, height", path)
+        return None
+    missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
+    if missing:
+        log.error(f"{key}: missing {', '.join(missing)}", path)
+        return None
+    extra = sorted(set(d) - {"fx", "fy", "cx", "cy", "width", "height"})
+    if extra:
+        log.error(f"{key}: unknown field(s) {', '.join(map(str, extra))}", path)
+        return None
+    for k in ("fx", "fy", "cx", "cy"):
+        v = d[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            log.error(f"{key}.{k} is {v!r}, not a finite number", path)
+            return None
+    for k in ("width", "height"):
+        if isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] <= 0:
+            log.error(f"{key}.{k} is {d[k]!r}, not a positive integer", path)
+            return None
+    if d["fx"] <= 0 or d["fy"] <= 0:
+        log.error(f"{key}: fx and fy must be positive", path)
+        return None
+    return PinholeCamera.from_dict(d)
+
+
+def check_rigid(T, where: str | Path, log: ProblemLog, name: str = "T_left_right", tol: float = 1e-4) -> np.ndarray | None:
+    """A 4x4 rigid transform (rotation orthonormal with det +1 within ``tol``, last row 0 0 0 1)."""
+    try:
+        M = np.array(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        log.error(f"{name} must be a 4x4 list of numbers", where)
+        return None
+    if M.shape != (4, 4) or not np.isfinite(M).all():
+        log.error(f"{name} must be a 4x4 matrix of finite numbers (got shape {M.shape})", where)
+        return None
+    R = M[:3, :3]
+    if (not np.allclose(M[3], [0, 0, 0, 1], atol=tol) or not np.allclose(R.T @ R, np.eye(3), atol=tol)
+            or np.linalg.det(R) < 0):
+        log.error(f"{name} is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)", where)
+        return None
+    return M
+
+
+def read_camera_yaml(path: Path, log: ProblemLog):
+    """``(left, right | None, T_left_right | None)`` from camera.yaml."""
+    data = _load_yaml(path, log)
+    if data is None:
+        return None, None, None
+    extra = sorted(set(data) - {"left", "right", "T_left_right"})
+    if extra:
+        log.error(f"unknown key(s) {', '.join(map(str, extra))} (expected left, right, T_left_right)", path)
+    if "left" not in data:
+        log.error("missing 'left' camera", path)
+        left = None
+    else:
+        left = _camera(data["left"], "left", path, log)
+    right = _camera(data["right"], "right", path, log) if data.get("right") is not None else None
+    T = check_rigid(data["T_left_right"], path, log) if data.get("T_left_right") is not None else None
+    return left, right, T
+
+
+def _frame_path(folder: Path, dataset_root: Path, rel: str, column: str, where: str, log: ProblemLog) -> Path | None:
+    rel = rel.strip()
+    if not rel:
+        return None
+    p = folder / rel
+    if not p.resolve().is_relative_to(dataset_root.resolve()):
+        log.error(f"{column} path {rel!r} escapes the dataset folder {dataset_root}", where)
+        return None
+    return p
+
+
+def read_frames_csv(path: Path, folder: Path, dataset_root: Path, log: ProblemLog) -> list[FrameRecord]:
+    try:
+        fh = path.open(newline="")
+    except OSError as err:
+        log.error(f"cannot read frames ({err.strerror or err})", path)
+        return []
+    frames: list[FrameRecord] = []
+    seen: dict[str, int] = {}
+    with fh:
+        reader = csv.reader(fh)
+        header = [h.strip() for h in next(reader, [])]
+        missing = [c for c in REQUIRED_FRAME_COLUMNS if c not in header]
+        unknown = [c for c in header if c not in FRAME_COLUMNS + OPTIONAL_FRAME_COLUMNS]
+        if missing or unknown or len(set(header)) != len(header):
+            bits = ([f"missing column(s) {', '.join(missing)}"] if missing else []) + (
+                [f"unknown column(s) {', '.join(unknown)}"] if unknown else [])
+            log.error("; ".join(bits or ["repeated columns"]) + f" (header must be {','.join(FRAME_COLUMNS)}[,mask])",
+                      at_line(path, 1))
+            return []
+        col = {c: header.index(c) for c in header}
+        for line, row in enumerate(reader, start=2):
+            where = at_line(path, line)
+            if len(row) != len(header):
+                log.error(f"{len(row)} fields, the header has {len(header)}", where)
+                continue
+            fid = row[col["frame"]].strip()
+            bad = check_name(fid, "frame")
+            if bad:
+                log.error(bad, where)
+                continue
+            if fid in seen:
+                log.error(f"frame {fid!r} is listed twice (first on line {seen[fid]})", where)
+                continue
+            seen[fid] = line
+            try:
+                t = float(row[col["timestamp_s"]])
+            except ValueError:
+                t = math.nan
+            if not math.isfinite(t):
+                log.error(f"timestamp_s is {row[col['timestamp_s']]!r}, not a finite number", where)
+                continue
+            paths = {}
+            for c in ("left", "right", "label", "mask"):
+                paths[c] = _frame_path(folder, dataset_root, row[col[c]], c, where, log) if c in col else None
+            if paths["left"] is None:
+                if "left" in col and not row[col["left"]].strip():
+                    log.error("left image path is empty", where)
+                continue
+            frames.append(FrameRecord(fid, t, paths["left"], paths["right"], paths["label"], paths["mask"], line))
+    return frames
+
+
+def read_procedure(name: str, folder: Path, dataset_root: Path, instrument_types=None,
+                   log: ProblemLog | None = None) -> Procedure:
+    log = log or strict()
+    if not folder.is_dir():
+        log.error(f"procedure folder {name!r} listed in {DATASET_YAML} does not exist", folder)
+        return Procedure(name, folder, dataset_root, None, None, None, [], instrument_types)
+    left, right, T = read_camera_yaml(folder / CAMERA_YAML, log)
+    frames = read_frames_csv(folder / FRAMES_CSV, folder, dataset_root, log)
+    if not (folder / KINEMATICS_CSV).is_file():
+        log.error("file not found", folder / KINEMATICS_CSV)
+    types = None if instrument_types is None else tuple(instrument_types)
+    return Procedure(name, folder, dataset_root, left, right, T, frames, types)
+
+
+def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:
+    if not isinstance(data, dict) or not data:
+        log.error("instruments: expected a non-empty mapping {type: 'builtin:<model>' | 'instruments/<type>'}", path)
+        return {}
+    out = {}
+    for k, v in data.items():
+        bad = check_name(k, "instrument type")
+        if bad:
+            log.error(f"instruments: {bad}", path)
+        elif not isinstance(v, str) or not (v.startswith("builtin:") or v.startswith(INSTRUMENTS_DIR + "/")):
+            log.error(f"instruments.{k}: {v!r} is neither 'builtin:<model>' nor '{INSTRUMENTS_DIR}/<type>'", path)
+        else:
+            out[k] = v
+    return out
+
+
+def read_dataset(root: str | Path, log: ProblemLog | None = None) -> Dataset:
+    """Read dataset.yaml and each procedure's camera.yaml and frames.csv (kinematics on first use)."""
+    root = Path(root)
+    log = log or strict()
+    path = root / DATASET_YAML
+    if not root.is_dir():
+        log.error("dataset folder does not exist", root)
+        return Dataset("", root, {})
+    data = _load_yaml(path, log)
+    if data is None:
+        return Dataset("", root, {})
+    unknown = sorted(set(map(str, data)) - set(DATASET_KEYS))
+    if unknown:
+        log.error(f"unknown key(s) {', '.join(unknown)} (expected {', '.join(DATASET_KEYS)})", path)
+    name = data.get("name")
+    if not isinstance(name, str) or not name:
+        log.error(f"name: expected a non-empty string, got {name!r}", path)
+        name = root.name
+    parts = data.get("parts", list(PARTS))
+    if list(parts or []) != list(PARTS):
+        log.error(f"parts must be [{', '.join(PARTS)}], got {parts!r}", path)
+    instruments = _instrument_specs(data.get("instruments"), path, log)
+    meta = data.get("meta") or {}
+    if not isinstance(meta, dict):
+        log.error("meta: expected a mapping", path)
+        meta = {}
+    ds = Dataset(name, root, instruments, parts=PARTS, meta=meta)
+    procs = data.get("procedures")
+    if not isinstance(procs, list) or not procs:
+        log.error("procedures: expected a non-empty list of procedure folder names", path)
+        return ds
+    known = tuple(instruments) if instruments else None  # no type check when the list itself is broken
+    for p in procs:
+        bad = check_name(p, "procedure") if p != INSTRUMENTS_DIR else f"procedure may not be named {INSTRUMENTS_DIR!r}"
+        if bad or p in ds.procedures:
+            log.error(f"procedures: {bad or f'{p!r} is listed twice'}", path)
+            continue
+        ds.procedures[p] = read_procedure(p, root / p, root, known, log)
+    return ds
+
+
+# ---------------------------------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------------------------------
+def _write_png(path: Path, img: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img):
+        raise TipsegError("could not write image", path)
+
+
+def _as_matrix(T) -> np.ndarray | None:
+    if T is None:
+        return None
+    return T.matrix if isinstance(T, Pose) else np.asarray(T, dtype=np.float64)
+
+
+class ProcedureWriter:
+    """Writes one procedure folder; usable from a worker process with ``DatasetWriter.procedure_folder(name)``.
+
+    ``instrument_types``: the allowed ``instrument_type`` values (the dataset's ``instruments`` keys), checked
+    as rows are added (``DatasetWriter`` checks them again when it finalises).
+    """
+
+    def __init__(self, folder: str | Path, camera_left: PinholeCamera, camera_right: PinholeCamera | None = None,
+                 T_left_right: Pose | np.ndarray | None = None, *, instrument_types=None):
+        self.folder = Path(folder)
+        if self.folder.exists() and any(self.folder.iterdir()):
+            raise TipsegError("procedure folder already exists and is not empty", self.folder)
+        if not isinstance(camera_left, PinholeCamera) or (camera_right is not None and
+                                                          not isinstance(camera_right, PinholeCamera)):
+            raise TipsegError("camera_left / camera_right must be PinholeCamera objects", self.folder)
+        self.camera_left, self.camera_right = camera_left, camera_right
+        self.T_left_right = check_rigid(_as_matrix(T_left_right), self.folder, strict()) \
+            if T_left_right is not None else None
+        self.instrument_types = None if instrument_types is None else set(instrument_types)
+        self._rows: list[KinematicsRow] = []
+        self._frames: list[tuple] = []
+        self._ids: set[str] = set()
+        self.closed = False
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def __enter__(self) -> ProcedureWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.close()
+        return False
+
+    def _check_open(self):
+        if self.closed:
+            raise TipsegError("procedure writer is already closed", self.folder)
+
+    def add_kinematics(self, timestamp_s: float, arm: str, instrument_type: str, part: str, pose: Pose,
+                       jaw: float | None = None) -> None:
+        self._check_open()
+        where = f"{self.folder / KINEMATICS_CSV} (t={timestamp_s}, arm {arm}, part {part})"
+        bad = check_row_fields(arm, instrument_type, part, None if jaw is None else float(jaw), self.instrument_types)
+        if not isinstance(pose, Pose):
+            bad.append(f"pose must be a tipseg.geometry.Pose, got {type(pose).__name__}")
+        elif not np.isfinite(pose.position).all():
+            bad.append("pose position is not finite")
+        if not math.isfinite(float(timestamp_s)):
+            bad.append(f"timestamp_s is {timestamp_s}")
+        if bad:
+            raise DataFormatError("; ".join(bad), where)
+        self._rows.append(KinematicsRow(float(timestamp_s), arm, instrument_type, part, pose,
+                                        None if jaw is None else float(jaw)))
+
+    def add_frame(self, frame_id: str | int, timestamp_s: float, left_rgb: np.ndarray, right_rgb: np.ndarray | None = None,
+                  labels: np.ndarray | None = None, instances: np.ndarray | None = None) -> str:
+        """Write a frame's images, LabelMe labels and exact masks; returns the frame id.
+
+        An int ``frame_id`` becomes a 6-digit zero-padded id. ``labels``: (H, W) 0..3 visible part map;
+        ``instances``: (H, W) ints, -1 = none, else the arm index (LabelMe group_id).
+        """
+        self._check_open()
+        fid = f"{frame_id:06d}" if isinstance(frame_id, (int, np.integer)) else str(frame_id)
+        where = f"{self.folder / FRAMES_CSV} (frame {fid})"
+        bad = check_name(fid, "frame")
+        if bad or fid in self._ids:
+            raise DataFormatError(bad or "frame id is added twice", where)
+        if not math.isfinite(float(timestamp_s)):
+            raise DataFormatError(f"timestamp_s is {timestamp_s}", where)
+        cam = self.camera_left
+        H, W = cam.height, cam.width
+
+        def check_rgb(img, c: PinholeCamera, what: str):
+            img = np.asarray(img)
+            if img.shape != (c.height, c.width, 3) or img.dtype != np.uint8:
+                raise DataFormatError(f"{what} must be ({c.height}, {c.width}, 3) uint8 RGB, got {img.shape} {img.dtype}",
+                                      where)
+            return img
+
+        left_rgb = check_rgb(left_rgb, cam, "left_rgb")
+        if right_rgb is not None:
+            right_rgb = check_rgb(right_rgb, self.camera_right or cam, "right_rgb")
+        if labels is not None:
+            labels = np.asarray(labels)
+            if labels.shape != (H, W) or labels.dtype.kind not in "ui" or labels.min() < 0 or labels.max() > 3:
+                raise DataFormatError(f"labels must be ({H}, {W}) integers in 0..3, got {labels.shape} {labels.dtype}",
+                                      where)
+            labels = labels.astype(np.uint8)
+        if instances is not None:
+            if labels is None:
+                raise DataFormatError("instances given without labels", where)
+            instances = np.asarray(instances)
+            if instances.shape != (H, W) or instances.dtype.kind not in "ui" or instances.min() < -1 \
+                    or instances.max() > 254:
+                raise DataFormatError(f"instances must be ({H}, {W}) integers in -1..254, got {instances.shape} "
+                                      f"{instances.dtype}", where)
+        left_rel = f"left/{fid}.png"
+        _write_png(self.folder / left_rel, cv2.cvtColor(left_rgb, cv2.COLOR_RGB2BGR))
+        right_rel = label_rel = mask_rel = ""
+        if right_rgb is not None:
+            right_rel = f"right/{fid}.png"
+            _write_png(self.folder / right_rel, cv2.cvtColor(right_rgb, cv2.COLOR_RGB2BGR))
+        if labels is not None:
+            label_rel, mask_rel = f"labels/{fid}.json", f"masks/{fid}.png"
+            doc = label_map_to_labelme(labels, instances, f"../{left_rel}", H, W)
+            (self.folder / "labels").mkdir(exist_ok=True)
+            write_labelme(self.folder / label_rel, doc)
+            _write_png(self.folder / mask_rel, labels)
+            if instances is not None:
+                _write_png(self.folder / f"masks/{fid}_arm.png", (instances + 1).astype(np.uint8))
+        self._ids.add(fid)
+        self._frames.append((fid, float(timestamp_s), left_rel, right_rel, label_rel, mask_rel))
+        return fid
+
+    def close(self) -> None:
+        """Write camera.yaml, frames.csv, kinematics.csv (sorted by timestamp), then the completion marker."""
+        if self.closed:
+            return
+        cam = {"left": self.camera_left.to_dict()}
+        if self.camera_right is not None:
+            cam["right"] = self.camera_right.to_dict()
+        if self.T_left_right is not None:
+            cam["T_left_right"] = [[float(v) for v in r] for r in self.T_left_right]
+        (self.folder / CAMERA_YAML).write_text(yaml.safe_dump(cam, sort_keys=False, default_flow_style=None))
+        with_mask = any(f[5] for f in self._frames)
+        with (self.folder / FRAMES_CSV).open("w", newline="") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(list(FRAME_COLUMNS) + (["mask"] if with_mask else []))
+            for fid, t, *paths in self._frames:
+                w.writerow([fid, repr(t), *(paths if with_mask else paths[:4])])
+        write_kinematics(self.folder / KINEMATICS_CSV, self._rows)
+        # the written files must read back (catches e.g. an incomplete row set) before marking complete
+        read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
+        (self.folder / COMPLETE_MARKER).write_text("")
+        self.closed = True
+
+
+class DatasetWriter:
+    """Builds a dataset in a hidden temp folder next to ``root``; renamed into place on success.
+
+    ``instruments``: ``{type: "builtin:<model>" | "instruments/<type>"}`` (see :meth:`add_instrument`).
+    ``overwrite``: replace an existing dataset at ``root`` (a non-empty folder that is not a dataset is
+    never replaced). ``meta``: free-form mapping stored under ``meta`` in dataset.yaml (e.g. generator seed).
+    """
+
+    def __init__(self, root: str | Path, name: str, instruments: Mapping[str, str], overwrite: bool = False,
+                 meta: Mapping | None = None):
+        self.root = Path(root)
+        self.name = name
+        self.instruments = dict(instruments)
+        self.overwrite = overwrite
+        self.meta = dict(meta or {})
+        self.path: Path | None = None  #: the temp folder being written (valid inside the ``with`` block)
+        self._writers: dict[str, ProcedureWriter] = {}
+        if not name or not isinstance(name, str):
+            raise TipsegError("dataset name must be a non-empty string", self.root)
+        specs = _instrument_specs(self.instruments, self.root / DATASET_YAML, strict())
+        self.instruments = specs
+
+    def _check_target(self) -> None:
+        if not self.root.exists():
+            return
+        if not self.root.is_dir():
+            raise TipsegError("exists and is not a folder", self.root)
+        if not any(self.root.iterdir()):
+            return
+        if not (self.root / DATASET_YAML).is_file():
+            raise TipsegError(f"folder is not empty and holds no {DATASET_YAML}; refusing to replace it", self.root)
+        if not self.overwrite:
+            raise TipsegError("a dataset already exists here (use overwrite=True / --overwrite to replace it)", self.root)
+
+    def __enter__(self) -> DatasetWriter:
+        self._check_target()
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        self.path = self.root.parent / f".{self.root.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.path.mkdir()
+        return self
+
+    def procedure_folder(self, name: str) -> Path:
+        """The folder a (worker-process) :class:`ProcedureWriter` writes procedure ``name`` into."""
+        if self.path is None:
+            raise TipsegError("use DatasetWriter inside a `with` block", self.root)
+        bad = check_name(name, "procedure")
+        if bad or name == INSTRUMENTS_DIR:
+            raise TipsegError(bad or f"procedure may not be named {INSTRUMENTS_DIR!r}", self.root)
+        return self.path / name
+
+    def procedure(self, name: str, camera_left: PinholeCamera, camera_right: PinholeCamera | None = None,
+                  T_left_right: Pose | np.ndarray | None = None) -> ProcedureWriter:
+        folder = self.procedure_folder(name)
+        if name in self._writers:
+            raise TipsegError(f"procedure {name!r} is written twice", self.root)
+        pw = ProcedureWriter(folder, camera_left, camera_right, T_left_right, instrument_types=self.instruments)
+        self._writers[name] = pw
+        return pw
+
+    def add_instrument(self, instrument_type: str, folder: str | Path) -> None:
+        """Copy a user CAD instrument folder (instrument.yaml + part meshes) into ``instruments/<type>``."""
+        if self.path is None:
+            raise TipsegError("use DatasetWriter inside a `with` block", self.root)
+        bad = check_name(instrument_type, "instrument type")
+        if bad:
+            raise TipsegError(bad, folder)
+        if not (Path(folder) / "instrument.yaml").is_file():
+            raise TipsegError("no instrument.yaml in the instrument folder", folder)
+        shutil.copytree(folder, self.path / INSTRUMENTS_DIR / instrument_type)
+        self.instruments[instrument_type] = f"{INSTRUMENTS_DIR}/{instrument_type}"
+        for pw in self._writers.values():
+            if pw.instrument_types is not None:
+                pw.instrument_types.add(instrument_type)
+
+    def _finalise(self) -> None:
+        for pw in self._writers.values():
+            pw.close()
+        names = []
+        for d in sorted(p for p in self.path.iterdir() if p.is_dir() and p.name != INSTRUMENTS_DIR):
+            if not (d / COMPLETE_MARKER).is_file():
+                raise TipsegError("procedure folder was not completed (its ProcedureWriter was never closed)", d)
+            names.append(d.name)
+        if not names:
+            raise TipsegError("no procedures were written", self.root)
+        for n in names:  # every procedure must read back
+            read_procedure(n, self.path / n, self.path, tuple(self.instruments)).kinematics  # noqa: B018
+            (self.path / n / COMPLETE_MARKER).unlink()
+        doc = {"name": self.name, "parts": list(PARTS), "procedures": names, "instruments": self.instruments}
+        if self.meta:
+            doc["meta"] = self.meta
+        (self.path / DATASET_YAML).write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+        self._check_target()
+        old = None
+        if self.root.exists():
+            old = self.root.parent / f".{self.root.name}.old-{uuid.uuid4().hex[:8]}"
+            self.root.rename(old)
+        try:
+            self.path.rename(self.root)
+        except OSError:
+            if old is not None:
+                old.rename(self.root)
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            if exc_type is None:
+                self._finalise()
+        finally:
+            if self.path is not None and self.path.exists():
+                shutil.rmtree(self.path, ignore_errors=True)
+            self.path = None
+        return False

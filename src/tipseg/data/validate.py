@@ -1,0 +1,150 @@
+"""``tipseg validate``: check a whole dataset and collect every problem (file and line / field).
+
+Runs the same readers as training (with a collecting :class:`~tipseg.data.problems.ProblemLog`), plus
+what they only check per frame on load: every image exists and has the camera's size (header only),
+every LabelMe file parses with known labels, >= 3 points, an ``imagePath`` inside the dataset and
+group ids < the number of arms, the optional exact masks are readable, every frame matches the camera
+and every arm within the tolerance, and every instrument model loads (its mesh files exist).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from PIL import Image, UnidentifiedImageError
+
+from tipseg.data.format import Dataset, Procedure, arm_mask_path, read_dataset, read_mask
+from tipseg.data.kinematics import DEFAULT_TOLERANCE_S, KinematicsTable, read_kinematics
+from tipseg.data.labelme import labelme_to_label_map
+from tipseg.data.problems import Problem, ProblemLog
+from tipseg.errors import TipsegError
+from tipseg.progress import track
+
+
+@dataclass(frozen=True)
+class ProcedureSummary:
+    name: str
+    frames: int
+    labelled: int
+    arms: tuple[str, ...]
+    instrument_types: tuple[str, ...]
+    time_range: tuple[float, float] | None
+
+
+@dataclass
+class ValidationReport:
+    root: Path
+    problems: list[Problem] = field(default_factory=list)
+    dataset: Dataset | None = None
+    procedures: list[ProcedureSummary] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def summary_lines(self) -> list[str]:
+        ds = self.dataset
+        frames = sum(p.frames for p in self.procedures)
+        labelled = sum(p.labelled for p in self.procedures)
+        arms = sorted({a for p in self.procedures for a in p.arms})
+        types = sorted({t for p in self.procedures for t in p.instrument_types})
+        lines = [f"dataset {ds.name!r} at {self.root}: {len(self.procedures)} procedures, {frames} frames "
+                 f"({labelled} labelled), arms: {', '.join(arms) or 'none'}, "
+                 f"instrument types: {', '.join(types) or 'none'}"]
+        for p in self.procedures:
+            span = "" if p.time_range is None else f", kinematics {p.time_range[0]:g}-{p.time_range[1]:g} s"
+            lines.append(f"  {p.name}: {p.frames} frames ({p.labelled} labelled), arms {', '.join(p.arms) or 'none'}, "
+                         f"instruments {', '.join(p.instrument_types) or 'none'}{span}")
+        return lines + [f"note: {n}" for n in self.notes]
+
+
+def _check_image(path: Path, size: tuple[int, int] | None, what: str, where: str, log: ProblemLog) -> None:
+    try:
+        with Image.open(path) as im:
+            got = im.size
+    except FileNotFoundError:
+        log.error(f"{what} image {path} does not exist", where)
+        return
+    except (UnidentifiedImageError, OSError) as err:
+        log.error(f"cannot read {what} image ({err})", path)
+        return
+    if size is not None and got != tuple(size):
+        log.error(f"{what} image is {got[0]}x{got[1]}, camera.yaml says {size[0]}x{size[1]}", path)
+
+
+def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -> None:
+    try:
+        from tipseg.instruments import load_instrument
+    except ImportError as err:  # the instruments room is optional for validation
+        report.notes.append(f"instrument models not checked ({err})")
+        return
+    for itype, spec in ds.instruments.items():
+        try:
+            load_instrument(spec, ds.root)
+        except TipsegError as err:
+            log.error(f"instruments.{itype} ({spec}): {err.problem}", err.where or ds.root / "dataset.yaml")
+
+
+def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> ProcedureSummary:
+    kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log) \
+        if (proc.folder / "kinematics.csv").is_file() else KinematicsTable(proc.folder / "kinematics.csv")
+    proc.__dict__["kinematics"] = kin  # what was read, for the summary
+    cam, rcam = proc.camera_left, proc.camera_right or proc.camera_left
+    size = None if cam is None else (cam.width, cam.height)
+    rsize = None if rcam is None else (rcam.width, rcam.height)
+    n_arms = len(kin.arm_names)
+    can_match = kin.camera is not None
+    labelled = 0
+    for rec in track(proc.frames, f"validate {proc.name}"):
+        where = f"{proc.folder / 'frames.csv'}:{rec.line} (frame {rec.frame_id})"
+        _check_image(rec.left, size, "left", where, log)
+        if rec.right is not None:
+            _check_image(rec.right, rsize, "right", where, log)
+        if rec.label is not None:
+            labelled += 1
+            if not rec.label.is_file():
+                log.error(f"label file {rec.label} does not exist", where)
+            elif cam is not None:
+                n_before = len(log)
+                _, inst = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log)
+                top = int(inst.max()) if inst.size else -1
+                if len(log) == n_before and top >= n_arms:
+                    log.error(f"group_id {top} but the procedure's kinematics have {n_arms} arm(s) "
+                              f"({', '.join(kin.arm_names) or 'none'}; group_id = index in this name order)", rec.label)
+        if rec.mask is not None:
+            for path, top in ((rec.mask, 3), (arm_mask_path(rec.mask), None)):
+                if path == rec.mask or path.exists():
+                    try:
+                        read_mask(path, size, max_value=top)
+                    except TipsegError as err:
+                        log.add(err)
+        if can_match:
+            try:
+                kin.match(rec.timestamp_s, tolerance_s, where)
+            except TipsegError as err:
+                log.add(err)
+    return ProcedureSummary(proc.name, len(proc.frames), labelled, kin.arm_names, tuple(sorted(kin.instrument_types)),
+                            kin.time_range)
+
+
+def validate_dataset(root: str | Path, tolerance_s: float = DEFAULT_TOLERANCE_S,
+                     check_instruments: bool = True) -> ValidationReport:
+    """Check everything; the report lists every problem found (empty = valid) and a summary."""
+    root = Path(root)
+    log = ProblemLog(collect=True)
+    report = ValidationReport(root)
+    ds = read_dataset(root, log)
+    report.dataset = ds
+    if check_instruments and ds.instruments:
+        _check_instruments(ds, report, log)
+    for proc in ds.procedures.values():
+        if proc.folder.is_dir():
+            report.procedures.append(_check_procedure(proc, tolerance_s, log))
+    # one problem per distinct (where, message), in the order found
+    report.problems = list(dict.fromkeys(log.problems))
+    return report
+
+
+__all__ = ["ProcedureSummary", "ValidationReport", "validate_dataset"]
