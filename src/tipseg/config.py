@@ -9,10 +9,10 @@ config here, with its presets (``paper`` for the paper's settings, ``cpu`` for t
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TypeVar
+from typing import Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tipseg.errors import TipsegError
 
@@ -82,3 +82,109 @@ RENDER_PRESETS: dict[str, RenderConfig] = {
     "paper": RenderConfig(decimation=10.0, scale=2),
     "full": RenderConfig(decimation=1.0, scale=1),
 }
+
+
+# ---------------------------------------------------------------------------------------------------
+# Model: the visual-kinematics graph network (paper sections II-A, II-C, II-D; docs/model.md)
+# ---------------------------------------------------------------------------------------------------
+ModelVariant = Literal["vis", "vis+gcn", "vis+kin", "vis+kin+gcn", "full"]
+
+
+class ModelConfig(StrictModel):
+    """The network, its losses and the schedule a preset was sized for.
+
+    ``variant`` selects a row of the paper's Table III: ``vis`` (image encoder + decoder),
+    ``vis+gcn`` (+ part graph), ``vis+kin`` (+ kinematics encoder and fusion, no graphs),
+    ``vis+kin+gcn`` (both part graphs) and ``full`` (``vis+kin+gcn`` + node contrastive loss).
+    ``embed_dim`` is C: split into 3 part partitions, so it must divide by 3 and by ``num_heads``.
+    ``input_size``: the square side images and renders are resized to (multiple of 32, which the
+    smp U-Net baseline needs). ``backbone_weights``: optional local ResNet state dict (no downloads).
+    ``batch_size`` / ``epochs``: the training schedule the preset was sized for (see docs/model.md).
+    """
+
+    variant: ModelVariant = "full"
+    input_size: int = Field(960, ge=32, le=4096, multiple_of=32)
+    backbone: Literal["resnet18", "resnet34"] = "resnet34"
+    backbone_weights: str | None = None
+    embed_dim: int = Field(768, ge=12, le=4096)
+    num_heads: int = Field(12, ge=1, le=64)
+    mlp_ratio: float = Field(4.0, gt=0.0, le=16.0)
+    transformer_layers: int = Field(6, ge=0, le=48)
+    gcn_layers: int = Field(3, ge=1, le=16)
+    decoder_channels: tuple[int, int, int, int, int] = (512, 256, 128, 64, 16)
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+    tau: float = Field(0.1, gt=0.0, le=10.0)
+    lambda_nc: float = Field(1.0, ge=0.0)
+    lambda_ds: float = Field(0.05, ge=0.0)
+    batch_size: int = Field(4, ge=1, le=1024)
+    epochs: int = Field(100, ge=1, le=100000)
+
+    @model_validator(mode="after")
+    def _check_widths(self) -> ModelConfig:
+        if self.embed_dim % 3:
+            raise ValueError(f"embed_dim {self.embed_dim} must divide by 3 (one partition per part)")
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"embed_dim {self.embed_dim} must divide by num_heads {self.num_heads}")
+        if min(self.decoder_channels) < 1:
+            raise ValueError("decoder_channels must all be >= 1")
+        return self
+
+    @property
+    def uses_kinematics(self) -> bool:
+        return "kin" in self.variant or self.variant == "full"
+
+    @property
+    def uses_graph(self) -> bool:
+        return "gcn" in self.variant or self.variant == "full"
+
+    @property
+    def uses_contrastive(self) -> bool:
+        return self.variant == "full"
+
+
+MODEL_PRESETS: dict[str, ModelConfig] = {
+    # The paper's network: 960x960 input, ResNet-34 stages 1-3, C = 768, 6 transformer layers,
+    # 3 GCN layers, 5 decoder stages.
+    "paper": ModelConfig(),
+    # Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset
+    # (160 training frames) trains in <= 5 minutes on 2 CPU cores (arithmetic in docs/model.md).
+    "cpu": ModelConfig(
+        input_size=192,
+        backbone="resnet18",
+        embed_dim=192,
+        num_heads=4,
+        mlp_ratio=2.0,
+        transformer_layers=2,
+        decoder_channels=(128, 64, 32, 16, 16),
+        batch_size=4,
+        epochs=10,
+    ),
+    # For tests: smallest that still has every module.
+    "tiny": ModelConfig(
+        input_size=64,
+        backbone="resnet18",
+        embed_dim=48,
+        num_heads=4,
+        mlp_ratio=2.0,
+        transformer_layers=1,
+        decoder_channels=(32, 16, 16, 8, 8),
+        batch_size=2,
+        epochs=1,
+    ),
+}
+
+
+class TestTimeConfig(StrictModel):
+    """Test-time adaptation at evaluation (docs/model.md, "Test-time BN update").
+
+    ``mode``: ``none``; ``bn`` re-estimates BatchNorm statistics on the test batches (model otherwise
+    frozen); ``tent`` also minimises prediction entropy on the BN affine parameters only (Wang et al.
+    2021). ``max_batches`` caps how many test batches are used (None = all).
+    """
+
+    __test__ = False  # not a pytest class
+
+    mode: Literal["none", "bn", "tent"] = "none"
+    tent_lr: float = Field(1e-4, gt=0.0, le=1.0)
+    tent_steps: int = Field(1, ge=1, le=100)
+    max_batches: int | None = Field(None, ge=1)

@@ -1,0 +1,98 @@
+"""The visual-kinematics graph network (VKGL) and its Table III ablations.
+
+Two branches of the same shape with their own weights: the image branch on the ImageNet-normalised
+frame I, the kinematics branch on R, the one-hot part mask rendered from the robot kinematics::
+
+    F,  skips = E_img(I)          G  = PartGraph_img(F)   ->  F'  = F  * a,   nodes H,  ds masks
+    F_k, _    = E_kin(onehot(R))  G' = PartGraph_kin(F_k) ->  F_k' = F_k * a', nodes H', ds masks
+    Z         = ConvBNReLU_1x1([F' ; F_k'])                 (fusion, C channels)
+    logits    = Head(Decoder(Z, skips))                     (B, 4, H, W): bg, base, wrist, tip
+
+Fusion: concatenation followed by a learned 1x1 conv-BN-ReLU (the paper does not specify it); the
+decoder takes its skips from the image encoder only, because the rendered mask's fine detail is its
+outline, which the kinematics errors shift by tens of pixels. Ablations remove modules (not just
+losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin`` fuses the raw
+encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from segmentation_models_pytorch.base import SegmentationHead
+from segmentation_models_pytorch.base.modules import Conv2dReLU
+from torch import nn
+
+from tipseg.config import ModelConfig
+from tipseg.models.decoder import CascadedDecoder
+from tipseg.models.encoder import HybridEncoder
+from tipseg.models.part_graph import PartGraph
+
+NUM_CLASSES = 4
+"""Output classes: 0 background, 1 base, 2 wrist, 3 tip (the label-id contract)."""
+
+
+class VKGLOutput(NamedTuple):
+    """What the network returns; fields a variant does not compute are None."""
+
+    logits: torch.Tensor  # (B, 4, H, W)
+    ds_img: torch.Tensor | None = None  # (B, 3, H/16, W/16) deep-supervision logits of G's partitions
+    ds_kin: torch.Tensor | None = None  # (B, 3, H/16, W/16) the same for G'
+    nodes_img: torch.Tensor | None = None  # (B, 3, C/3) node states of G (base, wrist, tip)
+    nodes_kin: torch.Tensor | None = None  # (B, 3, C/3) node states of G'
+
+
+def _encoder(cfg: ModelConfig, in_channels: int) -> HybridEncoder:
+    return HybridEncoder(
+        in_channels,
+        cfg.embed_dim,
+        cfg.transformer_layers,
+        cfg.num_heads,
+        grid_size=cfg.input_size // 16,
+        mlp_ratio=cfg.mlp_ratio,
+        dropout=cfg.dropout,
+        backbone=cfg.backbone,
+        backbone_weights=cfg.backbone_weights,
+    )
+
+
+def render_one_hot(render: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """(B, H, W) int64 part labels 0..3 -> (B, 4, H, W) one-hot (channels-last strided, as conv likes)."""
+    return F.one_hot(render, NUM_CLASSES).permute(0, 3, 1, 2).to(dtype)
+
+
+class VKGL(nn.Module):
+    """``forward(image, render) -> VKGLOutput``; image (B, 3, H, W) float, render (B, H, W) int64."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.embed_dim
+        self.image_encoder = _encoder(cfg, 3)
+        self.image_graph = PartGraph(c, cfg.gcn_layers) if cfg.uses_graph else None
+        self.kin_encoder = _encoder(cfg, NUM_CLASSES) if cfg.uses_kinematics else None
+        self.kin_graph = PartGraph(c, cfg.gcn_layers) if cfg.uses_kinematics and cfg.uses_graph else None
+        self.fusion = Conv2dReLU(2 * c, c, kernel_size=1) if cfg.uses_kinematics else None
+        self.decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels)
+        self.head = SegmentationHead(self.decoder.out_channels, NUM_CLASSES, kernel_size=3)
+
+    def forward(self, image: torch.Tensor, render: torch.Tensor | None = None) -> VKGLOutput:
+        f, skips = self.image_encoder(image)
+        ds_img = ds_kin = nodes_img = nodes_kin = None
+        if self.image_graph is not None:
+            f, nodes_img, ds_img = self.image_graph(f)
+        if self.kin_encoder is not None:
+            if render is None:
+                raise ValueError(f"variant {self.cfg.variant!r} needs the rendered part mask")
+            f_kin, _ = self.kin_encoder(render_one_hot(render, image.dtype))
+            if self.kin_graph is not None:
+                f_kin, nodes_kin, ds_kin = self.kin_graph(f_kin)
+            f = self.fusion(torch.cat([f, f_kin], dim=1))
+        logits = self.head(self.decoder(f, skips, image.shape[-2:]))
+        return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
