@@ -353,7 +353,7 @@ def read_frames_csv(path: Path, folder: Path, dataset_root: Path, log: ProblemLo
 
 def read_procedure(name: str, folder: Path, dataset_root: Path, instrument_types=None,
                    log: ProblemLog | None = None) -> Procedure:
-    log = log or strict()
+    log = strict() if log is None else log
     if not folder.is_dir():
         log.error(f"procedure folder {name!r} listed in {DATASET_YAML} does not exist", folder)
         return Procedure(name, folder, dataset_root, None, None, None, [], instrument_types)
@@ -384,7 +384,7 @@ def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:
 def read_dataset(root: str | Path, log: ProblemLog | None = None) -> Dataset:
     """Read dataset.yaml and each procedure's camera.yaml and frames.csv (kinematics on first use)."""
     root = Path(root)
-    log = log or strict()
+    log = strict() if log is None else log
     path = root / DATASET_YAML
     if not root.is_dir():
         log.error("dataset folder does not exist", root)

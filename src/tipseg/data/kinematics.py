@@ -192,7 +192,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
     line; with a collecting one every problem is recorded and bad rows / row sets are skipped.
     """
     path = Path(path)
-    log = log or strict()
+    log = strict() if log is None else log
     table = KinematicsTable(path=path)
     known = None if instrument_types is None else set(instrument_types)
     try:
@@ -233,6 +233,8 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
             if not row or all(not f.strip() for f in row):
                 log.error("empty row", where)
                 continue
+            if len(row) == len(header) - 1 and i_jaw == len(header) - 1:
+                row.append("")  # the optional trailing jaw left out entirely
             if len(row) != len(header):
                 log.error(f"{len(row)} fields, the header has {len(header)}", where)
                 continue

@@ -147,7 +147,7 @@ def write_labelme(path: str | Path, doc: dict) -> None:
 # ---------------------------------------------------------------------------------------------------
 def read_labelme(path: str | Path, log: ProblemLog | None = None) -> dict | None:
     """Parse a LabelMe JSON file (None after a recorded problem in a collecting log)."""
-    log = log or strict()
+    log = strict() if log is None else log
     try:
         doc = json.loads(Path(path).read_text())
     except OSError as err:
@@ -208,7 +208,7 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
     :class:`DataFormatError` naming the file and the shape index (strict log), or are recorded and
     skipped (collecting log).
     """
-    log = log or strict()
+    log = strict() if log is None else log
     labels = np.zeros((height, width), dtype=np.uint8)
     instances = np.full((height, width), -1, dtype=np.int64)
     if isinstance(source, dict):
