@@ -1,0 +1,125 @@
+"""Losses: the node contrastive loss (equation 3) by hand, missing parts, the total's terms."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from tipseg.config import MODEL_PRESETS
+from tipseg.losses import VKGLLoss, node_contrastive_loss, part_presence
+from tipseg.models import VKGLOutput, build_model
+
+TINY = MODEL_PRESETS["tiny"]
+
+
+def test_contrastive_loss_equals_a_hand_computed_value():
+    # 1 x 3 x 2: nodes e1, e2 and 0 in both graphs, tau = 1, raw dot products.
+    h = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    # anchors e1, e2: logits (1, 0, 0) -> -log(e / (e + 2)); anchor 0: logits (0, 0, 0) -> log 3;
+    # the same from the other graph, so the mean over 6 anchors is:
+    expected = (2 * math.log(1 + 2 / math.e) + math.log(3)) / 3
+    assert node_contrastive_loss(h, h.clone(), tau=1.0, normalize=False).item() == pytest.approx(expected, rel=1e-6)
+    # tau = 0.5 doubles the logits: -log(e^2 / (e^2 + 2)).
+    expected_half = (2 * math.log(1 + 2 / math.e**2) + math.log(3)) / 3
+    assert node_contrastive_loss(h, h.clone(), tau=0.5, normalize=False).item() == pytest.approx(expected_half, rel=1e-6)
+
+
+def _loop_reference(h_img, h_kin, tau):
+    """Equation 3 written out anchor by anchor, in both directions."""
+    terms = []
+    for a, b in ((h_img, h_kin), (h_kin, h_img)):
+        for n in range(a.shape[0]):
+            for v in range(3):
+                s = [float(a[n, v] @ b[n, u]) / tau for u in range(3)]
+                terms.append(-math.log(math.exp(s[v]) / sum(math.exp(x) for x in s)))
+    return sum(terms) / len(terms)
+
+
+def test_contrastive_loss_matches_the_equation_on_an_asymmetric_batch():
+    g = torch.Generator().manual_seed(3)
+    h_img, h_kin = torch.randn(2, 3, 5, generator=g), torch.randn(2, 3, 5, generator=g)
+    got = node_contrastive_loss(h_img, h_kin, tau=0.7, normalize=False).item()
+    assert got == pytest.approx(_loop_reference(h_img, h_kin, 0.7), rel=1e-5)
+    unit = lambda x: x / x.norm(dim=-1, keepdim=True)  # noqa: E731
+    got = node_contrastive_loss(h_img, h_kin, tau=0.1).item()
+    assert got == pytest.approx(_loop_reference(unit(h_img), unit(h_kin), 0.1), rel=1e-5)
+    # normalize=True ignores the node norms; raw dot products do not.
+    assert node_contrastive_loss(3 * h_img, h_kin, 0.1).item() == pytest.approx(got, rel=1e-5)
+    assert node_contrastive_loss(3 * h_img, h_kin, 0.7, normalize=False).item() != pytest.approx(
+        node_contrastive_loss(h_img, h_kin, 0.7, normalize=False).item(), rel=1e-3)
+
+
+def test_absent_parts_are_no_anchors():
+    h = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    present = torch.tensor([[True, True, False]])  # the tip is in neither the label nor R
+    got = node_contrastive_loss(h, h.clone(), 1.0, normalize=False, present=present)
+    assert got.item() == pytest.approx(math.log(1 + 2 / math.e), rel=1e-6)  # tip still a negative
+    none = node_contrastive_loss(h, h.clone(), 1.0, present=torch.zeros(1, 3, dtype=torch.bool))
+    assert none.item() == 0.0
+    # The absent tip's own node gets no pull towards its counterpart: its gradient as an anchor is gone.
+    h_img = h.clone().requires_grad_(True)
+    node_contrastive_loss(h_img, h.clone(), 1.0, normalize=False, present=present).backward()
+    h_ref = h.clone().requires_grad_(True)
+    node_contrastive_loss(h_ref, h.clone(), 1.0, normalize=False).backward()
+    assert not torch.allclose(h_img.grad[0, 2], h_ref.grad[0, 2])
+
+
+def test_part_presence_reads_label_and_render():
+    target = torch.zeros(2, 4, 4, dtype=torch.long)
+    render = torch.zeros(2, 4, 4, dtype=torch.long)
+    target[0, 0, 0] = 1
+    render[0, 1, 1] = 3
+    target[1, 2, 2] = 2
+    assert part_presence(target, render).tolist() == [[True, False, True], [False, True, False]]
+
+
+def _random_batch(seed=0, s=64):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(2, 3, s, s, generator=g), torch.randint(0, 4, (2, s, s), generator=g),
+            torch.randint(0, 4, (2, s, s), generator=g))
+
+
+@pytest.mark.parametrize(("name", "has_ds", "has_nc"),
+                         [("vis", False, False), ("vis+gcn", True, False), ("vis+kin", False, False),
+                          ("vis+kin+gcn", True, False), ("full", True, True)])
+def test_total_loss_terms_per_variant(name, has_ds, has_nc):
+    cfg = TINY.model_copy(update={"variant": name})
+    image, render, target = _random_batch()
+    torch.manual_seed(0)
+    terms = VKGLLoss(cfg)(build_model(cfg)(image, render), target, render)
+    assert (terms.ds.item() > 0) == has_ds and (terms.nc.item() > 0) == has_nc
+    expected = terms.seg + cfg.lambda_nc * terms.nc * has_nc + cfg.lambda_ds * terms.ds
+    assert terms.total.item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_full_loss_masks_a_part_missing_from_label_and_render():
+    image, render, target = _random_batch(1)
+    render[render == 3] = 2
+    target[target == 3] = 1  # no tip anywhere
+    out = build_model(TINY)(image, render)
+    nc = VKGLLoss(TINY)(out, target, render).nc
+    masked = node_contrastive_loss(out.nodes_img, out.nodes_kin, TINY.tau,
+                                   present=torch.tensor([[True, True, False]] * 2))
+    assert nc.item() == pytest.approx(masked.item(), rel=1e-6)
+    assert nc.item() != pytest.approx(node_contrastive_loss(out.nodes_img, out.nodes_kin, TINY.tau).item(), rel=1e-4)
+
+
+def test_segmentation_and_deep_supervision_reward_the_right_answer():
+    blocks = torch.tensor([[[0, 1], [2, 3]]])
+    target = blocks.repeat_interleave(16, 1).repeat_interleave(16, 2)  # (1, 32, 32), one part per 16x16 block
+    good = (torch.nn.functional.one_hot(target, 4).permute(0, 3, 1, 2).float() * 2 - 1) * 20
+    parts = good[:, 1:, ::16, ::16]  # (1, 3, 2, 2): the heads' stride-16 logits
+    loss = VKGLLoss(TINY)
+    good_out = VKGLOutput(good, ds_img=parts)
+    bad_out = VKGLOutput(good.roll(1, dims=1), ds_img=-parts)
+    assert loss(good_out, target, target).seg < 0.1 < loss(bad_out, target, target).seg
+    assert loss(good_out, target, target).ds < loss(bad_out, target, target).ds
+
+
+def test_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="node states"):
+        node_contrastive_loss(torch.zeros(1, 3, 2), torch.zeros(1, 3, 4), 0.1)
+    with pytest.raises(ValueError, match="present"):
+        node_contrastive_loss(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), 0.1, present=torch.ones(1, 2, dtype=bool))
