@@ -355,7 +355,7 @@ def read_procedure(name: str, folder: Path, dataset_root: Path, instrument_types
                    log: ProblemLog | None = None) -> Procedure:
     log = strict() if log is None else log
     if not folder.is_dir():
-        log.error(f"procedure folder {name!r} listed in {DATASET_YAML} does not exist", folder)
+        log.error(f"procedures: folder {name!r} does not exist ({folder})", dataset_root / DATASET_YAML)
         return Procedure(name, folder, dataset_root, None, None, None, [], instrument_types)
     left, right, T = read_camera_yaml(folder / CAMERA_YAML, log)
     frames = read_frames_csv(folder / FRAMES_CSV, folder, dataset_root, log)
@@ -660,10 +660,11 @@ class DatasetWriter:
         for n in names:  # every procedure must read back
             read_procedure(n, self.path / n, self.path, tuple(self.instruments)).kinematics  # noqa: B018
             (self.path / n / COMPLETE_MARKER).unlink()
-        doc = {"name": self.name, "parts": list(PARTS), "procedures": names, "instruments": self.instruments}
+        doc = {"procedures": names, "instruments": self.instruments}
         if self.meta:
             doc["meta"] = self.meta
-        (self.path / DATASET_YAML).write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+        text = yaml.safe_dump({"name": self.name}) + f"parts: [{', '.join(PARTS)}]\n"
+        (self.path / DATASET_YAML).write_text(text + yaml.safe_dump(doc, sort_keys=False))
         self._check_target()
         old = None
         if self.root.exists():
