@@ -45,11 +45,12 @@ def _wrist() -> list[MeshPiece]:
     knuckle = cylinder_z(0.0036, -0.0034, 0.0034, resolution=32, split=2)
     link = transformed(cylinder_z(0.0033, -0.0010, a, resolution=32, split=4, radius_end=0.0026), rot_y(np.pi / 2))
     hub = transformed(cylinder_z(0.0026, -0.0026, 0.0026, resolution=28, split=2), translation(a, 0, 0) @ rot_x(-np.pi / 2))
-    pins = [transformed(cylinder_z(0.0011, -0.0039, 0.0039, resolution=12, split=1), np.eye(4)),
+    pins = [cylinder_z(0.0011, -0.0039, 0.0039, resolution=12, split=1),
             transformed(cylinder_z(0.0009, -0.0030, 0.0030, resolution=12, split=1),
                         translation(a, 0, 0) @ rot_x(-np.pi / 2))]
-    return [MeshPiece("wrist", merge([knuckle, link, hub]), material="metal"),
-            MeshPiece("wrist", merge(pins), material="dark")]
+    # separate convex pieces let the renderer fill their projections without casting rays
+    return [MeshPiece("wrist", m, material="metal") for m in (knuckle, link, hub)] + \
+           [MeshPiece("wrist", m, material="dark") for m in pins]
 
 
 def _jaw(shape: JawShape, side: int) -> "o3d.geometry.TriangleMesh":  # noqa: F821

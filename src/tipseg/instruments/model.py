@@ -19,6 +19,8 @@ PARTS: tuple[str, ...] = ("base", "wrist", "tip")
 #: label id of each part in every label map (the contract of DESIGN.md)
 PART_LABELS: dict[str, int] = {"base": 1, "wrist": 2, "tip": 3}
 MATERIALS = ("shaft", "metal", "dark")
+#: jaw opening used when the kinematics carry none (radians)
+DEFAULT_JAW = 0.35
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,10 +48,6 @@ class MeshPiece:
         return rot_x(-self.hinge * opening / 2)
 
 
-#: jaw opening used when the kinematics carry none (radians)
-DEFAULT_JAW = 0.35
-
-
 @dataclass(eq=False)
 class InstrumentModel:
     """An instrument type made of :class:`MeshPiece` s; see the module docstring."""
@@ -75,8 +73,24 @@ class InstrumentModel:
             out = []
             for pc in self.pieces:
                 mesh = decimate(pc.mesh, key)
+                if mesh is not pc.mesh and is_convex(np.asarray(pc.mesh.vertices), np.asarray(pc.mesh.triangles)):
+                    mesh = mesh.compute_convex_hull()[0]  # keep convex pieces convex (the renderer relies on it)
                 out.append((pc, np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy()))
             self._arrays[key] = out
+        return self._arrays[key]
+
+    def piece_transforms(self, part_poses: dict[str, Pose], jaw: float | None, decimation: float = 1.0
+                         ) -> list[tuple[MeshPiece, np.ndarray, np.ndarray, np.ndarray]]:
+        """``(piece, local vertices, triangles, T_world,piece (4x4))`` for every piece."""
+        part_matrix = {part: pose.matrix for part, pose in part_poses.items()}
+        return [(pc, v, f, part_matrix[pc.part] @ pc.local_transform(jaw) if pc.hinge else part_matrix[pc.part])
+                for pc, v, f in self.piece_arrays(decimation)]
+
+    def convex_pieces(self, decimation: float = 1.0) -> list[bool]:
+        """Whether each (decimated) piece is a convex polytope, in :meth:`piece_arrays` order (cached)."""
+        key = ("convex", round(float(decimation), 6))
+        if key not in self._arrays:
+            self._arrays[key] = [is_convex(v, f) for _, v, f in self.piece_arrays(decimation)]
         return self._arrays[key]
 
     def triangle_count(self, decimation: float = 1.0) -> int:
@@ -96,11 +110,7 @@ class InstrumentModel:
 
         ``x_world = T_world,part  T_part,piece(jaw)  x_piece``.
         """
-        out = []
-        for pc, v, f in self.piece_arrays(decimation):
-            T = part_poses[pc.part].matrix @ pc.local_transform(jaw)
-            out.append((pc, v @ T[:3, :3].T + T[:3, 3], f))
-        return out
+        return [(pc, v @ T[:3, :3].T + T[:3, 3], f) for pc, v, f, T in self.piece_transforms(part_poses, jaw, decimation)]
 
     def posed_meshes(self, part_poses: dict[str, Pose], jaw: float | None, decimation: float = 1.0
                      ) -> dict[str, o3d.geometry.TriangleMesh]:
@@ -119,11 +129,41 @@ def _to_mesh(v: np.ndarray, f: np.ndarray, T: np.ndarray | None = None) -> o3d.g
     return m
 
 
-def decimate(mesh: o3d.geometry.TriangleMesh, rate: float) -> o3d.geometry.TriangleMesh:
-    """Quadric decimation to ``1/rate`` of the triangles (at least 12); rate 1 returns the mesh itself."""
+def is_convex(vertices: np.ndarray, triangles: np.ndarray, rel_tol: float = 1e-3) -> bool:
+    """True if every vertex lies behind (or on) the plane of every face: the mesh bounds a convex body.
+
+    Face normals are oriented away from the vertex centroid, so the test needs no consistent winding.
+    ``rel_tol`` (of the mesh size) forgives the slight folds of non-planar quads (10 um on a 10 mm jaw).
+    """
+    if len(triangles) < 4:
+        return False
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    keep = norm > 1e-12 * max(1.0, float(norm.max()))
+    n, a = n[keep] / norm[keep, None], a[keep]
+    centre = vertices.mean(axis=0)
+    n *= np.sign(np.einsum("ij,ij->i", n, a - centre))[:, None]
+    dist = (vertices @ n.T) - np.einsum("ij,ij->i", n, a)[None]  # (V, F) signed distance above each face
+    size = float(np.ptp(vertices, axis=0).max())
+    return bool(dist.max() <= rel_tol * size + 1e-9)
+
+
+#: decimation never takes a piece below this many triangles: small pieces (the jaws, the metric's target)
+#: keep their outline (tip IoU against the full mesh 0.965 instead of 0.905 in the render benchmark)
+MIN_TRIANGLES = 64
+
+
+def decimate(mesh: o3d.geometry.TriangleMesh, rate: float, min_triangles: int = MIN_TRIANGLES
+             ) -> o3d.geometry.TriangleMesh:
+    """Quadric decimation to ``1/rate`` of the triangles, but not below ``min_triangles``.
+
+    Rate 1 (or a mesh already at the floor) returns the mesh itself.
+    """
     n = len(mesh.triangles)
-    if rate <= 1.0 or n <= 12:
+    target = max(min_triangles, int(round(n / rate)))
+    if rate <= 1.0 or target >= n:
         return mesh
-    out = mesh.simplify_quadric_decimation(target_number_of_triangles=max(12, int(round(n / rate))))
+    out = mesh.simplify_quadric_decimation(target_number_of_triangles=target)
     out.remove_unreferenced_vertices()
     return out
