@@ -202,6 +202,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
         return table
     # arm -> list of row sets; a row set = [timestamp, first line, {part: (pos, quat, jaw, type)}]
     sets: dict[str, list] = {}
+    tainted: set[tuple[str, float]] = set()
     with fh:
         reader = csv.reader(fh)
         header = next(reader, None)
@@ -269,6 +270,8 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
             if bad:
                 for b in bad:
                     log.error(b, where)
+                if t is not None:
+                    tainted.add((arm, t))  # its row set is dropped without a second, derived problem
                 continue
             q = [v / norm for v in vals[3:]]
             arm_sets = sets.setdefault(arm, [])
@@ -279,15 +282,17 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
                 log.error(f"arm {arm} has a second {part} row at t={t:g} s (first on line {rs[part][4]})", where)
                 continue
             rs[part] = (vals[:3], q, jaw, itype, line)
-    _build_tracks(table, sets, log)
+    _build_tracks(table, sets, tainted, log)
     return table
 
 
-def _build_tracks(table: KinematicsTable, sets: dict[str, list], log: ProblemLog) -> None:
+def _build_tracks(table: KinematicsTable, sets: dict[str, list], tainted: set, log: ProblemLog) -> None:
     for arm in sorted(sets):
         parts = (CAMERA_PART,) if arm == CAMERA_ARM else PARTS
         good = []
         for t, line, rs in sets[arm]:
+            if (arm, t) in tainted:
+                continue
             where = at_line(table.path, line)
             lacking = [p for p in parts if p not in rs]
             if lacking:
