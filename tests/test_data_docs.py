@@ -11,11 +11,11 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "data-format.md"
 
 
 def test_worked_example_runs(tmp_path):
-    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.DOTALL)
     assert len(blocks) >= 2
     script = tmp_path / "example.py"
     script.write_text("\n".join(blocks))
-    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    res = subprocess.run([sys.executable, str(script)], check=False, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     out = res.stdout.splitlines()
     assert out[0] == "tiny ['porcine_distal_gastrectomy'] ('psm1',) 2 80"

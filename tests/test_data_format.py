@@ -10,7 +10,11 @@ import pytest
 import yaml
 
 from tipseg.data import DatasetWriter, ProcedureWriter, iou, read_dataset
-from tipseg.data.example import EXAMPLE_INSTRUMENTS, write_example_dataset, write_example_procedure
+from tipseg.data.example import (
+    EXAMPLE_INSTRUMENTS,
+    write_example_dataset,
+    write_example_procedure,
+)
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
 
@@ -84,12 +88,11 @@ def test_kinematics_are_parsed_once_per_procedure(tmp_path):
 
 def test_exception_in_with_block_leaves_nothing(tmp_path):
     root = tmp_path / "ds"
-    with pytest.raises(RuntimeError):
-        with DatasetWriter(root, name="x", instruments=INSTR) as dw:
-            pw = dw.procedure("p", camera_left=CAM)
-            _arm_rows(pw, 0.0)
-            pw.add_frame(0, 0.0, np.zeros((60, 80, 3), np.uint8))
-            raise RuntimeError("generator crashed")
+    with pytest.raises(RuntimeError), DatasetWriter(root, name="x", instruments=INSTR) as dw:
+        pw = dw.procedure("p", camera_left=CAM)
+        _arm_rows(pw, 0.0)
+        pw.add_frame(0, 0.0, np.zeros((60, 80, 3), np.uint8))
+        raise RuntimeError("generator crashed")
     assert not root.exists() and not _leftovers(tmp_path, "ds")
 
 

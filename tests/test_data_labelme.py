@@ -8,7 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from tipseg.data import ProblemLog, iou, label_map_to_labelme, labelme_to_label_map, read_labelme, write_labelme
+from tipseg.data import (
+    ProblemLog,
+    iou,
+    label_map_to_labelme,
+    labelme_to_label_map,
+    read_labelme,
+    write_labelme,
+)
 from tipseg.errors import DataFormatError
 
 

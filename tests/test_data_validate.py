@@ -96,7 +96,7 @@ def test_validate_report_api_and_tolerance(example):
 def test_validate_missing_dataset_through_the_entry_point(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
     res = subprocess.run([sys.executable, "-c", "from tipseg.cli import main; main()", "validate",
-                          str(tmp_path / "nope")], capture_output=True, text=True, env=env, timeout=120)
+                          str(tmp_path / "nope")], check=False, capture_output=True, text=True, env=env, timeout=120)
     assert res.returncode == 2
     assert res.stdout.strip() == f"{tmp_path / 'nope'}: dataset folder does not exist"
     assert "Traceback" not in res.stderr

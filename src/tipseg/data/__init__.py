@@ -1,15 +1,42 @@
 """The on-disk dataset (docs/data-format.md): reading, writing, LabelMe I/O, kinematics matching, validation."""
 
 from tipseg.data.format import (
-    CAMERA_YAML, DATASET_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset, DatasetWriter, Frame, FrameRecord, Procedure,
-    ProcedureWriter, read_dataset, read_image, read_procedure,
+    CAMERA_YAML,
+    DATASET_YAML,
+    FRAMES_CSV,
+    KINEMATICS_CSV,
+    Dataset,
+    DatasetWriter,
+    Frame,
+    FrameRecord,
+    Procedure,
+    ProcedureWriter,
+    read_dataset,
+    read_image,
+    read_procedure,
 )
 from tipseg.data.kinematics import (
-    CAMERA_ARM, CAMERA_INSTRUMENT, CAMERA_PART, DEFAULT_TOLERANCE_S, KINEMATICS_COLUMNS, PARTS, ArmKinematics,
-    FrameKinematics, KinematicsRow, KinematicsTable, read_kinematics, write_kinematics,
+    CAMERA_ARM,
+    CAMERA_INSTRUMENT,
+    CAMERA_PART,
+    DEFAULT_TOLERANCE_S,
+    KINEMATICS_COLUMNS,
+    PARTS,
+    ArmKinematics,
+    FrameKinematics,
+    KinematicsRow,
+    KinematicsTable,
+    read_kinematics,
+    write_kinematics,
 )
 from tipseg.data.labelme import (
-    LABEL_IDS, LABEL_NAMES, iou, label_map_to_labelme, labelme_to_label_map, read_labelme, write_labelme,
+    LABEL_IDS,
+    LABEL_NAMES,
+    iou,
+    label_map_to_labelme,
+    labelme_to_label_map,
+    read_labelme,
+    write_labelme,
 )
 from tipseg.data.problems import Problem, ProblemLog
 from tipseg.data.validate import ProcedureSummary, ValidationReport, validate_dataset

@@ -51,7 +51,7 @@ def _draw(camera: PinholeCamera, arms: list[tuple[int, dict[str, Pose], float]],
         base, tip = parts["base"].position, parts["tip"].position
         pts = {"far": base - 0.15 * z, "base": base - 0.004 * z, "wrist": tip, "tip_a": tip + 0.010 * z + 0.004 * jaw * x,
                "tip_b": tip + 0.010 * z - 0.004 * jaw * x}
-        uv = {k: tuple(int(round(c)) for c in camera.project(v[None])[0][0]) for k, v in pts.items()}
+        uv = {k: tuple(round(c) for c in camera.project(v[None])[0][0]) for k, v in pts.items()}
         for lid, a, b, width_m in ((1, "far", "base", 0.008), (2, "base", "wrist", 0.007), (3, "wrist", "tip_a", 0.0025),
                                    (3, "wrist", "tip_b", 0.0025)):
             m = np.zeros((H, W), np.uint8)

@@ -22,16 +22,27 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Self
 
 import cv2
 import numpy as np
 import yaml
 
 from tipseg.data.kinematics import (
-    DEFAULT_TOLERANCE_S, PARTS, FrameKinematics, KinematicsRow, KinematicsTable, check_row_fields, read_kinematics,
+    DEFAULT_TOLERANCE_S,
+    PARTS,
+    FrameKinematics,
+    KinematicsRow,
+    KinematicsTable,
+    check_row_fields,
+    read_kinematics,
     write_kinematics,
 )
-from tipseg.data.labelme import label_map_to_labelme, labelme_to_label_map, write_labelme
+from tipseg.data.labelme import (
+    label_map_to_labelme,
+    labelme_to_label_map,
+    write_labelme,
+)
 from tipseg.data.problems import ProblemLog, at_line, strict
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
@@ -211,43 +222,43 @@ def _load_yaml(path: Path, log: ProblemLog) -> dict | None:
     try:
         data = yaml.safe_load(path.read_text())
     except FileNotFoundError:
-        log.error("file not found", path)
+        log.report("file not found", path)
         return None
     except OSError as err:
-        log.error(f"cannot read ({err.strerror or err})", path)
+        log.report(f"cannot read ({err.strerror or err})", path)
         return None
     except yaml.YAMLError as err:
-        log.error(f"not valid YAML ({' '.join(str(err).split())})", path)
+        log.report(f"not valid YAML ({' '.join(str(err).split())})", path)
         return None
     if not isinstance(data, dict):
-        log.error("expected a mapping at the top level", path)
+        log.report("expected a mapping at the top level", path)
         return None
     return data
 
 
 def _camera(d, key: str, path: Path, log: ProblemLog) -> PinholeCamera | None:
     if not isinstance(d, dict):
-        log.error(f"{key}: expected a mapping with fx, fy, cx, cy, width, height", path)
+        log.report(f"{key}: expected a mapping with fx, fy, cx, cy, width, height", path)
         return None
     missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
     if missing:
-        log.error(f"{key}: missing {', '.join(missing)}", path)
+        log.report(f"{key}: missing {', '.join(missing)}", path)
         return None
     extra = sorted(set(d) - {"fx", "fy", "cx", "cy", "width", "height"})
     if extra:
-        log.error(f"{key}: unknown field(s) {', '.join(map(str, extra))}", path)
+        log.report(f"{key}: unknown field(s) {', '.join(map(str, extra))}", path)
         return None
     for k in ("fx", "fy", "cx", "cy"):
         v = d[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            log.error(f"{key}.{k} is {v!r}, not a finite number", path)
+            log.report(f"{key}.{k} is {v!r}, not a finite number", path)
             return None
     for k in ("width", "height"):
         if isinstance(d[k], bool) or not isinstance(d[k], int) or d[k] <= 0:
-            log.error(f"{key}.{k} is {d[k]!r}, not a positive integer", path)
+            log.report(f"{key}.{k} is {d[k]!r}, not a positive integer", path)
             return None
     if d["fx"] <= 0 or d["fy"] <= 0:
-        log.error(f"{key}: fx and fy must be positive", path)
+        log.report(f"{key}: fx and fy must be positive", path)
         return None
     return PinholeCamera.from_dict(d)
 
@@ -257,15 +268,15 @@ def check_rigid(T, where: str | Path, log: ProblemLog, name: str = "T_left_right
     try:
         M = np.array(T, dtype=np.float64)
     except (TypeError, ValueError):
-        log.error(f"{name} must be a 4x4 list of numbers", where)
+        log.report(f"{name} must be a 4x4 list of numbers", where)
         return None
     if M.shape != (4, 4) or not np.isfinite(M).all():
-        log.error(f"{name} must be a 4x4 matrix of finite numbers (got shape {M.shape})", where)
+        log.report(f"{name} must be a 4x4 matrix of finite numbers (got shape {M.shape})", where)
         return None
     R = M[:3, :3]
     if (not np.allclose(M[3], [0, 0, 0, 1], atol=tol) or not np.allclose(R.T @ R, np.eye(3), atol=tol)
             or np.linalg.det(R) < 0):
-        log.error(f"{name} is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)", where)
+        log.report(f"{name} is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)", where)
         return None
     return M
 
@@ -277,9 +288,9 @@ def read_camera_yaml(path: Path, log: ProblemLog):
         return None, None, None
     extra = sorted(set(data) - {"left", "right", "T_left_right"})
     if extra:
-        log.error(f"unknown key(s) {', '.join(map(str, extra))} (expected left, right, T_left_right)", path)
+        log.report(f"unknown key(s) {', '.join(map(str, extra))} (expected left, right, T_left_right)", path)
     if "left" not in data:
-        log.error("missing 'left' camera", path)
+        log.report("missing 'left' camera", path)
         left = None
     else:
         left = _camera(data["left"], "left", path, log)
@@ -294,7 +305,7 @@ def _frame_path(folder: Path, dataset_root: Path, rel: str, column: str, where: 
         return None
     p = folder / rel
     if not p.resolve().is_relative_to(dataset_root.resolve()):
-        log.error(f"{column} path {rel!r} escapes the dataset folder {dataset_root}", where)
+        log.report(f"{column} path {rel!r} escapes the dataset folder {dataset_root}", where)
         return None
     return p
 
@@ -303,7 +314,7 @@ def read_frames_csv(path: Path, folder: Path, dataset_root: Path, log: ProblemLo
     try:
         fh = path.open(newline="")
     except OSError as err:
-        log.error(f"cannot read frames ({err.strerror or err})", path)
+        log.report(f"cannot read frames ({err.strerror or err})", path)
         return []
     frames: list[FrameRecord] = []
     seen: dict[str, int] = {}
@@ -315,22 +326,22 @@ def read_frames_csv(path: Path, folder: Path, dataset_root: Path, log: ProblemLo
         if missing or unknown or len(set(header)) != len(header):
             bits = ([f"missing column(s) {', '.join(missing)}"] if missing else []) + (
                 [f"unknown column(s) {', '.join(unknown)}"] if unknown else [])
-            log.error("; ".join(bits or ["repeated columns"]) + f" (header must be {','.join(FRAME_COLUMNS)}[,mask])",
+            log.report("; ".join(bits or ["repeated columns"]) + f" (header must be {','.join(FRAME_COLUMNS)}[,mask])",
                       at_line(path, 1))
             return []
         col = {c: header.index(c) for c in header}
         for line, row in enumerate(reader, start=2):
             where = at_line(path, line)
             if len(row) != len(header):
-                log.error(f"{len(row)} fields, the header has {len(header)}", where)
+                log.report(f"{len(row)} fields, the header has {len(header)}", where)
                 continue
             fid = row[col["frame"]].strip()
             bad = check_name(fid, "frame")
             if bad:
-                log.error(bad, where)
+                log.report(bad, where)
                 continue
             if fid in seen:
-                log.error(f"frame {fid!r} is listed twice (first on line {seen[fid]})", where)
+                log.report(f"frame {fid!r} is listed twice (first on line {seen[fid]})", where)
                 continue
             seen[fid] = line
             try:
@@ -338,14 +349,14 @@ def read_frames_csv(path: Path, folder: Path, dataset_root: Path, log: ProblemLo
             except ValueError:
                 t = math.nan
             if not math.isfinite(t):
-                log.error(f"timestamp_s is {row[col['timestamp_s']]!r}, not a finite number", where)
+                log.report(f"timestamp_s is {row[col['timestamp_s']]!r}, not a finite number", where)
                 continue
             paths = {}
             for c in ("left", "right", "label", "mask"):
                 paths[c] = _frame_path(folder, dataset_root, row[col[c]], c, where, log) if c in col else None
             if paths["left"] is None:
                 if "left" in col and not row[col["left"]].strip():
-                    log.error("left image path is empty", where)
+                    log.report("left image path is empty", where)
                 continue
             frames.append(FrameRecord(fid, t, paths["left"], paths["right"], paths["label"], paths["mask"], line))
     return frames
@@ -355,27 +366,27 @@ def read_procedure(name: str, folder: Path, dataset_root: Path, instrument_types
                    log: ProblemLog | None = None) -> Procedure:
     log = strict() if log is None else log
     if not folder.is_dir():
-        log.error(f"procedures: folder {name!r} does not exist ({folder})", dataset_root / DATASET_YAML)
+        log.report(f"procedures: folder {name!r} does not exist ({folder})", dataset_root / DATASET_YAML)
         return Procedure(name, folder, dataset_root, None, None, None, [], instrument_types)
     left, right, T = read_camera_yaml(folder / CAMERA_YAML, log)
     frames = read_frames_csv(folder / FRAMES_CSV, folder, dataset_root, log)
     if not (folder / KINEMATICS_CSV).is_file():
-        log.error("file not found", folder / KINEMATICS_CSV)
+        log.report("file not found", folder / KINEMATICS_CSV)
     types = None if instrument_types is None else tuple(instrument_types)
     return Procedure(name, folder, dataset_root, left, right, T, frames, types)
 
 
 def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:
     if not isinstance(data, dict) or not data:
-        log.error("instruments: expected a non-empty mapping {type: 'builtin:<model>' | 'instruments/<type>'}", path)
+        log.report("instruments: expected a non-empty mapping {type: 'builtin:<model>' | 'instruments/<type>'}", path)
         return {}
     out = {}
     for k, v in data.items():
         bad = check_name(k, "instrument type")
         if bad:
-            log.error(f"instruments: {bad}", path)
-        elif not isinstance(v, str) or not (v.startswith("builtin:") or v.startswith(INSTRUMENTS_DIR + "/")):
-            log.error(f"instruments.{k}: {v!r} is neither 'builtin:<model>' nor '{INSTRUMENTS_DIR}/<type>'", path)
+            log.report(f"instruments: {bad}", path)
+        elif not isinstance(v, str) or not v.startswith(("builtin:", INSTRUMENTS_DIR + "/")):
+            log.report(f"instruments.{k}: {v!r} is neither 'builtin:<model>' nor '{INSTRUMENTS_DIR}/<type>'", path)
         else:
             out[k] = v
     return out
@@ -387,36 +398,36 @@ def read_dataset(root: str | Path, log: ProblemLog | None = None) -> Dataset:
     log = strict() if log is None else log
     path = root / DATASET_YAML
     if not root.is_dir():
-        log.error("dataset folder does not exist", root)
+        log.report("dataset folder does not exist", root)
         return Dataset("", root, {})
     data = _load_yaml(path, log)
     if data is None:
         return Dataset("", root, {})
     unknown = sorted(set(map(str, data)) - set(DATASET_KEYS))
     if unknown:
-        log.error(f"unknown key(s) {', '.join(unknown)} (expected {', '.join(DATASET_KEYS)})", path)
+        log.report(f"unknown key(s) {', '.join(unknown)} (expected {', '.join(DATASET_KEYS)})", path)
     name = data.get("name")
     if not isinstance(name, str) or not name:
-        log.error(f"name: expected a non-empty string, got {name!r}", path)
+        log.report(f"name: expected a non-empty string, got {name!r}", path)
         name = root.name
     parts = data.get("parts", list(PARTS))
     if list(parts or []) != list(PARTS):
-        log.error(f"parts must be [{', '.join(PARTS)}], got {parts!r}", path)
+        log.report(f"parts must be [{', '.join(PARTS)}], got {parts!r}", path)
     instruments = _instrument_specs(data.get("instruments"), path, log)
     meta = data.get("meta") or {}
     if not isinstance(meta, dict):
-        log.error("meta: expected a mapping", path)
+        log.report("meta: expected a mapping", path)
         meta = {}
     ds = Dataset(name, root, instruments, parts=PARTS, meta=meta)
     procs = data.get("procedures")
     if not isinstance(procs, list) or not procs:
-        log.error("procedures: expected a non-empty list of procedure folder names", path)
+        log.report("procedures: expected a non-empty list of procedure folder names", path)
         return ds
     known = tuple(instruments) if instruments else None  # no type check when the list itself is broken
     for p in procs:
         bad = check_name(p, "procedure") if p != INSTRUMENTS_DIR else f"procedure may not be named {INSTRUMENTS_DIR!r}"
         if bad or p in ds.procedures:
-            log.error(f"procedures: {bad or f'{p!r} is listed twice'}", path)
+            log.report(f"procedures: {bad or f'{p!r} is listed twice'}", path)
             continue
         ds.procedures[p] = read_procedure(p, root / p, root, known, log)
     return ds
@@ -462,7 +473,7 @@ class ProcedureWriter:
         self.closed = False
         self.folder.mkdir(parents=True, exist_ok=True)
 
-    def __enter__(self) -> ProcedureWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -607,7 +618,7 @@ class DatasetWriter:
         if not self.overwrite:
             raise TipsegError("a dataset already exists here (use overwrite=True / --overwrite to replace it)", self.root)
 
-    def __enter__(self) -> DatasetWriter:
+    def __enter__(self) -> Self:
         self._check_target()
         self.root.parent.mkdir(parents=True, exist_ok=True)
         self.path = self.root.parent / f".{self.root.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"

@@ -198,7 +198,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
     try:
         fh = path.open(newline="")
     except OSError as err:
-        log.error(f"cannot read kinematics ({err.strerror or err})", path)
+        log.report(f"cannot read kinematics ({err.strerror or err})", path)
         return table
     # arm -> list of row sets; a row set = [timestamp, first line, {part: (pos, quat, jaw, type)}]
     sets: dict[str, list] = {}
@@ -207,7 +207,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
-            log.error("empty file; expected the header " + ",".join(KINEMATICS_COLUMNS), path)
+            log.report("empty file; expected the header " + ",".join(KINEMATICS_COLUMNS), path)
             return table
         header = [h.strip() for h in header]
         missing = [c for c in KINEMATICS_COLUMNS if c not in header]
@@ -221,7 +221,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
                 msg.append(f"unknown column(s) {', '.join(unknown)}")
             if dupes:
                 msg.append(f"repeated column(s) {', '.join(dupes)}")
-            log.error("; ".join(msg) + f" (header must be {','.join(KINEMATICS_COLUMNS)}[,jaw])", at_line(path, 1))
+            log.report("; ".join(msg) + f" (header must be {','.join(KINEMATICS_COLUMNS)}[,jaw])", at_line(path, 1))
             return table
         col = {c: header.index(c) for c in header}
         i_t, i_arm, i_type, i_part = (col[c] for c in ("timestamp_s", "arm", "instrument_type", "part"))
@@ -232,12 +232,12 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
             table.n_rows += 1
             where = at_line(path, line)
             if not row or all(not f.strip() for f in row):
-                log.error("empty row", where)
+                log.report("empty row", where)
                 continue
             if len(row) == len(header) - 1 and i_jaw == len(header) - 1:
                 row.append("")  # the optional trailing jaw left out entirely
             if len(row) != len(header):
-                log.error(f"{len(row)} fields, the header has {len(header)}", where)
+                log.report(f"{len(row)} fields, the header has {len(header)}", where)
                 continue
             bad = []
             t = _parse_float(row[i_t])
@@ -269,7 +269,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
                                f"(tolerance {QUATERNION_NORM_TOLERANCE:g})")
             if bad:
                 for b in bad:
-                    log.error(b, where)
+                    log.report(b, where)
                 if t is not None:
                     tainted.add((arm, t))  # its row set is dropped without a second, derived problem
                 continue
@@ -279,7 +279,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
                 arm_sets.append([t, line, {}])
             rs = arm_sets[-1][2]
             if part in rs:
-                log.error(f"arm {arm} has a second {part} row at t={t:g} s (first on line {rs[part][4]})", where)
+                log.report(f"arm {arm} has a second {part} row at t={t:g} s (first on line {rs[part][4]})", where)
                 continue
             rs[part] = (vals[:3], q, jaw, itype, line)
     _build_tracks(table, sets, tainted, log)
@@ -296,11 +296,11 @@ def _build_tracks(table: KinematicsTable, sets: dict[str, list], tainted: set, l
             where = at_line(table.path, line)
             lacking = [p for p in parts if p not in rs]
             if lacking:
-                log.error(f"arm {arm} at t={t:g} s lacks the {', '.join(lacking)} row(s)", where)
+                log.report(f"arm {arm} at t={t:g} s lacks the {', '.join(lacking)} row(s)", where)
                 continue
             types = sorted({rs[p][3] for p in parts})
             if len(types) > 1:
-                log.error(f"arm {arm} at t={t:g} s mixes instrument types {', '.join(types)}", where)
+                log.report(f"arm {arm} at t={t:g} s mixes instrument types {', '.join(types)}", where)
                 continue
             good.append((t, rs))
         if not good:
@@ -320,7 +320,7 @@ def _build_tracks(table: KinematicsTable, sets: dict[str, list], tainted: set, l
         else:
             table.arms[arm] = track
     if table.camera is None:
-        log.error(f"no camera rows (arm={CAMERA_ARM}, part={CAMERA_PART}, instrument_type={CAMERA_INSTRUMENT})",
+        log.report(f"no camera rows (arm={CAMERA_ARM}, part={CAMERA_PART}, instrument_type={CAMERA_INSTRUMENT})",
                   table.path)
 
 

@@ -151,13 +151,13 @@ def read_labelme(path: str | Path, log: ProblemLog | None = None) -> dict | None
     try:
         doc = json.loads(Path(path).read_text())
     except OSError as err:
-        log.error(f"cannot read LabelMe file ({err.strerror or err})", path)
+        log.report(f"cannot read LabelMe file ({err.strerror or err})", path)
         return None
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        log.error(f"not valid JSON ({err})", path)
+        log.report(f"not valid JSON ({err})", path)
         return None
     if not isinstance(doc, dict):
-        log.error("a LabelMe file must hold a JSON object", path)
+        log.report("a LabelMe file must hold a JSON object", path)
         return None
     return doc
 
@@ -165,31 +165,31 @@ def read_labelme(path: str | Path, log: ProblemLog | None = None) -> dict | None
 def check_image_path(image_path, json_path: Path, dataset_root: Path, log: ProblemLog) -> None:
     """``imagePath`` (relative to the JSON's folder) must stay inside ``dataset_root``."""
     if not isinstance(image_path, str) or not image_path:
-        log.error(f"imagePath must be a non-empty string, got {image_path!r}", json_path)
+        log.report(f"imagePath must be a non-empty string, got {image_path!r}", json_path)
         return
     target = (json_path.parent / image_path).resolve()
     root = Path(dataset_root).resolve()
     if not target.is_relative_to(root):
-        log.error(f"imagePath {image_path!r} escapes the dataset folder {dataset_root}", json_path)
+        log.report(f"imagePath {image_path!r} escapes the dataset folder {dataset_root}", json_path)
 
 
 def _points(raw, where_shape: str, path, log: ProblemLog) -> np.ndarray | None:
     if not isinstance(raw, list):
-        log.error(f"{where_shape}: points must be a list of [x, y]", path)
+        log.report(f"{where_shape}: points must be a list of [x, y]", path)
         return None
     try:
         pts = np.array(raw, dtype=np.float64)
     except (TypeError, ValueError):
-        log.error(f"{where_shape}: points must be a list of [x, y] numbers", path)
+        log.report(f"{where_shape}: points must be a list of [x, y] numbers", path)
         return None
     if pts.ndim != 2 or pts.shape[1] != 2:
-        log.error(f"{where_shape}: points must be a list of [x, y] pairs", path)
+        log.report(f"{where_shape}: points must be a list of [x, y] pairs", path)
         return None
     if len(pts) < 3:
-        log.error(f"{where_shape}: a polygon needs at least 3 points, got {len(pts)}", path)
+        log.report(f"{where_shape}: a polygon needs at least 3 points, got {len(pts)}", path)
         return None
     if not np.isfinite(pts).all():
-        log.error(f"{where_shape}: points are not all finite numbers", path)
+        log.report(f"{where_shape}: points are not all finite numbers", path)
         return None
     return pts
 
@@ -223,33 +223,33 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
     for key, want in (("imageHeight", height), ("imageWidth", width)):
         got = doc.get(key)
         if got is not None and got != want:
-            log.error(f"{key} is {got!r}, the image is {width}x{height}", path)
+            log.report(f"{key} is {got!r}, the image is {width}x{height}", path)
     shapes = doc.get("shapes")
     if not isinstance(shapes, list):
-        log.error("'shapes' must be a list", path)
+        log.report("'shapes' must be a list", path)
         return labels, instances
     groups: list[list] = []  # [label id, group id, outer pts, [hole pts]]
     for i, s in enumerate(shapes):
         if not isinstance(s, dict):
-            log.error(f"shapes[{i}]: must be an object", path)
+            log.report(f"shapes[{i}]: must be an object", path)
             continue
         name = s.get("label")
         ws = f"shapes[{i}] (label {name!r})"
         ok = True
         if name not in LABEL_IDS:
-            log.error(f"{ws}: unknown label; expected one of {', '.join(LABEL_IDS)}", path)
+            log.report(f"{ws}: unknown label; expected one of {', '.join(LABEL_IDS)}", path)
             ok = False
         stype = s.get("shape_type", "polygon")
         if stype not in (None, "polygon"):
-            log.error(f"{ws}: shape_type {stype!r} is not supported (only polygon)", path)
+            log.report(f"{ws}: shape_type {stype!r} is not supported (only polygon)", path)
             ok = False
         gid = s.get("group_id")
         if gid is not None and (isinstance(gid, bool) or not isinstance(gid, int) or gid < 0):
-            log.error(f"{ws}: group_id must be null or an arm index >= 0, got {gid!r}", path)
+            log.report(f"{ws}: group_id must be null or an arm index >= 0, got {gid!r}", path)
             ok = False
         flags = s.get("flags") or {}
         if not isinstance(flags, dict):
-            log.error(f"{ws}: flags must be an object", path)
+            log.report(f"{ws}: flags must be an object", path)
             ok = False
             flags = {}
         pts = _points(s.get("points"), ws, path, log)
@@ -259,14 +259,14 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
         if flags.get("hole") is True:
             owner = next((g for g in reversed(groups) if g[0] == lid and g[1] == gid), None)
             if owner is None:
-                log.error(f"{ws}: hole polygon with no outer {name} polygon (group_id {gid}) before it", path)
+                log.report(f"{ws}: hole polygon with no outer {name} polygon (group_id {gid}) before it", path)
                 continue
             owner[3].append(pts)
         else:
             groups.append([lid, gid, pts, []])
     for lid, gid, outer, holes in groups:
-        x0, y0 = (max(int(math.floor(v)) - 1, 0) for v in outer.min(axis=0))
-        x1, y1 = (int(math.ceil(v)) + 2 for v in outer.max(axis=0))
+        x0, y0 = (max(math.floor(v) - 1, 0) for v in outer.min(axis=0))
+        x1, y1 = (math.ceil(v) + 2 for v in outer.max(axis=0))
         x1, y1 = min(x1, width), min(y1, height)
         if x1 <= x0 or y1 <= y0:
             continue  # entirely outside the image
@@ -287,5 +287,5 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
 
 
-__all__ = ["LABEL_NAMES", "LABEL_IDS", "label_map_to_labelme", "labelme_to_label_map", "read_labelme",
-           "write_labelme", "iou"]
+__all__ = ["LABEL_IDS", "LABEL_NAMES", "iou", "label_map_to_labelme", "labelme_to_label_map", "read_labelme",
+           "write_labelme"]

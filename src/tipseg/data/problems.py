@@ -29,7 +29,7 @@ class ProblemLog:
     collect: bool = False
     problems: list[Problem] = field(default_factory=list)
 
-    def error(self, message: str, where: str | Path, cls: type[TipsegError] = DataFormatError) -> None:
+    def report(self, message: str, where: str | Path, cls: type[TipsegError] = DataFormatError) -> None:
         """Record a problem (collecting) or raise it as ``cls`` (strict)."""
         if not self.collect:
             raise cls(message, where)

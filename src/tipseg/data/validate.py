@@ -14,7 +14,13 @@ from pathlib import Path
 
 from PIL import Image, UnidentifiedImageError
 
-from tipseg.data.format import Dataset, Procedure, arm_mask_path, read_dataset, read_mask
+from tipseg.data.format import (
+    Dataset,
+    Procedure,
+    arm_mask_path,
+    read_dataset,
+    read_mask,
+)
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S, KinematicsTable, read_kinematics
 from tipseg.data.labelme import labelme_to_label_map
 from tipseg.data.problems import Problem, ProblemLog
@@ -50,9 +56,10 @@ class ValidationReport:
         labelled = sum(p.labelled for p in self.procedures)
         arms = sorted({a for p in self.procedures for a in p.arms})
         types = sorted({t for p in self.procedures for t in p.instrument_types})
-        lines = [f"dataset {ds.name!r} at {self.root}: {len(self.procedures)} procedures, {frames} frames "
-                 f"({labelled} labelled), arms: {', '.join(arms) or 'none'}, "
-                 f"instrument types: {', '.join(types) or 'none'}"]
+        head = (f"dataset {ds.name!r} at {self.root}: {len(self.procedures)} procedures, {frames} frames "
+                f"({labelled} labelled), arms: {', '.join(arms) or 'none'}, "
+                f"instrument types: {', '.join(types) or 'none'}")
+        lines = [head]
         for p in self.procedures:
             span = "" if p.time_range is None else f", kinematics {p.time_range[0]:g}-{p.time_range[1]:g} s"
             lines.append(f"  {p.name}: {p.frames} frames ({p.labelled} labelled), arms {', '.join(p.arms) or 'none'}, "
@@ -65,13 +72,13 @@ def _check_image(path: Path, size: tuple[int, int] | None, what: str, where: str
         with Image.open(path) as im:
             got = im.size
     except FileNotFoundError:
-        log.error(f"{what} image {path} does not exist", where)
+        log.report(f"{what} image {path} does not exist", where)
         return
     except (UnidentifiedImageError, OSError) as err:
-        log.error(f"cannot read {what} image ({err})", path)
+        log.report(f"cannot read {what} image ({err})", path)
         return
     if size is not None and got != tuple(size):
-        log.error(f"{what} image is {got[0]}x{got[1]}, camera.yaml says {size[0]}x{size[1]}", path)
+        log.report(f"{what} image is {got[0]}x{got[1]}, camera.yaml says {size[0]}x{size[1]}", path)
 
 
 def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -> None:
@@ -84,7 +91,7 @@ def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -
         try:
             load_instrument(spec, ds.root)
         except TipsegError as err:
-            log.error(f"instruments.{itype} ({spec}): {err.problem}", err.where or ds.root / "dataset.yaml")
+            log.report(f"instruments.{itype} ({spec}): {err.problem}", err.where or ds.root / "dataset.yaml")
 
 
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> ProcedureSummary:
@@ -105,13 +112,13 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> Pr
         if rec.label is not None:
             labelled += 1
             if not rec.label.is_file():
-                log.error(f"label file {rec.label} does not exist", where)
+                log.report(f"label file {rec.label} does not exist", where)
             elif cam is not None:
                 n_before = len(log)
                 _, inst = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log)
                 top = int(inst.max()) if inst.size else -1
                 if len(log) == n_before and top >= n_arms:
-                    log.error(f"group_id {top} but the procedure's kinematics have {n_arms} arm(s) "
+                    log.report(f"group_id {top} but the procedure's kinematics have {n_arms} arm(s) "
                               f"({', '.join(kin.arm_names) or 'none'}; group_id = index in this name order)", rec.label)
         if rec.mask is not None:
             for path, top in ((rec.mask, 3), (arm_mask_path(rec.mask), None)):
