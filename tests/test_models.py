@@ -63,7 +63,7 @@ def test_gradients_reach_both_branches_and_the_gcn():
     target = torch.randint(0, 4, (2, 64, 64))
     VKGLLoss(cfg)(model(image, render), target, render).total.backward()
     for module in (model.image_encoder.stem[0], model.kin_encoder.stem[0],
-                   model.image_encoder.transformer.layers[0].linear1, model.kin_encoder.transformer.layers[0].linear1):
+                   model.image_encoder.transformer[0].attn.qkv, model.kin_encoder.transformer[0].mlp.fc1):
         assert module.weight.grad is not None and module.weight.grad.abs().sum() > 0
     for graph in (model.image_graph, model.kin_graph):
         for conv in graph.convs:
@@ -145,3 +145,13 @@ def test_unet_baseline_has_the_same_interface():
     with torch.inference_mode():
         out = model(image, render)
     assert out.logits.shape == (1, 4, 64, 64) and out.nodes_img is None
+
+
+def test_attention_runs_through_sdpa_at_inference():
+    from torch.profiler import profile
+
+    model = build_model("tiny").eval()
+    image, render = inputs(1, 64)
+    with torch.inference_mode(), profile() as prof:
+        model(image, render)
+    assert "aten::scaled_dot_product_attention" in {e.name for e in prof.events()}

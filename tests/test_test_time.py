@@ -64,8 +64,9 @@ def test_bn_reestimation_gives_the_test_batch_statistics():
 def test_dropout_stays_off_while_adapting():
     model = _model()
     seen = []
-    dropout = next(m for m in model.modules() if isinstance(m, torch.nn.Dropout))
-    dropout.register_forward_pre_hook(lambda m, _: seen.append(m.training))
+    for m in model.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.register_forward_pre_hook(lambda m, _: seen.append(m.training))
     adapt_bn_statistics(model, _batches(1))
     tent_adapt(model, _batches(1))
     assert seen and not any(seen)

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 import torchvision
 from timm.layers import resample_abs_pos_embed, trunc_normal_
+from timm.models.vision_transformer import Block
 from torch import nn
 
 from tipseg.errors import TipsegError
@@ -83,22 +84,13 @@ class HybridEncoder(nn.Module):
         self.grid_size = (grid_size, grid_size)
         self.pos_embed = nn.Parameter(torch.zeros(1, grid_size * grid_size, embed_dim))
         trunc_normal_(self.pos_embed, std=0.02)
-        if depth > 0:
-            layer = nn.TransformerEncoderLayer(
-                embed_dim,
-                num_heads,
-                dim_feedforward=int(embed_dim * mlp_ratio),
-                dropout=dropout,
-                activation="gelu",
-                batch_first=True,
-                norm_first=True,
-            )
-            # nn.TransformerEncoderLayer attends with F.scaled_dot_product_attention (SDPA).
-            self.transformer = nn.TransformerEncoder(
-                layer, depth, norm=nn.LayerNorm(embed_dim), enable_nested_tensor=False
-            )
-        else:
-            self.transformer = None
+        # timm's pre-norm ViT blocks attend with F.scaled_dot_product_attention (SDPA) in training and
+        # inference alike (nn.TransformerEncoder's inference fast path falls back to bmm + softmax).
+        self.transformer = nn.Sequential(
+            *[Block(embed_dim, num_heads, mlp_ratio, qkv_bias=True, proj_drop=dropout, attn_drop=dropout)
+              for _ in range(depth)]
+        )
+        self.norm = nn.LayerNorm(embed_dim) if depth > 0 else nn.Identity()
         self.out_channels = embed_dim
         self.skip_channels = SKIP_CHANNELS
 
@@ -110,8 +102,6 @@ class HybridEncoder(nn.Module):
         b, c, h, w = f.shape
         tokens = f.flatten(2).transpose(1, 2)
         pos = resample_abs_pos_embed(self.pos_embed, [h, w], old_size=list(self.grid_size), num_prefix_tokens=0)
-        tokens = tokens + pos
-        if self.transformer is not None:
-            tokens = self.transformer(tokens)
+        tokens = self.norm(self.transformer(tokens + pos))
         f = tokens.transpose(1, 2).reshape(b, c, h, w)
         return f, [s1, s2, s3]
