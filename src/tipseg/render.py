@@ -174,8 +174,10 @@ class KinematicsRenderer:
 
     def render_frame(self, camera: PinholeCamera, kinematics, instruments: dict[str, InstrumentModel]
                      ) -> RenderResult:
-        """Render a :class:`tipseg.data.FrameKinematics` (arms in their dict order)."""
-        arms = [ArmState(instruments[a.instrument_type], a.parts, a.jaw) for a in kinematics.arms.values()]
+        """Render a :class:`tipseg.data.FrameKinematics`; ``arm_ids`` index the arms sorted by name
+        (the LabelMe ``group_id`` convention)."""
+        arms = [ArmState(instruments[a.instrument_type], a.parts, a.jaw)
+                for _, a in sorted(kinematics.arms.items())]
         return self.render(camera, kinematics.camera, arms)
 
 
@@ -249,3 +251,48 @@ def _projected_hull(camera: PinholeCamera, v_cam: np.ndarray, f: np.ndarray) -> 
     scale = np.maximum(np.abs(off).max(axis=1) / limit, 1.0)
     uv = centre + off / scale[:, None]
     return cv2.convexHull(np.round(uv * (1 << _SHIFT)).astype(np.int32))  # fixed point, _SHIFT bits
+
+
+# ---------------------------------------------------------------------------------------------------
+# A whole dataset: `tipseg render`
+# ---------------------------------------------------------------------------------------------------
+def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config: RenderConfig | None = None,
+                   tolerance_s: float | None = None, progress: bool | None = None) -> int:
+    """Write R for every frame: ``<out>/<procedure>/<frame>.png`` (labels 0-3) and ``<frame>_preview.png``.
+
+    The preview is the rendered mask blended over the left image. Each file is written to a temporary
+    name and renamed, so an interrupted run leaves only whole files. Returns the number of frames.
+    """
+    from pathlib import Path
+
+    from tipseg.data import DEFAULT_TOLERANCE_S, read_dataset
+    from tipseg.errors import TipsegError
+    from tipseg.instruments import load_instrument
+    from tipseg.progress import track
+
+    ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
+    names = list(procedures) if procedures else list(ds.procedures)
+    for n in names:
+        if n not in ds.procedures:
+            raise TipsegError(f"no procedure {n!r}; the dataset has {list(ds.procedures)}", Path(ds.root) / "dataset.yaml")
+    instruments = {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}
+    renderer = KinematicsRenderer(config)
+    tol = DEFAULT_TOLERANCE_S if tolerance_s is None else tolerance_s
+    jobs = [(ds.procedures[n], i) for n in names for i in range(len(ds.procedures[n].frames))]
+    for proc, i in track(jobs, "rendering kinematics", enabled=progress):
+        frame = proc.load_frame(i, tol, load_right=False, load_labels=False)
+        res = renderer.render_frame(proc.camera_left, frame.kinematics, instruments)
+        folder = Path(out) / proc.name
+        folder.mkdir(parents=True, exist_ok=True)
+        _write_png_atomic(folder / f"{frame.frame_id}.png", res.labels)
+        _write_png_atomic(folder / f"{frame.frame_id}_preview.png", res.preview(frame.left)[..., ::-1])
+    return len(jobs)
+
+
+def _write_png_atomic(path, image: np.ndarray) -> None:
+    import os
+
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    if not cv2.imwrite(str(tmp), image):
+        raise OSError(f"could not write {path}")
+    os.replace(tmp, path)

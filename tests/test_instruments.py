@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+import yaml
+
+from tipseg.errors import TipsegError
+from tipseg.geometry import Pose, look_at
+from tipseg.instruments import (
+    BUILTIN_MODELS, JAW_RANGE, PSMJoints, builtin_model, forward_kinematics, load_cad_instrument, load_instrument,
+    write_cad_instrument,
+)
+from tipseg.instruments.kinematics import WRIST_LINK_A
+
+
+def test_zero_pose_lies_on_the_shaft_axis():
+    rcm = look_at((0.05, -0.02, 0.0), (0.0, 0.0, 0.1))
+    shaft = rcm.rotation.apply([0, 0, 1])
+    poses = forward_kinematics(PSMJoints(insertion=0.12, roll=0.7, jaw=0.4), rcm)
+    # the wrist-pitch axis sits insertion - 0.0156 m beyond the RCM; the yaw axis 9.1 mm further
+    np.testing.assert_allclose(poses["base"].position, rcm.position + (0.12 - 0.0156) * shaft, atol=1e-9)
+    np.testing.assert_allclose(poses["tip"].position, poses["base"].position + WRIST_LINK_A * shaft, atol=1e-9)
+    for part in ("base", "tip"):  # base z and tip z (the jaws) along the shaft when the wrist is straight
+        np.testing.assert_allclose(poses[part].rotation.apply([0, 0, 1]), shaft, atol=1e-9)
+
+
+@pytest.mark.parametrize("angle", [0.4, -0.9, np.pi / 2])
+def test_wrist_pitch_and_yaw_bend_by_their_angle(angle):
+    base = forward_kinematics(PSMJoints(insertion=0.1))
+    bent = forward_kinematics(PSMJoints(insertion=0.1, wrist_pitch=angle))
+    link = bent["tip"].position - bent["base"].position
+    assert np.isclose(np.linalg.norm(link), WRIST_LINK_A)
+    assert np.isclose(np.arccos(link[2] / WRIST_LINK_A), abs(angle))  # shaft along world z here
+    yawed = forward_kinematics(PSMJoints(insertion=0.1, wrist_yaw=angle))
+    jaws = yawed["tip"].rotation.apply([0, 0, 1])
+    assert np.isclose(np.arccos(np.clip(jaws[2], -1, 1)), abs(angle))
+    np.testing.assert_allclose(yawed["tip"].position, base["tip"].position, atol=1e-12)  # yaw turns about the tip origin
+
+
+def test_remote_centre_of_motion_is_kept():
+    rng = np.random.default_rng(1)
+    rcm = look_at((0.07, -0.03, 0.01), (0.0, 0.0, 0.08))
+    for _ in range(10):
+        q = PSMJoints(*rng.uniform(-0.6, 0.6, 2), rng.uniform(0.05, 0.2), *rng.uniform(-1.5, 1.5, 3), 0.3)
+        base = forward_kinematics(q, rcm)["base"]
+        axis = base.rotation.apply([0, 0, 1])
+        offset = rcm.position - base.position  # the RCM lies on the shaft axis, behind the base frame
+        assert np.linalg.norm(np.cross(offset, axis)) < 1e-9 and offset @ axis < 0
+
+
+def test_jaw_clipped_to_range():
+    assert PSMJoints(jaw=3.0).clipped().jaw == pytest.approx(JAW_RANGE[1])
+    assert PSMJoints(jaw=-3.0).clipped().jaw == pytest.approx(JAW_RANGE[0])
+
+
+@pytest.mark.parametrize("name", BUILTIN_MODELS)
+def test_builtin_models_have_realistic_sizes(name):
+    m = builtin_model(name)
+    shaft = np.asarray(m.part_mesh("base").vertices)
+    assert np.ptp(shaft[:, 0]) == pytest.approx(0.008, abs=2e-4)  # 8 mm shaft
+    tip = np.asarray(m.part_mesh("tip", jaw=0.0).vertices)
+    assert 0.010 <= tip[:, 2].max() <= 0.0135  # jaws 10-13 mm from the hinge
+    wrist = np.asarray(m.part_mesh("wrist").vertices)
+    assert wrist[:, 0].max() == pytest.approx(WRIST_LINK_A + 0.0026, abs=3e-4)  # yaw hub at 9.1 mm
+    opened = np.asarray(m.part_mesh("tip", jaw=1.0).vertices)
+    assert np.ptp(opened[:, 1]) > np.ptp(tip[:, 1]) + 0.005  # opening the jaws spreads them
+
+
+def test_decimation_is_cached_and_keeps_a_floor():
+    m = builtin_model("large_needle_driver")
+    full, dec = m.triangle_count(1), m.triangle_count(10)
+    assert full / 12 < dec < full / 3  # about 1/10, small pieces keep 64 triangles
+    assert m.piece_arrays(10) is m.piece_arrays(10.0)
+    assert all(m.convex_pieces(10)[:2])  # the shaft and its collar stay convex
+
+
+def test_cad_round_trip_and_bad_input(tmp_path):
+    folder = write_cad_instrument(builtin_model("cadiere_forceps"), tmp_path / "instruments" / "cad", units="mm")
+    loaded = load_instrument("instruments/cad", tmp_path)
+    ref = builtin_model("cadiere_forceps")
+    assert loaded.triangle_count() == ref.triangle_count()
+    np.testing.assert_allclose(np.asarray(loaded.part_mesh("tip", 0.5).get_axis_aligned_bounding_box().get_extent()),
+                               np.asarray(ref.part_mesh("tip", 0.5).get_axis_aligned_bounding_box().get_extent()), atol=1e-6)
+    (folder / "wrist.ply").unlink()
+    with pytest.raises(TipsegError, match="wrist.ply: mesh file not found"):
+        load_cad_instrument(folder)
+    spec = yaml.safe_load((folder / "instrument.yaml").read_text())
+    spec["units"] = "inch"
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    with pytest.raises(TipsegError, match="units"):
+        load_cad_instrument(folder)
+    with pytest.raises(TipsegError, match="outside the dataset"):
+        load_instrument("../elsewhere", tmp_path)
+    with pytest.raises(TipsegError, match="unknown built-in"):
+        load_instrument("builtin:laser_sword")
