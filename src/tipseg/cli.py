@@ -73,3 +73,73 @@ def validate_cmd(
         typer.echo(f"{len(report.problems)} problem(s) in {dataset}", err=True)
         raise typer.Exit(2)
     typer.echo("\n".join(report.summary_lines()))
+
+
+@app.command("render")
+def render_cmd(
+    dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
+    out: str = typer.Option(..., "--out", help="Folder for the rendered masks."),
+    procedure: list[str] = typer.Option(None, "--procedure", "-p", help="Only this procedure (repeatable)."),
+    decimation: float = typer.Option(10.0, help="Quadric decimation rate (1 = none)."),
+    scale: int = typer.Option(2, help="Render at 1/scale of the image size, then resize (s)."),
+):
+    """Render the kinematics of every frame into part masks R (label PNG + colour preview).
+
+    Example: tipseg render data/synthetic --procedure cadaver_tme --out renders/
+    """
+    from tipseg.config import RenderConfig, load_config
+    from tipseg.render import render_dataset
+
+    cfg = load_config(RenderConfig, {"decimation": decimation, "scale": scale})
+    n = render_dataset(dataset, out, procedure or None, cfg)
+    typer.echo(f"rendered {n} frames into {out}")
+
+
+@bench_app.command("render")
+def bench_render_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    runs: int = typer.Option(200, min=5, help="Timed renders of the fast configuration."),
+    width: int = typer.Option(1280, min=16), height: int = typer.Option(960, min=16),
+):
+    """Kinematics rendering speed: fast (decimation 10, s = 2) vs full, and the tip IoU between them.
+
+    Example: tipseg bench render --json
+    """
+    from tipseg.bench import bench_render
+
+    result = bench_render(width, height, runs)
+    if as_json:
+        emit_json(result)
+    else:
+        for k, v in result.items():
+            if k != "provenance":
+                typer.echo(f"{k:>18}: {v}")
+
+
+@bench_app.command("model")
+def bench_model_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    preset_names: list[str] = typer.Option(["paper", "cpu"], "--preset", "-p", help="Model preset (repeatable)."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    seed: int = typer.Option(0, help="Seed of the random weights and inputs."),
+):
+    """Parameters and per-frame latency of VKGL (both branches) vs smp U-Net, plus training-step time.
+
+    Example: tipseg bench model --json --out docs/results/bench_model.json
+    """
+    from pathlib import Path
+
+    from tipseg.bench import bench_model
+    from tipseg.config import MODEL_PRESETS, preset
+
+    for name in preset_names:
+        preset(MODEL_PRESETS, name, "model preset")  # unknown names fail before the slow part
+    result = bench_model(tuple(preset_names), seed=seed)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(result, indent=2) + "\n")
+    if as_json:
+        emit_json(result)
+    else:
+        for name, entry in result["presets"].items():
+            typer.echo(f"{name}: {json.dumps(entry)}")
