@@ -143,32 +143,3 @@ def bench_model_cmd(
     else:
         for name, entry in result["presets"].items():
             typer.echo(f"{name}: {json.dumps(entry)}")
-
-
-@bench_app.command("model")
-def bench_model_cmd(
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    preset_names: list[str] = typer.Option(["paper", "cpu"], "--preset", "-p", help="Model preset (repeatable)."),
-    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
-    seed: int = typer.Option(0, help="Seed of the random weights and inputs."),
-):
-    """Parameters and per-frame latency of VKGL (both branches) vs smp U-Net, plus training-step time.
-
-    Example: tipseg bench model --json --out docs/results/bench_model.json
-    """
-    from pathlib import Path
-
-    from tipseg.bench import bench_model
-    from tipseg.config import MODEL_PRESETS, preset
-
-    for name in preset_names:
-        preset(MODEL_PRESETS, name, "model preset")  # unknown names fail before the slow part
-    result = bench_model(tuple(preset_names), seed=seed)
-    if out:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_text(json.dumps(result, indent=2) + "\n")
-    if as_json:
-        emit_json(result)
-    else:
-        for name, entry in result["presets"].items():
-            typer.echo(f"{name}: {json.dumps(entry)}")
