@@ -111,9 +111,8 @@ def test_bad_rows_name_file_and_line(tmp_path, edit, line, needle):
 
 def test_non_unit_quaternion_raises_quaternion_error_kind(tmp_path):
     lines = rows_at(0.0, q="0,0,0,2")
-    with pytest.raises(DataFormatError, match="has norm 2.000000"):
+    with pytest.raises(QuaternionError, match="has norm 2.000000"):
         read_kinematics(write(tmp_path, lines))
-    assert issubclass(QuaternionError, DataFormatError)
 
 
 @pytest.mark.parametrize("header,needle", [

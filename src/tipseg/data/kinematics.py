@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from tipseg.data.problems import ProblemLog, at_line, strict
-from tipseg.errors import DataFormatError
+from tipseg.errors import DataFormatError, QuaternionError
 from tipseg.geometry import QUATERNION_NORM_TOLERANCE, Pose
 
 PARTS: tuple[str, ...] = ("base", "wrist", "tip")
@@ -265,8 +265,10 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
             if not bad:
                 norm = math.sqrt(sum(v * v for v in vals[3:]))
                 if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-                    bad.append(f"quaternion (qx,qy,qz,qw)={tuple(vals[3:])} has norm {norm:.6f}, not 1 "
-                               f"(tolerance {QUATERNION_NORM_TOLERANCE:g})")
+                    log.report(f"quaternion (qx,qy,qz,qw)={tuple(vals[3:])} has norm {norm:.6f}, not 1 "
+                               f"(tolerance {QUATERNION_NORM_TOLERANCE:g})", where, QuaternionError)
+                    tainted.add((arm, t))
+                    continue
             if bad:
                 for b in bad:
                     log.report(b, where)
