@@ -6,11 +6,6 @@ every result carries :func:`tipseg.provenance.provenance` (config, seed, commit,
 
 from __future__ import annotations
 
-# NOTE (model engineer, issue 4, 03:14 UTC): this file was created with `cat >` while another
-# engineer's untracked bench.py (with bench_render, used by `tipseg bench render`) had just appeared;
-# that content was overwritten by mistake and could not be recovered. bench_render must be re-added
-# below (append a section); bench_model and _median_ms are the model room's.
-
 import math
 import statistics
 import time
