@@ -188,3 +188,87 @@ class TestTimeConfig(StrictModel):
     tent_lr: float = Field(1e-4, gt=0.0, le=1.0)
     tent_steps: int = Field(1, ge=1, le=100)
     max_batches: int | None = Field(None, ge=1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Synthetic multi-procedure dataset (issue 3, tipseg.synth)
+# ---------------------------------------------------------------------------------------------------
+def _ordered_pair(v: tuple[float, float]) -> tuple[float, float]:
+    if v[0] > v[1] or v[0] < 0:
+        raise ValueError(f"needs 0 <= low <= high, got {list(v)}")
+    return v
+
+
+class DeviationConfig(StrictModel):
+    """Kinematics errors of a real robot, applied to the poses written to kinematics.csv.
+
+    Per sequence: a hand-eye calibration error of the endoscope (rotation angle and translation
+    magnitude drawn uniformly from the ranges; ``hand_eye_axial_share`` of the translation lies along
+    the optical axis, which calibration pins down worst), slow drift of it, constant joint offsets
+    (outer yaw/pitch, insertion, roll, wrist, jaw) and cable stretch (a fraction of each wrist angle
+    lost), latency and per-row jitter between the video and kinematics clocks. ``scale`` multiplies
+    all of it (0 = perfect kinematics).
+    """
+
+    scale: float = Field(1.0, ge=0.0, le=10.0)
+    hand_eye_rotation_deg: tuple[float, float] = (1.0, 3.0)
+    hand_eye_translation_mm: tuple[float, float] = (2.0, 8.0)
+    hand_eye_axial_share: float = Field(0.85, ge=0.0, le=1.0)
+    drift_rotation_deg: float = Field(0.4, ge=0.0, le=10.0)
+    drift_translation_mm: float = Field(0.8, ge=0.0, le=20.0)
+    outer_error_deg: float = Field(0.3, ge=0.0, le=10.0)
+    insertion_error_mm: float = Field(1.0, ge=0.0, le=20.0)
+    roll_error_deg: float = Field(2.0, ge=0.0, le=30.0)
+    wrist_error_deg: float = Field(3.0, ge=0.0, le=30.0)
+    cable_stretch: float = Field(0.06, ge=0.0, le=0.5)
+    jaw_error_deg: float = Field(4.0, ge=0.0, le=30.0)
+    latency_s: tuple[float, float] = (0.02, 0.08)
+    jitter_s: float = Field(0.01, ge=0.0, le=0.1)
+
+    @model_validator(mode="after")
+    def _pairs(self):
+        for name in ("hand_eye_rotation_deg", "hand_eye_translation_mm", "latency_s"):
+            try:
+                _ordered_pair(getattr(self, name))
+            except ValueError as err:
+                raise ValueError(f"{name}: {err}") from None
+        return self
+
+
+class SynthConfig(StrictModel):
+    """What ``tipseg synth`` generates (docs/synthetic-data.md).
+
+    ``procedures``: built-in profile names or YAML paths (one folder each). ``texel_mm``: tissue texture
+    resolution; ``tissue_cell_mm``: tissue mesh cell size. ``max_slots_factor``: frame slots tried per
+    wanted frame before giving up (slots with no visible instrument are skipped, as in the paper).
+    """
+
+    procedures: tuple[str, ...] = (
+        "porcine_distal_gastrectomy", "cadaver_distal_gastrectomy", "cadaver_fundoplication",
+        "cadaver_prostatectomy", "cadaver_tme",
+    )
+    frames_per_procedure: int = Field(190, ge=1, le=100000)
+    width: int = Field(1280, ge=32, le=8192)
+    height: int = Field(960, ge=32, le=8192)
+    stereo: bool = True
+    baseline_mm: float = Field(4.5, gt=0.0, le=20.0)
+    fov_deg: float = Field(70.0, ge=20.0, le=140.0)
+    kinematics_hz: float = Field(5.0, gt=0.0, le=1000.0)
+    frame_fps: float = Field(0.5, gt=0.0, le=60.0)
+    texel_mm: float = Field(0.1, ge=0.02, le=2.0)
+    tissue_cell_mm: float = Field(1.0, ge=0.2, le=10.0)
+    max_slots_factor: float = Field(3.0, ge=1.0, le=100.0)
+    workers: int = Field(2, ge=1, le=64)
+    seed: int = Field(0, ge=0)
+    deviation: DeviationConfig = DeviationConfig()
+
+
+SYNTH_PRESETS: dict[str, SynthConfig] = {
+    # The paper's dataset: 5 procedures x 190 annotated left frames, 1280x960 stereo.
+    "paper": SynthConfig(),
+    # Quick look / benchmarks: 5 x 40 frames at half resolution.
+    "small": SynthConfig(frames_per_procedure=40, width=640, height=480, texel_mm=0.15),
+    # Tests: 2 procedures x 3 frames at 320x240, coarse tissue.
+    "tiny": SynthConfig(procedures=("porcine_distal_gastrectomy", "cadaver_tme"), frames_per_procedure=3,
+                        width=320, height=240, texel_mm=0.4, tissue_cell_mm=2.0),
+}

@@ -1,0 +1,44 @@
+# Cadaver fundoplication: upper abdomen under the liver: a dark red-brown liver lobe fills part of the
+# view, the stomach fundus is pale, the light is slightly cold, the field is deeper.
+name: cadaver_fundoplication
+description: Cadaver fundoplication (liver lobe, pale fundus, cold light, deeper field)
+tissue:
+  base_rgb: [0.76, 0.50, 0.50]
+  shadow_rgb: [0.35, 0.15, 0.15]
+  colour_variation: 0.10
+  organ_rgb: [0.45, 0.20, 0.18]
+  organ_fraction: 0.45
+  fat_rgb: [0.85, 0.75, 0.52]
+  fat_fraction: 0.15
+  vessel_rgb: [0.42, 0.16, 0.20]
+  vessel_density: 0.6
+  blood_rgb: [0.32, 0.07, 0.07]
+  blood_fraction: 0.03
+  gloss: 0.6
+  shininess: 110
+  wetness: 0.55
+  fold_count: 6
+  fold_height_mm: 4.0
+  organ_count: 2
+  organ_height_mm: 30
+  roughness_mm: 0.8
+lighting:
+  exposure: 0.95
+  white_balance: [0.92, 1.0, 1.08]
+  vignetting: 0.35
+  ambient: 0.07
+  noise_std: 0.012
+  jpeg_quality: 85
+scene:
+  working_distance_mm: {low: 60, high: 95}
+  camera_tilt_deg: {low: 25, high: 50}
+  instrument_mix: {large_needle_driver: 0.5, cadiere_forceps: 0.3, maryland_bipolar_forceps: 0.2}
+  third_arm_probability: 0.3
+artefacts:
+  occlusion: 0.10
+  close_focus: 0.04
+  smoke: 0.06
+  non_robotic: 0.12
+  blood_on_instruments: 0.05
+  reflections: 0.12
+  motion_blur: 0.06

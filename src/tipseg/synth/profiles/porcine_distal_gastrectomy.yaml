@@ -1,0 +1,44 @@
+# Live porcine distal gastrectomy: perfused, saturated pink-red tissue, very wet and glossy, a dense
+# net of vessels, gastric folds, little fat (pigs are lean). The EndoVis-like reference look.
+name: porcine_distal_gastrectomy
+description: Live porcine distal gastrectomy (perfused, wet, vivid pink-red, lean)
+tissue:
+  base_rgb: [0.80, 0.46, 0.49]
+  shadow_rgb: [0.45, 0.10, 0.14]
+  colour_variation: 0.10
+  organ_rgb: [0.72, 0.30, 0.33]
+  organ_fraction: 0.25
+  fat_rgb: [0.88, 0.74, 0.55]
+  fat_fraction: 0.06
+  vessel_rgb: [0.55, 0.08, 0.12]
+  vessel_density: 1.0
+  blood_rgb: [0.50, 0.04, 0.05]
+  blood_fraction: 0.03
+  gloss: 1.0
+  shininess: 180
+  wetness: 0.8
+  fold_count: 14
+  fold_height_mm: 5.0
+  organ_count: 3
+  organ_height_mm: 22
+  roughness_mm: 1.2
+lighting:
+  exposure: 1.0
+  white_balance: [1.0, 1.0, 1.0]
+  vignetting: 0.18
+  ambient: 0.08
+  noise_std: 0.012
+  jpeg_quality: 88
+scene:
+  working_distance_mm: {low: 50, high: 80}
+  camera_tilt_deg: {low: 15, high: 40}
+  instrument_mix: {large_needle_driver: 0.4, maryland_bipolar_forceps: 0.3, cadiere_forceps: 0.3}
+  third_arm_probability: 0.2
+artefacts:
+  occlusion: 0.15
+  close_focus: 0.05
+  smoke: 0.10
+  non_robotic: 0.08
+  blood_on_instruments: 0.15
+  reflections: 0.15
+  motion_blur: 0.08

@@ -1,0 +1,124 @@
+"""Image formation: endoscope headlight, wet tissue, metal, vignetting, sensor noise and JPEG.
+
+The endoscope carries its light next to the lens, so light and view directions coincide (a
+"headlight"): diffuse shading is ``n . v``, Blinn-Phong speculars peak where the surface faces the
+lens (``(n . v)^shininess``), and irradiance falls off with the squared distance. Per-frame auto
+exposure normalises by the median scene distance, as an endoscope camera does; instruments closer
+than the tissue come out brighter. The shading model is a few lines of numpy (no renderer does it
+for a ray cast), the sensor stage uses OpenCV for the JPEG round trip.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from tipseg.synth.profiles import ProcedureProfile
+from tipseg.synth.scene import METAL, SHAFT, TISSUE, Hits, Surface
+from tipseg.synth.tissue import TissueMaps
+
+#: Materials of the robot instruments (display-space albedo, specular lobes (weight, exponent)).
+METAL_ALBEDO = np.array([0.30, 0.30, 0.31], np.float32)
+SHAFT_ALBEDO = np.array([0.045, 0.045, 0.05], np.float32)
+METAL_LOBES = ((0.45, 12.0), (1.6, 120.0), (3.0, 900.0))
+SHAFT_LOBES = ((0.10, 8.0), (0.35, 60.0), (1.2, 600.0))
+
+
+def _lobes(ndv: np.ndarray, lobes) -> np.ndarray:
+    return sum(w * ndv**e for w, e in lobes)
+
+
+def _bumped(normals: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    """Normals of the height field ``z = h + b`` from those of ``z = h`` and ``grad b`` (exact)."""
+    nz = np.maximum(normals[:, 2:3], 1e-3)
+    n = normals / nz
+    n[:, :2] -= grad
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _engraving(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray, rng_phase: float) -> np.ndarray:
+    """Albedo factor for metal parts: fine grooves and machining marks in the part's own frame."""
+    out = np.ones(len(points), np.float32)
+    for k in np.unique(sid):
+        s = surfaces[k]
+        if s.part_pose is None:
+            continue
+        sel = sid == k
+        local = s.part_pose.inverse().transform_points(points[sel])
+        grooves = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0006 + rng_phase)  # ~0.6 mm pitch
+        rings = 0.5 + 0.5 * np.sin(2 * np.pi * np.hypot(local[:, 0], local[:, 1]) / 0.0011)
+        out[sel] = 0.88 + 0.07 * grooves + 0.05 * rings
+    return out
+
+
+def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: ProcedureProfile,
+          env_rgb: np.ndarray | None = None, exposure_distance: float | None = None) -> np.ndarray:
+    """The linear display image (H, W, 3) float32 in [0, ~3] before vignetting and sensor.
+
+    ``env_rgb``: the colour reflected by metal (the surrounding tissue; default the profile's base).
+    ``exposure_distance``: distance the auto exposure normalises to (default: the median hit).
+    """
+    light, tis_p = profile.lighting, profile.tissue
+    H, W = hits.height, hits.width
+    img = np.zeros((H * W, 3), np.float32)
+    if not len(hits.points):
+        return img.reshape(H, W, 3)
+    sid = hits.surface.reshape(-1)[hits.hit.reshape(-1)]
+    kinds = np.array([s.kind for s in surfaces], np.int8)[sid]
+    d_ref = float(np.median(hits.distance)) if exposure_distance is None else exposure_distance
+    E = (d_ref / np.maximum(hits.distance, 1e-3)) ** 2  # headlight fall-off, auto-exposed
+    E = np.minimum(E, 6.0) * light.exposure
+    normals = hits.normals.copy()
+    out = np.zeros((len(sid), 3), np.float32)
+    env = np.asarray(tis_p.base_rgb if env_rgb is None else env_rgb, np.float32)
+
+    t = np.flatnonzero(kinds == TISSUE)
+    if len(t):
+        smp = maps.sample(hits.points[t, :2])
+        n = _bumped(normals[t], smp["bump_grad"])
+        ndv = np.clip(np.sum(n * hits.view[t], axis=1), 0.0, 1.0)
+        wrap = (ndv + 0.25) / 1.25  # light scattered under the surface softens the terminator
+        diffuse = smp["albedo"] * (light.ambient + (1 - light.ambient) * E[t] * wrap)[:, None] * smp["cavity"][:, None]
+        spec = E[t] * tis_p.gloss * (smp["wet"] * ndv**tis_p.shininess + 0.04 * ndv**8)
+        out[t] = diffuse + 1.4 * spec[:, None]
+
+    for kind, albedo, lobes, env_w in ((METAL, METAL_ALBEDO, METAL_LOBES, 0.6), (SHAFT, SHAFT_ALBEDO, SHAFT_LOBES, 0.06)):
+        m = np.flatnonzero(kinds == kind)
+        if not len(m):
+            continue
+        ndv = np.clip(np.sum(normals[m] * hits.view[m], axis=1), 0.0, 1.0)
+        a = albedo[None, :] * (_engraving(hits.points[m], surfaces, sid[m], 0.0)[:, None] if kind == METAL else 1.0)
+        diffuse = a * (light.ambient + E[m] * ndv)[:, None]
+        # metal mirrors the pink surroundings at grazing angles, the light itself near the normal
+        reflect = env[None, :] * (env_w * E[m] * (1 - ndv) ** 2)[:, None]
+        out[m] = diffuse + reflect + (E[m] * _lobes(ndv, lobes))[:, None]
+
+    img[hits.hit.reshape(-1)] = out
+    return img.reshape(H, W, 3) * np.asarray(light.white_balance, np.float32)
+
+
+def vignette(img: np.ndarray, strength: float) -> np.ndarray:
+    """Darken towards the corners: factor ``1 - strength`` at the corners, 1 at the centre."""
+    H, W = img.shape[:2]
+    y, x = np.ogrid[0:H, 0:W]
+    r2 = ((x + 0.5 - W / 2) / (W / 2)) ** 2 + ((y + 0.5 - H / 2) / (H / 2)) ** 2
+    f = 1.0 - strength * np.clip(r2 / 2.0, 0, 1) ** 1.3
+    return img * f[..., None].astype(np.float32)
+
+
+def tone(img: np.ndarray) -> np.ndarray:
+    """Camera response: linear up to 0.8, then a soft shoulder to 1 (highlights saturate to white)."""
+    knee = 0.8
+    over = np.maximum(img - knee, 0.0)
+    return np.where(img > knee, knee + (1 - knee) * (1 - np.exp(-over / (1 - knee))), img)
+
+
+def sensor(img: np.ndarray, noise_std: float, jpeg_quality: int, rng: np.random.Generator) -> np.ndarray:
+    """Tone curve, signal-dependent noise, 8-bit quantisation and a JPEG round trip -> uint8 RGB."""
+    x = tone(np.clip(img, 0.0, None))
+    if noise_std > 0:
+        sigma = noise_std * np.sqrt(0.25 + x)
+        x = x + sigma * rng.standard_normal(x.shape, dtype=np.float32)
+    u8 = np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", u8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
