@@ -43,7 +43,7 @@ from tipseg.data.labelme import (
     labelme_to_label_map,
     write_labelme,
 )
-from tipseg.data.problems import ProblemLog, at_line, strict
+from tipseg.data.problems import ProblemLog, at_line, read_mapping, strict
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
 
@@ -219,21 +219,7 @@ class Dataset:
 # reading
 # ---------------------------------------------------------------------------------------------------
 def _load_yaml(path: Path, log: ProblemLog) -> dict | None:
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        log.report("file not found", path)
-        return None
-    except OSError as err:
-        log.report(f"cannot read ({err.strerror or err})", path)
-        return None
-    except yaml.YAMLError as err:
-        log.report(f"not valid YAML ({' '.join(str(err).split())})", path)
-        return None
-    if not isinstance(data, dict):
-        log.report("expected a mapping at the top level", path)
-        return None
-    return data
+    return read_mapping(path, yaml.safe_load, (yaml.YAMLError,), "YAML", log)
 
 
 def _camera(d, key: str, path: Path, log: ProblemLog) -> PinholeCamera | None:

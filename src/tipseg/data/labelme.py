@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tipseg.data.problems import ProblemLog, strict
+from tipseg.data.problems import ProblemLog, read_mapping, strict
 
 LABEL_NAMES: dict[int, str] = {1: "base", 2: "wrist", 3: "tip"}
 LABEL_IDS: dict[str, int] = {v: k for k, v in LABEL_NAMES.items()}
@@ -147,19 +147,7 @@ def write_labelme(path: str | Path, doc: dict) -> None:
 # ---------------------------------------------------------------------------------------------------
 def read_labelme(path: str | Path, log: ProblemLog | None = None) -> dict | None:
     """Parse a LabelMe JSON file (None after a recorded problem in a collecting log)."""
-    log = strict() if log is None else log
-    try:
-        doc = json.loads(Path(path).read_text())
-    except OSError as err:
-        log.report(f"cannot read LabelMe file ({err.strerror or err})", path)
-        return None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        log.report(f"not valid JSON ({err})", path)
-        return None
-    if not isinstance(doc, dict):
-        log.report("a LabelMe file must hold a JSON object", path)
-        return None
-    return doc
+    return read_mapping(path, json.loads, (json.JSONDecodeError,), "JSON", strict() if log is None else log)
 
 
 def check_image_path(image_path, json_path: Path, dataset_root: Path, log: ProblemLog) -> None:

@@ -7,6 +7,7 @@ problem and lets the reader skip the bad row / shape / file and go on.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,3 +53,23 @@ def strict() -> ProblemLog:
 def at_line(path: str | Path, line: int) -> str:
     """``path:line`` (1-based line in the file; the CSV header is line 1)."""
     return f"{path}:{line}"
+
+
+def read_mapping(path: str | Path, parse: Callable[[str], object], parse_errors: tuple[type[Exception], ...],
+                 kind: str, log: ProblemLog) -> dict | None:
+    """Read a text file holding one mapping (YAML / JSON); problems are reported, None returned."""
+    try:
+        data = parse(Path(path).read_text())
+    except FileNotFoundError:
+        log.report("file not found", path)
+        return None
+    except OSError as err:
+        log.report(f"cannot read ({err.strerror or err})", path)
+        return None
+    except (*parse_errors, UnicodeDecodeError) as err:
+        log.report(f"not valid {kind} ({' '.join(str(err).split())})", path)
+        return None
+    if not isinstance(data, dict):
+        log.report(f"expected a {kind} mapping at the top level", path)
+        return None
+    return data
