@@ -7,20 +7,26 @@ every result carries :func:`tipseg.provenance.provenance` (config, seed, commit,
 from __future__ import annotations
 
 import math
+import os
 import statistics
 import time
 from collections.abc import Callable
 
 
-def _median_ms(fn: Callable[[], object], warmup: int, runs: int) -> float:
+def _times_ms(fn: Callable[[], object], warmup: int, runs: int) -> list[float]:
+    """Wall times in ms of ``runs`` calls of ``fn`` after ``warmup`` untimed calls."""
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(runs):
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * statistics.median(times)
+        times.append(1000.0 * (time.perf_counter() - t0))
+    return times
+
+
+def _median_ms(fn: Callable[[], object], warmup: int, runs: int) -> float:
+    return statistics.median(_times_ms(fn, warmup, runs))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -33,7 +39,7 @@ FOLD_TRAIN_FRAMES = 160
 """Training frames of one leave-one-procedure-out fold of the ``small`` synthetic set (4 x 40)."""
 
 
-def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, train_steps: int = 5) -> dict:
+def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, train_steps: int = 10) -> dict:
     """Parameters and per-frame inference latency of VKGL (both branches) and smp U-Net (resnet34).
 
     Inference: batch 1 at the preset's input size, ``torch.inference_mode``, channels-last, attention
@@ -48,6 +54,7 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
     from tipseg.provenance import provenance
 
     cl = torch.channels_last
+    load_start = round(os.getloadavg()[0], 2)
     results = {}
     for name in presets:
         cfg = preset(MODEL_PRESETS, name, "model preset")
@@ -60,8 +67,12 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
         for key, model in (("vkgl", build_model(cfg)), ("unet_resnet34", UnetBaseline("resnet34"))):
             model = model.eval().to(memory_format=cl)
             with torch.inference_mode():
-                latency = _median_ms(lambda m=model: m(image, render), warmup, runs)
-            entry[key] = {"params_m": round(count_parameters(model) / 1e6, 3), "latency_ms": round(latency, 1)}
+                times = _times_ms(lambda m=model: m(image, render), warmup, runs)
+            entry[key] = {
+                "params_m": round(count_parameters(model) / 1e6, 3),
+                "latency_ms": round(statistics.median(times), 1),
+                "latency_ms_min": round(min(times), 1),
+            }
             del model
         entry["latency_ratio_vkgl_over_unet"] = round(entry["vkgl"]["latency_ms"] / entry["unet_resnet34"]["latency_ms"], 2)
         if name != "paper":
@@ -69,6 +80,7 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
         results[name] = entry
     return {
         "benchmark": "model",
+        "load_avg_1m_start": load_start,
         "presets": results,
         "provenance": provenance({n: MODEL_PRESETS[n].model_dump(mode="json") for n in presets}, seed),
     }
@@ -95,12 +107,14 @@ def _bench_train_step(cfg, seed: int, steps: int) -> dict:
         loss_fn(model(image, render), target, render).total.backward()
         opt.step()
 
-    step_s = _median_ms(step, 2, steps) / 1000.0
+    times = _times_ms(step, 2, steps)
+    step_s = statistics.median(times) / 1000.0
     steps_per_epoch = math.ceil(FOLD_TRAIN_FRAMES / b)
     return {
         "batch_size": b,
         "runs": steps,
         "step_s": round(step_s, 3),
+        "step_s_min": round(min(times) / 1000.0, 3),
         "epochs": cfg.epochs,
         "steps_per_epoch": steps_per_epoch,
         "fold_train_s_estimate": round(cfg.epochs * steps_per_epoch * step_s, 1),

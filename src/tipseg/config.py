@@ -142,34 +142,30 @@ class ModelConfig(StrictModel):
         return self.variant == "full"
 
 
+# Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset
+# (160 training frames) trains in <= 5 minutes on 2 CPU cores (arithmetic in docs/model.md).
+_CPU_MODEL = ModelConfig(
+    input_size=192,
+    backbone="resnet18",
+    embed_dim=192,
+    num_heads=4,
+    mlp_ratio=2.0,
+    transformer_layers=2,
+    decoder_channels=(128, 64, 32, 16, 16),
+    batch_size=4,
+    epochs=10,
+)
+
 MODEL_PRESETS: dict[str, ModelConfig] = {
     # The paper's network: 960x960 input, ResNet-34 stages 1-3, C = 768, 6 transformer layers,
     # 3 GCN layers, 5 decoder stages.
     "paper": ModelConfig(),
-    # Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset
-    # (160 training frames) trains in <= 5 minutes on 2 CPU cores (arithmetic in docs/model.md).
-    "cpu": ModelConfig(
-        input_size=192,
-        backbone="resnet18",
-        embed_dim=192,
-        num_heads=4,
-        mlp_ratio=2.0,
-        transformer_layers=2,
-        decoder_channels=(128, 64, 32, 16, 16),
-        batch_size=4,
-        epochs=10,
-    ),
-    # For tests: smallest that still has every module.
-    "tiny": ModelConfig(
-        input_size=64,
-        backbone="resnet18",
-        embed_dim=48,
-        num_heads=4,
-        mlp_ratio=2.0,
-        transformer_layers=1,
-        decoder_channels=(32, 16, 16, 8, 8),
-        batch_size=2,
-        epochs=1,
+    "cpu": _CPU_MODEL,
+    # For tests: the cpu preset narrower and at 64 px; still every module.
+    "tiny": ModelConfig.model_validate(
+        _CPU_MODEL.model_dump()
+        | {"input_size": 64, "embed_dim": 48, "transformer_layers": 1,
+           "decoder_channels": (32, 16, 16, 8, 8), "batch_size": 2, "epochs": 1}
     ),
 }
 

@@ -45,7 +45,9 @@ def provenance(config: dict, seed: int) -> dict:
         "git_commit": git_commit(),
         "hostname": socket.gethostname(),
         "cpu_count": os.cpu_count(),
+        "load_avg_1m": round(os.getloadavg()[0], 2),  # > cpu_count: other work shared the CPUs
         "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "cpu": cpu_name(),
         "python": platform.python_version(),
         "torch": torch.__version__,

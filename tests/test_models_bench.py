@@ -1,0 +1,38 @@
+"""`tipseg bench model --json`: one JSON object with params, latency and the fold arithmetic."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from typer.testing import CliRunner
+
+from tipseg.bench import FOLD_TRAIN_FRAMES, bench_model
+from tipseg.cli import app
+from tipseg.config import MODEL_PRESETS
+
+
+def test_bench_model_reports_both_networks_and_the_fold_estimate():
+    result = bench_model(("tiny",), train_steps=1)
+    tiny = result["presets"]["tiny"]
+    assert tiny["input_size"] == 64 and tiny["runs"] >= 3
+    assert tiny["vkgl"]["params_m"] > 0 and tiny["unet_resnet34"]["params_m"] > 20  # smp resnet34 U-Net ~24 M
+    assert tiny["vkgl"]["latency_ms"] > 0 and tiny["unet_resnet34"]["latency_ms"] > 0
+    train = tiny["train"]
+    cfg = MODEL_PRESETS["tiny"]
+    assert train["steps_per_epoch"] == math.ceil(FOLD_TRAIN_FRAMES / cfg.batch_size)
+    assert math.isclose(train["fold_train_s_estimate"], cfg.epochs * train["steps_per_epoch"] * train["step_s"],
+                        abs_tol=0.1 + 0.01 * train["fold_train_s_estimate"])
+    prov = result["provenance"]
+    assert prov["seed"] == 0 and prov["config"]["tiny"]["embed_dim"] == cfg.embed_dim and prov["cpu_count"] >= 1
+
+
+def test_bench_model_cli_prints_one_json_object_and_rejects_unknown_presets(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "bench.json"
+    res = runner.invoke(app, ["bench", "model", "--json", "--preset", "tiny", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    printed = json.loads(res.stdout)
+    assert printed["benchmark"] == "model" and json.loads(out.read_text())["presets"].keys() == {"tiny"}
+    res = runner.invoke(app, ["bench", "model", "--preset", "huge"])
+    assert res.exit_code != 0 and "unknown model preset 'huge'" in str(res.exception)
