@@ -169,3 +169,51 @@ def bench_render(width: int = 1280, height: int = 960, runs: int = 200, seed: in
         "runs": runs,
         "provenance": provenance({"fast": fast_cfg.model_dump(), "full": full_cfg.model_dump()}, seed),
     }
+
+
+# ---------------------------------------------------------------------------------------------------
+# Synthetic data (issue 3): generation speed, kinematics-vs-label agreement, look statistics
+# ---------------------------------------------------------------------------------------------------
+def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: int = 0, workers: int | None = None,
+                agreement_frames: int | None = None, look_frames: int = 10) -> dict:
+    """Generate the ``preset_name`` synthetic dataset (unless ``dataset`` is given) and measure it.
+
+    ``generation``: wall time and frames per second of ``tipseg synth`` (stereo frames written).
+    ``agreement``: per procedure, the mean IoU between the tip mask rendered from the logged
+    (deviated) kinematics with the paper's renderer settings and the labelled tip mask, the tip centroid
+    offset in pixels, and the mean visible tip area (px). ``look``: the reference-figure statistics
+    (tissue colour, speculars, vignetting, class shares) per procedure.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config, preset
+    from tipseg.provenance import provenance
+    from tipseg.synth.agreement import dataset_agreement
+    from tipseg.synth.generator import generate
+    from tipseg.synth.stats import dataset_statistics
+
+    base = preset(SYNTH_PRESETS, preset_name, "synth preset")
+    cfg = load_config(SynthConfig, {**base.model_dump(), "seed": seed, "workers": workers or base.workers})
+    load_start = round(os.getloadavg()[0], 2)
+    with tempfile.TemporaryDirectory(prefix="tipseg-bench-synth-") as tmp:
+        result: dict = {"preset": preset_name}
+        root = Path(dataset) if dataset else Path(tmp) / "synthetic"
+        if dataset is None:
+            report = generate(root, cfg, progress=False)
+            s = report.summary()
+            result["generation"] = {"frames": s["frames"], "seconds": s["seconds"], "fps": s["frames_per_second"],
+                                    "width": cfg.width, "height": cfg.height, "stereo": cfg.stereo,
+                                    "workers": cfg.workers, "procedures": s["procedures"]}
+        else:
+            result["dataset"] = str(root)
+        agreement = dataset_agreement(root, agreement_frames)
+        ious = [v["tip_iou_mean"] for v in agreement.values() if v["tip_iou_mean"] is not None]
+        offsets = [v["tip_offset_px_median"] for v in agreement.values() if v["tip_offset_px_median"] is not None]
+        result["tip_iou_mean"] = round(sum(ious) / len(ious), 4) if ious else None
+        result["tip_offset_px_median_mean"] = round(sum(offsets) / len(offsets), 1) if offsets else None
+        result["agreement"] = agreement
+        result["look"] = dataset_statistics(root, look_frames)
+    result["load_avg_1m_start"] = load_start
+    result["provenance"] = provenance(cfg.model_dump(mode="json"), seed)
+    return result

@@ -143,3 +143,103 @@ def bench_model_cmd(
     else:
         for name, entry in result["presets"].items():
             typer.echo(f"{name}: {json.dumps(entry)}")
+
+
+# --- synthetic data (issue 3) -----------------------------------------------------------------------
+def _interrupt_on_sigterm() -> None:
+    """Turn SIGTERM into KeyboardInterrupt so writers clean up their temporary folders."""
+    import signal
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+@app.command("synth")
+def synth_cmd(
+    out: str = typer.Argument(..., help="Folder to write the dataset to (must not hold a dataset unless --overwrite)."),
+    preset_name: str = typer.Option("small", "--preset", help="paper (5 x 190, 1280x960 stereo), small (5 x 40), tiny."),
+    procedure: list[str] = typer.Option(None, "--procedure", "-p",
+                                        help="Only these procedures: built-in names or profile YAML files (repeatable)."),
+    profile: list[str] = typer.Option(None, "--profile", help="Add a procedure from a profile YAML file (repeatable)."),
+    frames: int = typer.Option(None, "--frames", min=1, help="Frames per procedure (default: the preset's)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed: the same seed gives the same bytes."),
+    deviation_scale: float = typer.Option(None, "--deviation-scale", min=0.0,
+                                          help="Multiply all kinematics errors (0 = perfect kinematics)."),
+    workers: int = typer.Option(None, "--workers", min=1, help="Worker processes (default: the preset's, 2)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at OUT."),
+    report: str = typer.Option(None, "--report", help="Also write the generation report (JSON) to this file."),
+):
+    """Generate a synthetic multi-procedure visual-kinematics dataset (docs/synthetic-data.md).
+
+    Example: tipseg synth data/synthetic --preset small --seed 0
+    """
+    from pathlib import Path
+
+    from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config, preset
+    from tipseg.synth.generator import generate
+
+    base = preset(SYNTH_PRESETS, preset_name, "synth preset").model_dump()
+    if procedure:
+        base["procedures"] = list(procedure)
+    if frames is not None:
+        base["frames_per_procedure"] = frames
+    if workers is not None:
+        base["workers"] = workers
+    if deviation_scale is not None:
+        base["deviation"] = {**base["deviation"], "scale": deviation_scale}
+    base["seed"] = seed
+    cfg = load_config(SynthConfig, base, "command line")
+    _interrupt_on_sigterm()
+    result = generate(out, cfg, extra_profiles=profile or (), overwrite=overwrite).summary()
+    if report:
+        Path(report).parent.mkdir(parents=True, exist_ok=True)
+        Path(report).write_text(json.dumps(result, indent=2) + "\n")
+    typer.echo(f"wrote {result['frames']} frames of {len(result['procedures'])} procedures to {out} "
+               f"in {result['seconds']} s ({result['frames_per_second']} frames/s)")
+
+
+@app.command("show")
+def show_cmd(
+    dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
+    out: str = typer.Option(..., "--out", help="PNG file to write the contact sheet to."),
+    frame: int = typer.Option(None, "--frame", min=0, help="Frame index to show (default: a frame with a large tip)."),
+    width: int = typer.Option(480, "--width", min=64, help="Width of each cell in pixels."),
+):
+    """Contact sheet: per procedure an image, its labels, and the mask rendered from its kinematics.
+
+    Example: tipseg show data/synthetic --out sheet.png
+    """
+    from tipseg.synth.contact_sheet import contact_sheet
+
+    typer.echo(f"wrote {contact_sheet(dataset, out, frame, width)}")
+
+
+@bench_app.command("synth")
+def bench_synth_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    preset_name: str = typer.Option("small", "--preset", help="Synth preset to generate and measure."),
+    dataset: str = typer.Option(None, "--dataset", help="Measure this existing dataset instead of generating one."),
+    seed: int = typer.Option(0, "--seed", min=0),
+    frames: int = typer.Option(None, "--frames", min=1, help="Frames per procedure for the agreement (default: all)."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+):
+    """Generation fps, rendered-vs-labelled tip IoU and offset, visible tip area, look statistics.
+
+    Example: tipseg bench synth --json --out docs/results/bench_synth.json
+    """
+    from pathlib import Path
+
+    from tipseg.bench import bench_synth
+
+    result = bench_synth(preset_name, dataset, seed, agreement_frames=frames)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(result, indent=2) + "\n")
+    if as_json:
+        emit_json(result)
+    else:
+        for k, v in result.items():
+            if k not in ("provenance", "look"):
+                typer.echo(f"{k}: {json.dumps(v)}")

@@ -75,3 +75,22 @@ def mean_statistics(stats: list[dict]) -> dict:
     tips = [a for s in stats for a in s.get("tip_area_px", [])]
     out["tip_area_px_mean"] = round(float(np.mean(tips)), 1) if tips else None
     return out
+
+
+def dataset_statistics(dataset, frames_per_procedure: int = 10) -> dict:
+    """:func:`mean_statistics` per procedure over evenly spaced frames (exact masks, left images)."""
+    from tipseg.data import read_dataset
+
+    ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
+    out = {}
+    for name, proc in ds.procedures.items():
+        n = len(proc.frames)
+        stats = []
+        for i in sorted(set(np.linspace(0, n - 1, min(n, frames_per_procedure)).round().astype(int).tolist())):
+            masks = proc.load_mask(i)
+            if masks is None:
+                continue
+            fr = proc.load_frame(i, load_right=False, load_labels=False)
+            stats.append(frame_statistics(fr.left, masks[0], masks[1]))
+        out[name] = mean_statistics(stats)
+    return out

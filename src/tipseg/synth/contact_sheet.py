@@ -1,0 +1,80 @@
+"""``tipseg show``: a contact sheet like the paper's dataset figure.
+
+One row per procedure: the left image, the labels over it, and the mask rendered from the logged
+kinematics over it (with the labels' outlines in white, so the kinematics' offset shows). The frame
+shown per procedure is the one with the largest labelled tip among a few evenly spaced candidates,
+unless an index is given. Colours are the renderer's (:func:`tipseg.render.colour_labels`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tipseg.errors import TipsegError
+
+CANDIDATES = 12
+
+
+def _pick_frame(proc) -> int:
+    n = len(proc.frames)
+    best, best_area = 0, -1
+    for i in sorted(set(np.linspace(0, n - 1, min(n, CANDIDATES)).round().astype(int).tolist())):
+        m = proc.load_mask(i)
+        if m is None:
+            return n // 2
+        area = int((m[0] == 3).sum())
+        if area > best_area:
+            best, best_area = i, area
+    return best
+
+
+def _caption(img: np.ndarray, text: str) -> np.ndarray:
+    out = img.copy()
+    scale = max(0.4, img.shape[1] / 900)
+    cv2.putText(out, text, (8, int(24 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (8, int(24 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def procedure_row(proc, instruments, renderer, frame: int | None = None, cell_width: int = 480) -> np.ndarray:
+    """Image | labels over it | rendered kinematics over it, for one procedure (RGB uint8)."""
+    from tipseg.render import colour_labels
+
+    i = _pick_frame(proc) if frame is None else frame
+    fr = proc.load_frame(i, load_right=False)
+    if fr.labels is None:
+        raise TipsegError(f"frame {fr.frame_id} has no labels", proc.folder)
+    res = renderer.render_frame(proc.camera_left, fr.kinematics, instruments)
+    rendered = colour_labels(res.labels, fr.left)
+    contours, _ = cv2.findContours((fr.labels > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(rendered, contours, -1, (255, 255, 255), max(1, fr.left.shape[1] // 640))
+    cells = [_caption(fr.left, f"{proc.name} #{fr.frame_id}"), _caption(colour_labels(fr.labels, fr.left), "labels"),
+             _caption(rendered, "kinematics rendered (white: label outline)")]
+    h = round(fr.left.shape[0] * cell_width / fr.left.shape[1])
+    return np.concatenate([cv2.resize(c, (cell_width, h), interpolation=cv2.INTER_AREA) for c in cells], axis=1)
+
+
+def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width: int = 480) -> Path:
+    """Write the sheet as PNG to ``out``; returns the path."""
+    from tipseg.data import read_dataset
+    from tipseg.instruments import load_instrument
+    from tipseg.render import KinematicsRenderer
+
+    ds = read_dataset(dataset)
+    if not ds.procedures:
+        raise TipsegError("dataset has no procedures", dataset)
+    instruments = {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}
+    renderer = KinematicsRenderer()
+    for proc in ds.procedures.values():
+        if frame is not None and not 0 <= frame < len(proc.frames):
+            raise TipsegError(f"--frame {frame} is out of range: {proc.name} has {len(proc.frames)} frames", dataset)
+    rows = [procedure_row(p, instruments, renderer, frame, cell_width) for p in ds.procedures.values()]
+    sheet = np.concatenate(rows, axis=0)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), sheet[..., ::-1]):
+        raise TipsegError("could not write the contact sheet (a .png path?)", out)
+    return out

@@ -1,0 +1,314 @@
+"""``tipseg synth``: write a synthetic multi-procedure visual-kinematics dataset.
+
+Per procedure (a profile) the generator draws a tissue field, a robot set-up and its motion, and a
+set of kinematics errors, all from the seed and the procedure's index. Frames are rendered in frame
+*slots* (one every ``1 / frame_fps`` s); a slot whose left image shows no instrument part is left out,
+as in the paper, and the next slot is tried. Slots are rendered in small chunks by a process pool
+(both cores), the main process writes them in slot order through :class:`tipseg.data.DatasetWriter`,
+so the dataset appears at its path only once it is complete (an interrupted run leaves nothing there).
+
+Every random draw comes from ``numpy.random.default_rng([seed, procedure, stream, ...])``: the bytes
+written do not depend on the number of workers or on scheduling.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tipseg.config import SynthConfig
+from tipseg.errors import TipsegError
+from tipseg.geometry import PinholeCamera, Pose
+from tipseg.progress import track
+from tipseg.synth.profiles import ProcedureProfile, load_profiles
+
+#: Random streams per procedure (the third seed word).
+_TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT = 0, 1, 2, 3, 4
+#: First frame time (s): leaves kinematics rows before the first frame.
+T0 = 1.0
+#: Frame slots per pool task.
+CHUNK = 3
+#: Instrument part order of kinematics rows.
+PARTS = ("base", "wrist", "tip")
+
+
+def stereo_cameras(cfg: SynthConfig) -> tuple[PinholeCamera, Pose | None]:
+    """The left camera (same intrinsics on the right) and T_left_right (right camera in the left frame)."""
+    fx = (cfg.width / 2) / np.tan(np.deg2rad(cfg.fov_deg) / 2)
+    cam = PinholeCamera(fx, fx, cfg.width / 2, cfg.height / 2, cfg.width, cfg.height)
+    return cam, (Pose([cfg.baseline_mm * 1e-3, 0.0, 0.0]) if cfg.stereo else None)
+
+
+def max_slots(cfg: SynthConfig) -> int:
+    return int(np.ceil(cfg.frames_per_procedure * cfg.max_slots_factor))
+
+
+def slot_time(cfg: SynthConfig, slot: int) -> float:
+    return round(T0 + slot / cfg.frame_fps, 6)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Worker side: one procedure's world, built once per process and cached
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ProcedureJob:
+    index: int
+    profile: ProcedureProfile
+    config: SynthConfig
+
+
+class ProcedureWorld:
+    """Tissue, motion, kinematics errors and the frame renderer of one procedure."""
+
+    def __init__(self, job: ProcedureJob):
+        from tipseg.instruments import builtin_model
+        from tipseg.synth.deviation import sample_deviation
+        from tipseg.synth.frame import FrameRenderer
+        from tipseg.synth.motion import plan_motion
+        from tipseg.synth.tissue import build_tissue
+
+        cfg, p = job.config, job.profile
+        self.job = job
+        seed = lambda stream: np.random.default_rng([cfg.seed, job.index, stream])  # noqa: E731
+        self.tissue = build_tissue(p.tissue, seed(_TISSUE), cell=cfg.tissue_cell_mm * 1e-3, texel=cfg.texel_mm * 1e-3)
+        self.plan = plan_motion(p.scene, p.artefacts, self.tissue, seed(_MOTION), max_slots(cfg), 1 / cfg.frame_fps, T0)
+        self.deviation = sample_deviation(cfg.deviation, len(self.plan.arms), seed(_DEVIATION))
+        self.camera, self.T_left_right = stereo_cameras(cfg)
+        models = {a.instrument_type: builtin_model(a.instrument_type) for a in self.plan.arms}
+        self.renderer = FrameRenderer(p, self.tissue, self.plan, models, self.camera,
+                                      self.T_left_right or Pose.identity())
+
+    def render_slot(self, slot: int):
+        from tipseg.synth.frame import draw_effects
+
+        cfg = self.job.config
+        rng = np.random.default_rng([cfg.seed, self.job.index, _SLOT, slot])
+        effects = draw_effects(self.job.profile.artefacts, len(self.plan.arms), rng)
+        return self.renderer.render(slot_time(cfg, slot), effects, rng, stereo=cfg.stereo)
+
+    def kinematics_rows(self, t_end: float) -> list[tuple]:
+        """``(timestamp, arm, instrument_type, part, pose, jaw)`` rows at ``kinematics_hz`` up to ``t_end``,
+        with the deviation model applied (what a real robot would log)."""
+        from tipseg.instruments import forward_kinematics
+
+        cfg = self.job.config
+        rng = np.random.default_rng([cfg.seed, self.job.index, _KINEMATICS])
+        rows = []
+        for k in range(int(np.floor(t_end * cfg.kinematics_hz)) + 1):
+            t_row = round(k / cfg.kinematics_hz, 6)
+            t = self.deviation.source_time(t_row, rng)
+            rows.append((t_row, "camera", "endoscope", "camera", self.deviation.camera(self.plan.camera_pose(t), t), None))
+            for i, arm in enumerate(self.plan.arms):
+                q = self.deviation.joints(i, self.plan.joints(i, t))
+                poses = forward_kinematics(q, arm.rcm)
+                for part in PARTS:
+                    rows.append((t_row, arm.name, arm.instrument_type, part, poses[part], q.jaw if part == "tip" else None))
+        return rows
+
+
+_WORLDS: dict[int, ProcedureWorld] = {}
+
+
+def _world(job: ProcedureJob) -> ProcedureWorld:
+    w = _WORLDS.get(job.index)
+    if w is None or w.job != job:
+        if len(_WORLDS) >= 2:  # keep memory bounded: the two most recent procedures
+            _WORLDS.pop(next(iter(_WORLDS)))
+        w = _WORLDS[job.index] = ProcedureWorld(job)
+    return w
+
+
+def _task_slots(job: ProcedureJob, slots: list[int]):
+    w = _world(job)
+    return [(s, w.render_slot(s)) for s in slots]
+
+
+def _task_kinematics(job: ProcedureJob, t_end: float):
+    w = _world(job)
+    return w.kinematics_rows(t_end), [a.instrument_type for a in w.plan.arms]
+
+
+class _Inline:
+    """A pool stand-in that runs tasks in this process (``workers=1``)."""
+
+    class _Done:
+        def __init__(self, value):
+            self._v = value
+
+        def ready(self):
+            return True
+
+        def get(self, timeout=None):
+            return self._v
+
+    def apply_async(self, fn, args):
+        return self._Done(fn(*args))
+
+    def terminate(self):
+        pass
+
+    def close(self):
+        pass
+
+    def join(self):
+        pass
+
+
+# ---------------------------------------------------------------------------------------------------
+# Main side
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class ProcedureReport:
+    name: str
+    frames: int = 0
+    slots_tried: int = 0
+    empty_slots: int = 0
+    kinematics_rows: int = 0
+    instruments: list[str] = field(default_factory=list)
+    tip_area_px: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        return {"frames": self.frames, "slots_tried": self.slots_tried, "empty_slots_left_out": self.empty_slots,
+                "kinematics_rows": self.kinematics_rows, "instruments": self.instruments,
+                "mean_visible_tip_area_px": round(float(np.mean(self.tip_area_px)), 1) if self.tip_area_px else None}
+
+
+@dataclass
+class SynthReport:
+    root: str
+    config: dict
+    seconds: float = 0.0
+    procedures: dict[str, ProcedureReport] = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return sum(p.frames for p in self.procedures.values())
+
+    def summary(self) -> dict:
+        return {"root": self.root, "frames": self.frames, "seconds": round(self.seconds, 2),
+                "frames_per_second": round(self.frames / self.seconds, 3) if self.seconds else None,
+                "procedures": {n: p.summary() for n, p in self.procedures.items()}}
+
+
+def _instrument_types(profiles: list[ProcedureProfile]) -> dict[str, str]:
+    from tipseg.instruments import BUILTIN_MODELS
+
+    types: dict[str, str] = {}
+    for p in profiles:
+        for t in p.scene.instrument_mix:
+            if t not in BUILTIN_MODELS:
+                raise TipsegError(f"scene.instrument_mix: unknown instrument type {t!r}; built in: {list(BUILTIN_MODELS)}",
+                                  f"profile {p.name}")
+            types[t] = f"builtin:{t}"
+    return dict(sorted(types.items()))
+
+
+def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite: bool = False,
+             progress: bool | None = None) -> SynthReport:
+    """Write the dataset to ``root``; ``extra_profiles``: more profile names / YAML paths to add."""
+    from tipseg.data import DatasetWriter
+    from tipseg.provenance import provenance
+
+    profiles = load_profiles([*config.procedures, *map(str, extra_profiles)])
+    instruments = _instrument_types(profiles)
+    jobs = [ProcedureJob(i, p, config) for i, p in enumerate(profiles)]
+    report = SynthReport(str(root), config.model_dump(mode="json"))
+    meta = {"generator": "tipseg synth", "provenance": provenance(config.model_dump(mode="json"), config.seed),
+            "profiles": {p.name: p.model_dump(mode="json") for p in profiles}}
+    meta = json.loads(json.dumps(meta, default=str))  # plain types only (dataset.yaml is safe-dumped)
+    camera, T_lr = stereo_cameras(config)
+    start = time.perf_counter()
+    with DatasetWriter(root, name="synthetic", instruments=instruments, overwrite=overwrite, meta=meta) as dw:
+        writers = {j.index: dw.procedure(j.profile.name, camera, camera if T_lr else None, T_lr) for j in jobs}
+        reports = {j.index: ProcedureReport(j.profile.name) for j in jobs}
+        n_workers = min(config.workers, max(1, mp.cpu_count()))
+        pool = mp.get_context("spawn").Pool(n_workers) if n_workers > 1 else _Inline()
+        try:
+            total = config.frames_per_procedure * len(jobs)
+            for _ in track(_run(pool, n_workers, jobs, writers, reports), "synth", total=total, enabled=progress):
+                pass
+            pool.close()
+        except BaseException:
+            pool.terminate()  # an interrupt must not leave workers writing
+            raise
+        finally:
+            pool.join()
+        for j in jobs:
+            if reports[j.index].frames == 0:
+                raise TipsegError(f"no frame slot in {max_slots(config)} showed an instrument", f"procedure {j.profile.name}")
+    report.seconds = time.perf_counter() - start
+    report.procedures = {r.name: r for r in reports.values()}
+    return report
+
+
+def _run(pool, n_workers: int, jobs: list[ProcedureJob], writers, reports):
+    """Schedule slot chunks, write finished slots in order; yields once per frame written."""
+    cfg = jobs[0].config
+    want, limit = cfg.frames_per_procedure, max_slots(cfg)
+    next_slot = {j.index: 0 for j in jobs}
+    done_slots: dict[int, dict[int, object]] = {j.index: {} for j in jobs}
+    written_upto = {j.index: 0 for j in jobs}  # next slot to write
+    finished: set[int] = set()
+    tasks: deque = deque()
+    kin_tasks: dict[int, object] = {}
+    max_in_flight = 2 * n_workers + 1
+
+    def need(i: int) -> int:  # frames still wanted beyond the slots already submitted (no wasted renders)
+        return want - reports[i].frames - (next_slot[i] - written_upto[i])
+
+    def submit() -> bool:
+        for j in jobs:
+            i = j.index
+            if i in finished or next_slot[i] >= limit or need(i) <= 0:
+                continue
+            slots = list(range(next_slot[i], min(limit, next_slot[i] + min(CHUNK, need(i)))))
+            next_slot[i] = slots[-1] + 1
+            tasks.append((i, pool.apply_async(_task_slots, (j, slots))))
+            return True
+        return False
+
+    while True:
+        while len(tasks) < max_in_flight and submit():
+            pass
+        if not tasks:
+            break
+        # wait for the oldest task (results are written in slot order anyway)
+        i, res = tasks.popleft()
+        for slot, frame in res.get():
+            done_slots[i][slot] = frame
+        # write contiguous finished slots
+        while written_upto[i] in done_slots[i] and reports[i].frames < want:
+            slot = written_upto[i]
+            frame = done_slots[i].pop(slot)
+            written_upto[i] += 1
+            reports[i].slots_tried += 1
+            if frame is None:
+                reports[i].empty_slots += 1
+                continue
+            writers[i].add_frame(reports[i].frames, slot_time(cfg, slot), frame.left, frame.right, frame.labels,
+                                 frame.arms)
+            reports[i].tip_area_px.extend(_tip_areas(frame.labels, frame.arms))
+            reports[i].frames += 1
+            yield
+        if i not in finished and (reports[i].frames >= want or written_upto[i] >= limit):
+            finished.add(i)
+            done_slots[i].clear()
+            t_end = slot_time(cfg, max(written_upto[i] - 1, 0)) + 1.0
+            kin_tasks[i] = pool.apply_async(_task_kinematics, (jobs[i], t_end))
+    for i, res in kin_tasks.items():
+        rows, types = res.get()
+        for t, arm, itype, part, pose, jaw in rows:
+            writers[i].add_kinematics(t, arm, itype, part, pose, jaw)
+        reports[i].kinematics_rows = len(rows)
+        reports[i].instruments = types
+
+
+def _tip_areas(labels: np.ndarray, arms: np.ndarray) -> list[int]:
+    tip = labels == 3
+    return [int(n) for n in np.bincount(arms[tip].astype(np.int64) + 1)[1:] if n > 0]
