@@ -243,3 +243,20 @@ def bench_synth_cmd(
         for k, v in result.items():
             if k not in ("provenance", "look"):
                 typer.echo(f"{k}: {json.dumps(v)}")
+
+
+@app.command("demo")
+def demo_cmd(
+    out: str = typer.Option("demo-out", "--out", help="Folder for the demo's dataset, renders and pictures."),
+    frames: int = typer.Option(4, "--frames", min=1, help="Frames per procedure."),
+    seed: int = typer.Option(0, "--seed", min=0),
+):
+    """Generate a small synthetic dataset, validate it, render its kinematics and draw its contact sheet.
+
+    Example: tipseg demo --out demo-out
+    """
+    from tipseg.demo import run_demo
+
+    res = run_demo(out, frames, seed)
+    typer.echo("\n".join(res.summary))
+    typer.echo(f"dataset: {res.dataset}\nrendered masks ({res.frames} frames): {res.renders}\ncontact sheet: {res.sheet}")
