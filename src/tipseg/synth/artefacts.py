@@ -20,8 +20,10 @@ from tipseg.synth.scene import Hits, Surface
 
 # --- scene: a non-robotic instrument ---------------------------------------------------------------------
 def non_robotic_instrument(camera: PinholeCamera, camera_pose: Pose, tissue_height, rng: np.random.Generator
-                           ) -> list[o3d.geometry.TriangleMesh]:
-    """A 5 mm laparoscopic grasper entering from an image edge towards the field (world meshes).
+                           ) -> list[tuple[o3d.geometry.TriangleMesh, str]]:
+    """A 5 mm laparoscopic grasper entering from an image edge towards the field.
+
+    Returns ``(world mesh, material)`` pairs: an insulated (dark) shaft and two metal jaws.
 
     ``tissue_height``: callable (N, 2) -> (N,) surface heights, to keep the tool above the tissue.
     """
@@ -39,7 +41,7 @@ def non_robotic_instrument(camera: PinholeCamera, camera_pose: Pose, tissue_heig
     cam_x = camera_pose.rotation.apply([1.0, 0.0, 0.0])
     cam_y = camera_pose.rotation.apply([0.0, 1.0, 0.0])
     side = rng.choice([-1.0, 1.0])
-    direction = side * cam_x * rng.uniform(0.6, 1.0) + cam_y * rng.uniform(-0.6, 0.6) + np.array([0.0, 0.0, 0.5])
+    direction = side * cam_x * rng.uniform(0.6, 1.0) + cam_y * rng.uniform(-0.6, 0.6) + np.array([0.0, 0.0, 0.25])
     direction /= np.linalg.norm(direction)
     length = 0.25
     shaft = o3d.geometry.TriangleMesh.create_cylinder(radius=0.0025, height=length, resolution=24, split=8)
@@ -59,11 +61,11 @@ def non_robotic_instrument(camera: PinholeCamera, camera_pose: Pose, tissue_heig
     R = np.stack([x, np.cross(z, x), z], axis=1)
     R = R @ o3d.geometry.get_rotation_matrix_from_xyz([0.0, 0.0, rng.uniform(0, np.pi)])
     out = []
-    for m in [shaft, *jaws]:
+    for m, material in [(shaft, "shaft"), *((j, "metal") for j in jaws)]:
         m.rotate(R, center=[0.0, 0.0, 0.0])
         m.translate(end)
         m.compute_vertex_normals()
-        out.append(m)
+        out.append((m, material))
     return out
 
 
@@ -74,8 +76,8 @@ def blood_on_instruments(img: np.ndarray, hits: Hits, surfaces: list[Surface], a
     flat = img.reshape(-1, 3)
     sid = hits.surface.reshape(-1)
     hit_idx = np.flatnonzero(hits.hit.reshape(-1))
-    waves = rng.standard_normal((6, 3)) * 900.0  # spatial frequencies (rad/m): ~1-2 mm blobs
-    phases = rng.uniform(0, 2 * np.pi, 6)
+    waves = rng.standard_normal((12, 3)) * 700.0  # random spatial frequencies (rad/m): blobs of a few mm
+    phases = rng.uniform(0, 2 * np.pi, 12)
     cover = rng.uniform(0.25, 0.6)
     tint = np.asarray(blood_rgb, np.float32) * 1.6
     for k, s in enumerate(surfaces):
@@ -85,7 +87,7 @@ def blood_on_instruments(img: np.ndarray, hits: Hits, surfaces: list[Surface], a
         if not len(sel):
             continue
         local = s.part_pose.inverse().transform_points(hits.points[sel])
-        field = np.sin(local @ waves.T + phases).sum(axis=1) / np.sqrt(3.0)
+        field = np.sin(local @ waves.T + phases).sum(axis=1) / np.sqrt(6.0)  # ~unit std
         m = np.clip((field - (1 - 2 * cover)) * 2.0, 0.0, 1.0)[:, None].astype(np.float32)
         px = hit_idx[sel]
         flat[px] = flat[px] * (1 - m) + flat[px] * tint * m

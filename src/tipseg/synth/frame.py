@@ -16,7 +16,7 @@ from tipseg.instruments import InstrumentModel
 from tipseg.synth import artefacts
 from tipseg.synth.motion import MotionPlan
 from tipseg.synth.profiles import ProcedureProfile
-from tipseg.synth.scene import METAL, PART_LABEL, SHAFT, TISSUE, FrameScene, Hits, Surface
+from tipseg.synth.scene import METAL, PART_LABEL, SHAFT, TISSUE, FrameScene, Hits, StaticScene, Surface
 from tipseg.synth.shading import sensor, shade, vignette
 from tipseg.synth.tissue import Tissue
 
@@ -93,21 +93,19 @@ class FrameRenderer:
                  models: dict[str, InstrumentModel], camera: PinholeCamera, T_left_right: Pose | None):
         self.profile, self.tissue, self.plan, self.models = profile, tissue, plan, models
         self.camera, self.T_left_right = camera, T_left_right
-        self._tissue_surface = Surface(tissue.vertices, tissue.triangles, tissue.vertex_normals, TISSUE)
+        self._tissue = StaticScene(Surface(tissue.vertices, tissue.triangles, tissue.vertex_normals, TISSUE))
         self._directions = camera.pixel_rays().reshape(-1, 6)[:, 3:].copy()  # camera frame, cached
 
     def scene(self, t: float, effects: FrameEffects, rng: np.random.Generator) -> tuple[FrameScene, Pose]:
-        scene = FrameScene()
-        scene.add(self._tissue_surface)
+        scene = FrameScene(self._tissue)
         for i, arm in enumerate(self.plan.arms):
             poses, jaw = self.plan.part_poses(i, t)
             for s in instrument_surfaces(self.models[arm.instrument_type], poses, jaw, i):
                 scene.add(s)
         cam_pose = self.plan.camera_pose(t)
         if effects.non_robotic:
-            for m in artefacts.non_robotic_instrument(self.camera, cam_pose, self.tissue.height_at, rng):
-                v, f, n = _arrays(m)
-                scene.add(Surface(v, f, n, METAL))
+            for m, material in artefacts.non_robotic_instrument(self.camera, cam_pose, self.tissue.height_at, rng):
+                scene.add(Surface(*_arrays(m), MATERIAL_KIND[material]))  # label 0, arm -1: not labelled
         return scene, cam_pose
 
     def _image(self, hits: Hits, scene: FrameScene, t: float, effects: FrameEffects, seed: int) -> np.ndarray:

@@ -67,8 +67,8 @@ def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: Proced
     kinds = np.array([s.kind for s in surfaces], np.int8)[sid]
     d_ref = float(np.median(hits.distance)) if exposure_distance is None else exposure_distance
     E = (d_ref / np.maximum(hits.distance, 1e-3)) ** 2  # headlight fall-off, auto-exposed
-    E = np.minimum(E, 6.0) * light.exposure
-    normals = hits.normals.copy()
+    E = np.minimum(E, 3.0) * light.exposure
+    normals = hits.normals
     out = np.zeros((len(sid), 3), np.float32)
     env = np.asarray(tis_p.base_rgb if env_rgb is None else env_rgb, np.float32)
 
@@ -76,25 +76,28 @@ def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: Proced
     if len(t):
         smp = maps.sample(hits.points[t, :2])
         n = _bumped(normals[t], smp["bump_grad"])
-        ndv = np.clip(np.sum(n * hits.view[t], axis=1), 0.0, 1.0)
-        wrap = (ndv + 0.25) / 1.25  # light scattered under the surface softens the terminator
+        ndv = np.clip(np.einsum("ij,ij->i", n, hits.view[t]), 0.0, 1.0)
+        wrap = (ndv + 0.4) / 1.4  # light scattered under the surface softens the terminator
         diffuse = smp["albedo"] * (light.ambient + (1 - light.ambient) * E[t] * wrap)[:, None] * smp["cavity"][:, None]
         spec = E[t] * tis_p.gloss * (smp["wet"] * ndv**tis_p.shininess + 0.04 * ndv**8)
-        out[t] = diffuse + 1.4 * spec[:, None]
+        out[t] = diffuse + 2.2 * spec[:, None]
 
     for kind, albedo, lobes, env_w in ((METAL, METAL_ALBEDO, METAL_LOBES, 0.6), (SHAFT, SHAFT_ALBEDO, SHAFT_LOBES, 0.06)):
         m = np.flatnonzero(kinds == kind)
         if not len(m):
             continue
-        ndv = np.clip(np.sum(normals[m] * hits.view[m], axis=1), 0.0, 1.0)
+        ndv = np.clip(np.einsum("ij,ij->i", normals[m], hits.view[m]), 0.0, 1.0)
         a = albedo[None, :] * (_engraving(hits.points[m], surfaces, sid[m], 0.0)[:, None] if kind == METAL else 1.0)
         diffuse = a * (light.ambient + E[m] * ndv)[:, None]
         # metal mirrors the pink surroundings at grazing angles, the light itself near the normal
         reflect = env[None, :] * (env_w * E[m] * (1 - ndv) ** 2)[:, None]
         out[m] = diffuse + reflect + (E[m] * _lobes(ndv, lobes))[:, None]
 
+    out *= np.asarray(light.white_balance, np.float32)
+    if len(out) == H * W:
+        return out.reshape(H, W, 3)
     img[hits.hit.reshape(-1)] = out
-    return img.reshape(H, W, 3) * np.asarray(light.white_balance, np.float32)
+    return img.reshape(H, W, 3)
 
 
 def vignette(img: np.ndarray, strength: float) -> np.ndarray:

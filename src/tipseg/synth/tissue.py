@@ -110,7 +110,8 @@ def _heights(p: TissueProfile, rng: np.random.Generator, n: int, half: float):
     if p.fold_count:
         d = _fold_field(rng, n, p.fold_count, cell)
         w = 0.0025
-        h += p.fold_height_mm * 1e-3 * (np.exp(-((d / w) ** 2)) - 0.35 * np.exp(-(((d - 1.8 * w) / (0.6 * w)) ** 2)))
+        fold = np.exp(-((d / w) ** 2)) - 0.35 * np.exp(-(((d - 1.8 * w) / (0.6 * w)) ** 2))
+        h += p.fold_height_mm * 1e-3 * cv2.GaussianBlur(fold.astype(np.float32), (0, 0), 0.0012 / cell)  # no stair steps
     h -= np.median(h[r < 0.04])  # the working area sits at z ~ 0
     h += 0.05 * np.clip((r - 0.085) / 0.06, 0.0, None) ** 2  # the cavity wall
     return h.astype(np.float64), organ
@@ -185,7 +186,7 @@ def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ
 
     # fat: lobulated yellow patches, slightly raised and glistening
     fat = quantile_mask(fractal_noise(rng, (size, size), cell=12 * px, octaves=3), p.fat_fraction, softness=0.3)
-    lobules = 0.5 + 0.5 * np.abs(value_noise(rng, (size, size), 1.2 * px))
+    lobules = np.clip(0.5 + 0.5 * np.abs(value_noise(rng, (size, size), 2.0 * px)), 0.0, 1.0)
     fat_rgb = np.asarray(p.fat_rgb, np.float32) * (0.85 + 0.15 * lobules)[..., None]
     albedo = albedo * (1 - fat[..., None]) + fat_rgb * fat[..., None]
 
@@ -197,19 +198,19 @@ def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ
 
     # cavities: crevices and folds are darker (ambient occlusion from the local height deficit)
     deficit = cv2.GaussianBlur(h_tex, (0, 0), 3 * px) - h_tex
-    cavity = np.clip(1.0 - deficit / 0.003, 0.45, 1.0).astype(np.float32)
+    cavity = np.clip(1.0 - deficit / 0.005, 0.6, 1.0).astype(np.float32)
     shadow = np.asarray(p.shadow_rgb, np.float32)
-    dark = (1.0 - cavity)[..., None] / 0.55
+    dark = (1.0 - cavity)[..., None] / 0.45
     albedo = albedo * (1 - dark) + albedo * shadow * dark * 1.3
 
     # blood: pools in low places, smeared elsewhere
-    blood = quantile_mask(fractal_noise(rng, (size, size), cell=5 * px, octaves=3) + 300.0 * deficit,
-                          p.blood_fraction, softness=0.2)
+    blood = quantile_mask(fractal_noise(rng, (size, size), cell=4 * px, octaves=4) + 300.0 * deficit,
+                          p.blood_fraction, softness=0.6)
     albedo = albedo * (1 - blood[..., None]) + np.asarray(p.blood_rgb, np.float32) * blood[..., None]
 
     # wet micro-relief: bumps (~0.1 mm) break speculars into many small spots
     bump = 0.00008 * fractal_noise(rng, (size, size), cell=1.5 * px, octaves=3)
-    bump += 0.00004 * fat * lobules
+    bump += 0.00015 * fat * lobules  # fat lobules bulge and glisten
     gy, gx = np.gradient(bump, texel)
     wet = np.clip(quantile_mask(value_noise(rng, (size, size), 6 * px), p.wetness, softness=0.5) + 0.5 * blood, 0, 1.5)
     return TissueMaps(half=map_half, texel=texel, albedo=np.clip(albedo, 0, 1).astype(np.float32),

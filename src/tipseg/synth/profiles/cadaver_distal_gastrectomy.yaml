@@ -8,7 +8,7 @@ tissue:
   colour_variation: 0.08
   organ_rgb: [0.70, 0.48, 0.45]
   organ_fraction: 0.25
-  fat_rgb: [0.90, 0.78, 0.50]
+  fat_rgb: [0.88, 0.74, 0.44]
   fat_fraction: 0.30
   vessel_rgb: [0.45, 0.20, 0.22]
   vessel_density: 0.45
@@ -23,7 +23,7 @@ tissue:
   organ_height_mm: 20
   roughness_mm: 1.0
 lighting:
-  exposure: 1.05
+  exposure: 0.85
   white_balance: [1.0, 1.0, 0.95]
   vignetting: 0.28
   ambient: 0.10

@@ -8,7 +8,7 @@ tissue:
   colour_variation: 0.10
   organ_rgb: [0.45, 0.20, 0.18]
   organ_fraction: 0.45
-  fat_rgb: [0.85, 0.75, 0.52]
+  fat_rgb: [0.86, 0.72, 0.46]
   fat_fraction: 0.15
   vessel_rgb: [0.42, 0.16, 0.20]
   vessel_density: 0.6
@@ -23,7 +23,7 @@ tissue:
   organ_height_mm: 30
   roughness_mm: 0.8
 lighting:
-  exposure: 0.95
+  exposure: 1.1
   white_balance: [0.92, 1.0, 1.08]
   vignetting: 0.35
   ambient: 0.07

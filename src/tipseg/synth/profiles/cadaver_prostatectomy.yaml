@@ -8,7 +8,7 @@ tissue:
   colour_variation: 0.12
   organ_rgb: [0.66, 0.42, 0.40]
   organ_fraction: 0.35
-  fat_rgb: [0.82, 0.68, 0.45]
+  fat_rgb: [0.84, 0.68, 0.42]
   fat_fraction: 0.12
   vessel_rgb: [0.40, 0.12, 0.12]
   vessel_density: 0.7

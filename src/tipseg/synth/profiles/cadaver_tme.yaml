@@ -8,7 +8,7 @@ tissue:
   colour_variation: 0.10
   organ_rgb: [0.72, 0.45, 0.42]
   organ_fraction: 0.20
-  fat_rgb: [0.92, 0.76, 0.40]
+  fat_rgb: [0.92, 0.74, 0.40]
   fat_fraction: 0.55
   vessel_rgb: [0.48, 0.18, 0.16]
   vessel_density: 0.5

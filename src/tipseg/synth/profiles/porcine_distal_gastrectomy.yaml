@@ -3,30 +3,30 @@
 name: porcine_distal_gastrectomy
 description: Live porcine distal gastrectomy (perfused, wet, vivid pink-red, lean)
 tissue:
-  base_rgb: [0.80, 0.46, 0.49]
-  shadow_rgb: [0.45, 0.10, 0.14]
+  base_rgb: [0.74, 0.48, 0.55]
+  shadow_rgb: [0.50, 0.22, 0.26]
   colour_variation: 0.10
   organ_rgb: [0.72, 0.30, 0.33]
   organ_fraction: 0.25
-  fat_rgb: [0.88, 0.74, 0.55]
+  fat_rgb: [0.86, 0.70, 0.44]
   fat_fraction: 0.06
   vessel_rgb: [0.55, 0.08, 0.12]
   vessel_density: 1.0
   blood_rgb: [0.50, 0.04, 0.05]
-  blood_fraction: 0.03
-  gloss: 1.0
-  shininess: 180
-  wetness: 0.8
+  blood_fraction: 0.02
+  gloss: 0.85
+  shininess: 260
+  wetness: 0.6
   fold_count: 14
   fold_height_mm: 5.0
   organ_count: 3
   organ_height_mm: 22
   roughness_mm: 1.2
 lighting:
-  exposure: 1.0
+  exposure: 0.9
   white_balance: [1.0, 1.0, 1.0]
-  vignetting: 0.18
-  ambient: 0.08
+  vignetting: 0.12
+  ambient: 0.22
   noise_std: 0.012
   jpeg_quality: 88
 scene:

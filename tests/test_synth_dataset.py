@@ -1,0 +1,108 @@
+"""A generated `tiny` dataset: format, label/mask round trip, determinism, kinematics deviation."""
+
+from __future__ import annotations
+
+import filecmp
+
+import numpy as np
+import pytest
+import yaml
+
+from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
+from tipseg.data import iou, labelme_to_label_map, read_dataset, validate_dataset
+from tipseg.synth.agreement import dataset_agreement
+from tipseg.synth.generator import generate
+
+TINY = SYNTH_PRESETS["tiny"]
+
+
+def _cfg(**kw) -> SynthConfig:
+    d = TINY.model_dump()
+    for k, v in kw.items():
+        if k == "deviation_scale":
+            d["deviation"] = {**d["deviation"], "scale": v}
+        else:
+            d[k] = v
+    return load_config(SynthConfig, d)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "tiny"
+    report = generate(root, _cfg(workers=1), progress=False)
+    return root, report
+
+
+def test_format_reads_back_and_validates(tiny):
+    root, report = tiny
+    ds = read_dataset(root)
+    assert list(ds.procedures) == sorted(TINY.procedures)
+    assert report.frames == TINY.frames_per_procedure * len(TINY.procedures)
+    assert all(v.startswith("builtin:") for v in ds.instruments.values())
+    assert validate_dataset(root).ok
+    for proc in ds.procedures.values():
+        assert len(proc.frames) == TINY.frames_per_procedure
+        assert proc.camera_right is not None and proc.T_left_right is not None
+        assert abs(proc.T_left_right[0, 3] - TINY.baseline_mm * 1e-3) < 1e-12  # right camera 4.5 mm along +x
+        times = np.array([f.timestamp_s for f in proc.frames])
+        gaps = np.diff(times)
+        assert np.all(np.abs(gaps / 2.0 - np.round(gaps / 2.0)) < 1e-6) and np.all(gaps >= 2.0)  # 0.5 fps slots
+        fr = proc.load_frame(0)
+        assert fr.left.shape == (TINY.height, TINY.width, 3) and fr.right.shape == fr.left.shape
+        assert not np.array_equal(fr.left, fr.right)  # a real second eye
+        kin = fr.kinematics
+        assert set(kin.arms) >= {"psm1", "psm2"} and all(a.jaw is not None for a in kin.arms.values())
+        assert abs(kin.timestamp_s - fr.timestamp_s) <= 0.1 + 1e-9  # 5 Hz rows
+        lo, hi = proc.kinematics.time_range
+        assert lo == 0.0 and hi >= times[-1]
+
+
+def test_labels_and_masks_agree_and_every_frame_shows_an_instrument(tiny):
+    root, _ = tiny
+    ds = read_dataset(root)
+    for proc in ds.procedures.values():
+        cam = proc.camera_left
+        for i, rec in enumerate(proc.frames):
+            exact, arms = proc.load_mask(i)
+            assert (exact > 0).any()
+            labels, inst = labelme_to_label_map(rec.label, cam.height, cam.width)
+            for k in (1, 2, 3):
+                if (exact == k).sum() > 30:  # polygons of tiny regions are coarse
+                    assert iou(labels == k, exact == k) > 0.8, (proc.name, i, k)
+            both = (labels > 0) & (exact > 0)
+            assert np.mean(inst[both] == arms[both]) > 0.97
+
+
+def test_same_seed_same_bytes_any_workers_other_seed_differs(tiny, tmp_path):
+    root, _ = tiny
+    again = tmp_path / "again"
+    generate(again, _cfg(workers=2), progress=False)
+    cmp = filecmp.dircmp(root, again)
+
+    def differing(c):
+        out = list(c.diff_files) + c.left_only + c.right_only
+        for sub in c.subdirs.values():
+            out += differing(sub)
+        return out
+
+    assert differing(cmp) == ["dataset.yaml"]  # only the provenance (time, commit, workers) differs
+    a, b = (yaml.safe_load((r / "dataset.yaml").read_text()) for r in (root, again))
+    a["meta"].pop("provenance"), b["meta"].pop("provenance")
+    assert a == b
+    other = tmp_path / "other"
+    generate(other, _cfg(workers=1, seed=1, procedures=("cadaver_tme",), frames_per_procedure=1), progress=False)
+    assert not filecmp.cmp(root / "cadaver_tme/left/000000.png", other / "cadaver_tme/left/000000.png", shallow=False)
+
+
+def test_deviation_shifts_rendered_masks_and_scale_zero_removes_it(tiny, tmp_path):
+    root, _ = tiny
+    exact = tmp_path / "exact"
+    generate(exact, _cfg(workers=1, deviation_scale=0.0), progress=False)
+    deviated = dataset_agreement(root)
+    perfect = dataset_agreement(exact)
+    for name in deviated:
+        assert perfect[name]["tip_iou_mean"] > 0.8  # only the renderer's decimation differs
+        assert deviated[name]["tip_iou_mean"] < perfect[name]["tip_iou_mean"] - 0.2
+        assert deviated[name]["tip_offset_px_median"] > 2 * (perfect[name]["tip_offset_px_median"] or 0.0) + 2
+    # scale 0 changes only the kinematics, not the images
+    assert filecmp.cmp(root / "cadaver_tme/left/000001.png", exact / "cadaver_tme/left/000001.png", shallow=False)

@@ -1,0 +1,124 @@
+"""Building blocks of the generator: noise, tissue, motion, deviation, ray cast, statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tipseg.config import DeviationConfig
+from tipseg.geometry import PinholeCamera, Pose, look_at
+from tipseg.instruments import PSMJoints, builtin_model, forward_kinematics
+from tipseg.synth.deviation import sample_deviation
+from tipseg.synth.frame import instrument_surfaces
+from tipseg.synth.motion import event_weight, plan_motion, shaft_angles
+from tipseg.synth.noise import SmoothSignal, quantile_mask, value_noise
+from tipseg.synth.profiles import load_profile
+from tipseg.synth.scene import TISSUE, FrameScene, StaticScene, Surface
+from tipseg.synth.stats import frame_statistics
+from tipseg.synth.tissue import build_tissue
+
+PORCINE = load_profile("porcine_distal_gastrectomy")
+
+
+@pytest.fixture(scope="module")
+def tissue():
+    return build_tissue(PORCINE.tissue, np.random.default_rng(0), cell=0.002, texel=0.0005)
+
+
+def test_noise_is_seeded_and_scaled():
+    a = value_noise(np.random.default_rng(1), (64, 80), 8.0)
+    b = value_noise(np.random.default_rng(1), (64, 80), 8.0)
+    assert a.shape == (64, 80) and np.array_equal(a, b) and abs(a.std() - 1) < 1e-3
+    m = quantile_mask(a, 0.3, softness=1e-6)
+    assert abs(m.mean() - 0.3) < 0.02
+    s = SmoothSignal.random(np.random.default_rng(2), 0.5, 0.1, 1.0, terms=6)
+    assert abs(np.std(s(np.linspace(0, 500, 20001))) - 0.5) < 0.1
+
+
+def test_tissue_height_matches_mesh(tissue):
+    v = tissue.vertices[::97]
+    assert np.allclose(tissue.height_at(v[:, :2]), v[:, 2], atol=1e-6)
+    assert np.allclose(np.linalg.norm(tissue.vertex_normals, axis=1), 1, atol=1e-5)
+    centre = tissue.height_at(np.zeros((1, 2)))[0]
+    rim = tissue.height_at(np.array([[0.14, 0.0]]))[0]
+    assert abs(centre) < 0.03 and rim > centre + 0.02  # a working area at z ~ 0 inside a cavity wall
+    smp = tissue.maps.sample(np.array([[0.0, 0.0], [0.5, 0.5]]))  # outside the maps: mirrored, finite
+    assert np.isfinite(smp["albedo"]).all() and smp["albedo"].shape == (2, 3)
+
+
+def test_shaft_angles_point_the_shaft_at_the_target():
+    rcm = look_at((0.1, -0.05, 0.1), (0.0, 0.0, 0.0), up=(0, 0, 1))
+    target = np.array([0.02, 0.015, 0.004])
+    yaw, pitch = shaft_angles(rcm, target)
+    base = forward_kinematics(PSMJoints(yaw=yaw, pitch=pitch, insertion=0.1), rcm)["base"]
+    shaft = base.rotation.apply([0, 0, 1])
+    to_target = (target - rcm.position) / np.linalg.norm(target - rcm.position)
+    assert np.dot(shaft, to_target) > 1 - 1e-9
+
+
+def test_motion_keeps_jaws_on_or_above_tissue_except_in_occlusion(tissue):
+    plan = plan_motion(PORCINE.scene, PORCINE.artefacts.model_copy(update={"occlusion": 0.0}), tissue,
+                       np.random.default_rng(3), slots=20, frame_period=2.0, t0=1.0)
+    for t in np.linspace(0, 40, 41):
+        for i in range(len(plan.arms)):
+            poses, jaw = plan.part_poses(i, t)
+            tip = poses["tip"].transform_points([[0, 0, 0.011], [0, 0, 0]])
+            assert np.all(tip[:, 2] >= tissue.height_at(tip[:, :2]) - 1e-3)
+    # events ramp smoothly between 0 and 1
+    w = event_weight(np.array([0.0, 0.5, 0.9, 2.0]), np.array([0.0]))
+    assert w[0] == 1.0 and w[-1] == 0.0 and 0 < w[2] < 1
+
+
+def test_deviation_scale_zero_is_exact_and_one_is_in_range():
+    cfg = DeviationConfig()
+    exact = sample_deviation(cfg.model_copy(update={"scale": 0.0}), 2, np.random.default_rng(0))
+    cam = Pose((0.01, 0.02, 0.08), np.array([0.1, 0.2, 0.3, 0.9]) / np.linalg.norm([0.1, 0.2, 0.3, 0.9]))
+    dt, dr = exact.camera(cam, 12.0).distance_to(cam)
+    q = PSMJoints(0.1, -0.1, 0.12, 0.3, 0.4, -0.2, 0.5)
+    assert dt < 1e-12 and dr < 1e-9 and exact.joints(1, q) == q
+    assert exact.source_time(3.0, np.random.default_rng(1)) == 3.0
+    dev = sample_deviation(cfg, 2, np.random.default_rng(0))
+    angle = np.rad2deg(dev.hand_eye.rotation.magnitude())
+    shift = np.linalg.norm(dev.hand_eye.position) * 1e3
+    assert 1.0 <= angle <= 3.0 and 2.0 <= shift <= 8.0
+    assert 0.02 <= dev.latency_s <= 0.08
+    lags = [3.0 - dev.source_time(3.0, rng) for rng in [np.random.default_rng(k) for k in range(200)]]
+    assert abs(np.mean(lags) - dev.latency_s) < 0.003 and 0.005 < np.std(lags) < 0.015
+
+
+def _tiny_scene(tissue):
+    cam = PinholeCamera(120.0, 120.0, 80.0, 60.0, 160, 120)
+    pose = look_at((0.0, -0.03, 0.07), (0.0, 0.0, 0.0), up=(0, 1, 0))
+    model = builtin_model("large_needle_driver")
+    rcm = look_at((0.09, -0.04, 0.09), (0.0, 0.0, 0.01), up=(0, 0, 1))
+    poses = forward_kinematics(PSMJoints(insertion=0.12, jaw=0.5), rcm)
+    scene = FrameScene(StaticScene(Surface(tissue.vertices, tissue.triangles, tissue.vertex_normals, TISSUE)))
+    for s in instrument_surfaces(model, poses, 0.5, arm=0):
+        scene.add(s)
+    return cam, pose, scene
+
+
+def test_culled_cast_equals_full_cast_and_tissue_occludes(tissue, monkeypatch):
+    cam, pose, scene = _tiny_scene(tissue)
+    a = scene.cast(cam, pose)
+    assert (a.labels == 3).any() and (a.labels == 1).any() and set(np.unique(a.arms)) == {-1, 0}
+    monkeypatch.setattr(FrameScene, "_dynamic_pixels", lambda self, c, p: None)
+    b = scene.cast(cam, pose)
+    assert np.array_equal(a.labels, b.labels) and np.array_equal(a.surface, b.surface)
+    # normals face the camera and are unit
+    assert np.all(np.einsum("ij,ij->i", a.normals, a.view) >= -1e-6)
+    assert np.allclose(np.linalg.norm(a.normals, axis=1), 1, atol=1e-4)
+
+
+def test_frame_statistics_on_a_known_image():
+    rgb = np.zeros((60, 90, 3), np.uint8)
+    rgb[...] = (122, 72, 78)
+    rgb[:10, :10] = 255  # a white (specular) corner patch in the tissue
+    labels = np.zeros((60, 90), np.uint8)
+    labels[30:40, 40:50] = 3
+    arms = np.where(labels > 0, 0, -1)
+    s = frame_statistics(rgb, labels, arms)
+    assert s["tip_area_px"] == [100] and abs(s["share"]["tip"] - 100 / 5400) < 1e-9
+    assert 0 < s["specular_share"]["tissue"] < 0.03 and s["specular_share"]["tip"] == 0.0
+    assert abs(s["tissue_hue_deg"] - 353) < 3
+    assert s["value_corners"] > s["value_centre"]  # the white patch sits in a corner
