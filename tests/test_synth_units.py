@@ -80,7 +80,9 @@ def test_deviation_scale_zero_is_exact_and_one_is_in_range():
     dev = sample_deviation(cfg, 2, np.random.default_rng(0))
     angle = np.rad2deg(dev.hand_eye.rotation.magnitude())
     shift = np.linalg.norm(dev.hand_eye.position) * 1e3
-    assert 1.0 <= angle <= 3.0 and 2.0 <= shift <= 8.0
+    assert 0.5 <= angle <= 2.0 and 2.0 <= shift <= 8.0
+    axial = abs(dev.hand_eye.position[2]) * 1e3
+    assert axial / shift > 0.85  # mostly along the optical axis
     assert 0.02 <= dev.latency_s <= 0.08
     lags = [3.0 - dev.source_time(3.0, rng) for rng in [np.random.default_rng(k) for k in range(200)]]
     assert abs(np.mean(lags) - dev.latency_s) < 0.003 and 0.005 < np.std(lags) < 0.015

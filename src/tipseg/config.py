@@ -207,9 +207,11 @@ class DeviationConfig(StrictModel):
     """
 
     scale: float = Field(1.0, ge=0.0, le=10.0)
-    hand_eye_rotation_deg: tuple[float, float] = (1.0, 3.0)
+    # 0.5-2 degrees rather than the issue's 1-3: with 1-3 the rendered tips landed 30-75 px (median per
+    # procedure, 1280x960) from the labels, above the 10-60 px target; with 0.5-2, 21-58 px.
+    hand_eye_rotation_deg: tuple[float, float] = (0.5, 2.0)
     hand_eye_translation_mm: tuple[float, float] = (2.0, 8.0)
-    hand_eye_axial_share: float = Field(0.85, ge=0.0, le=1.0)
+    hand_eye_axial_share: float = Field(0.9, ge=0.0, le=1.0)
     drift_rotation_deg: float = Field(0.4, ge=0.0, le=10.0)
     drift_translation_mm: float = Field(0.8, ge=0.0, le=20.0)
     outer_error_deg: float = Field(0.3, ge=0.0, le=10.0)

@@ -2,7 +2,8 @@
 
 One row per procedure: the left image, the labels over it, and the mask rendered from the logged
 kinematics over it (with the labels' outlines in white, so the kinematics' offset shows). The frame
-shown per procedure is the one with the largest labelled tip among a few evenly spaced candidates,
+shown per procedure is the one with the most visible tips and a median tip area among a few evenly
+spaced candidates,
 unless an index is given. Colours are the renderer's (:func:`tipseg.render.colour_labels`).
 """
 
@@ -19,23 +20,27 @@ CANDIDATES = 12
 
 
 def _pick_frame(proc) -> int:
+    """A typical frame: most arms with a visible tip, then the tip area closest to the median."""
     n = len(proc.frames)
-    best, best_area = 0, -1
+    cands = []
     for i in sorted(set(np.linspace(0, n - 1, min(n, CANDIDATES)).round().astype(int).tolist())):
         m = proc.load_mask(i)
         if m is None:
             return n // 2
-        area = int((m[0] == 3).sum())
-        if area > best_area:
-            best, best_area = i, area
-    return best
+        labels, arms = m
+        tip = labels == 3
+        n_tips = len(np.unique(arms[tip])) if arms is not None else int(tip.any())
+        cands.append((i, n_tips, int(tip.sum())))
+    median = float(np.median([a for _, _, a in cands]))
+    return min(cands, key=lambda c: (-c[1], abs(c[2] - median)))[0]
 
 
 def _caption(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
-    scale = max(0.4, img.shape[1] / 900)
-    cv2.putText(out, text, (8, int(24 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, text, (8, int(24 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    scale = max(0.4, img.shape[1] / 1100)
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    out[: h + base + 8, : w + 12] = (out[: h + base + 8, : w + 12] * 0.35).astype(np.uint8)
+    cv2.putText(out, text, (6, h + 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 

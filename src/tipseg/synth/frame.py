@@ -120,7 +120,7 @@ class FrameRenderer:
         close = self.plan.close_focus(t)
         if close > 0.05:
             focus = float(self.plan.camera.distance(t))  # the endoscope stays focused at its working distance
-            img = artefacts.defocus(img, hits.depth, focus, self.camera.fx, aperture_m=0.0015 * close)
+            img = artefacts.defocus(img, hits.depth, focus, self.camera.fx, aperture_m=0.0008 * close)
         if effects.motion_blur:
             mask = (hits.arms >= 0) if effects.motion_blur_instruments_only else None
             img = artefacts.motion_blur(img, rng, effects.motion_blur * self.camera.width, mask)
