@@ -44,8 +44,8 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
 
     Inference: batch 1 at the preset's input size, ``torch.inference_mode``, channels-last, attention
     through SDPA. For every preset except ``paper`` also the training-step time at the preset's batch
-    size (forward, L_seg + L_nc + L_ds, backward, AdamW) and the fold arithmetic
-    ``epochs * ceil(160 / batch_size) * step_s``.
+    size (forward, L_seg + L_nc + L_ds, backward, AdamW; ``step_s`` channels-last,
+    ``step_s_contiguous`` without) and the fold arithmetic ``epochs * ceil(160 / batch_size) * step_s``.
     """
     import torch
 
@@ -86,19 +86,19 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
     }
 
 
-def _bench_train_step(cfg, seed: int, steps: int) -> dict:
+def _train_step_ms(cfg, seed: int, steps: int, memory_format) -> list[float]:
+    """Wall times of training steps (forward, all losses, backward, AdamW) on one fixed random batch."""
     import torch
 
     from tipseg.losses import VKGLLoss
     from tipseg.models import build_model
 
     torch.manual_seed(seed)
-    cl = torch.channels_last
     b, s = cfg.batch_size, cfg.input_size
-    model = build_model(cfg).train().to(memory_format=cl)
+    model = build_model(cfg).train().to(memory_format=memory_format)
     loss_fn = VKGLLoss(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    image = torch.randn(b, 3, s, s).contiguous(memory_format=cl)
+    image = torch.randn(b, 3, s, s).contiguous(memory_format=memory_format)
     render = torch.randint(0, 4, (b, s, s))
     target = torch.randint(0, 4, (b, s, s))
 
@@ -107,14 +107,22 @@ def _bench_train_step(cfg, seed: int, steps: int) -> dict:
         loss_fn(model(image, render), target, render).total.backward()
         opt.step()
 
-    times = _times_ms(step, 2, steps)
+    return _times_ms(step, 2, steps)
+
+
+def _bench_train_step(cfg, seed: int, steps: int) -> dict:
+    import torch
+
+    times = _train_step_ms(cfg, seed, steps, torch.channels_last)
+    contiguous = _train_step_ms(cfg, seed, max(3, steps // 2), torch.contiguous_format)
     step_s = statistics.median(times) / 1000.0
-    steps_per_epoch = math.ceil(FOLD_TRAIN_FRAMES / b)
+    steps_per_epoch = math.ceil(FOLD_TRAIN_FRAMES / cfg.batch_size)
     return {
-        "batch_size": b,
+        "batch_size": cfg.batch_size,
         "runs": steps,
         "step_s": round(step_s, 3),
         "step_s_min": round(min(times) / 1000.0, 3),
+        "step_s_contiguous": round(statistics.median(contiguous) / 1000.0, 3),
         "epochs": cfg.epochs,
         "steps_per_epoch": steps_per_epoch,
         "fold_train_s_estimate": round(cfg.epochs * steps_per_epoch * step_s, 1),
