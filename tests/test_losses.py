@@ -42,7 +42,9 @@ def test_contrastive_loss_matches_the_equation_on_an_asymmetric_batch():
     h_img, h_kin = torch.randn(2, 3, 5, generator=g), torch.randn(2, 3, 5, generator=g)
     got = node_contrastive_loss(h_img, h_kin, tau=0.7, normalize=False).item()
     assert got == pytest.approx(_loop_reference(h_img, h_kin, 0.7), rel=1e-5)
-    unit = lambda x: x / x.norm(dim=-1, keepdim=True)  # noqa: E731
+    def unit(x):
+        return x / x.norm(dim=-1, keepdim=True)
+
     got = node_contrastive_loss(h_img, h_kin, tau=0.1).item()
     assert got == pytest.approx(_loop_reference(unit(h_img), unit(h_kin), 0.1), rel=1e-5)
     # normalize=True ignores the node norms; raw dot products do not.

@@ -67,7 +67,7 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
         for key, model in (("vkgl", build_model(cfg)), ("unet_resnet34", UnetBaseline("resnet34"))):
             model = model.eval().to(memory_format=cl)
             with torch.inference_mode():
-                times = _times_ms(lambda m=model: m(image, render), warmup, runs)
+                times = _times_ms(lambda m=model, x=image, r=render: m(x, r), warmup, runs)
             entry[key] = {
                 "params_m": round(count_parameters(model) / 1e6, 3),
                 "latency_ms": round(statistics.median(times), 1),

@@ -54,7 +54,7 @@ class PartGraph(nn.Module):
         self.ds_head = nn.Conv2d(channels, NUM_PARTS, kernel_size=1, groups=NUM_PARTS)
 
     def forward(self, f: torch.Tensor) -> PartGraphOutput:
-        b, c, h, w = f.shape
+        b, c = f.shape[:2]
         nodes = f.mean(dim=(2, 3)).reshape(b * NUM_PARTS, self.node_dim)  # partition v = channels [vD, (v+1)D)
         edge_index = batched_edge_index(self.edge_index, b)
         for k, conv in enumerate(self.convs):
