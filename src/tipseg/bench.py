@@ -190,7 +190,8 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
     ``agreement``: per procedure, the mean IoU between the tip mask rendered from the logged
     (deviated) kinematics with the paper's renderer settings and the labelled tip mask, the tip centroid
     offset in pixels, and the mean visible tip area (px). ``look``: the reference-figure statistics
-    (tissue colour, speculars, vignetting, class shares) per procedure.
+    (tissue colour, speculars, vignetting, class shares) per procedure. ``domain_shift``: instrument IoU
+    of a per-pixel colour classifier in-domain vs on a held-out procedure (leave-one-procedure-out).
     """
     import tempfile
     from pathlib import Path
@@ -198,6 +199,7 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
     from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config, preset
     from tipseg.provenance import provenance
     from tipseg.synth.agreement import dataset_agreement
+    from tipseg.synth.domain_shift import leave_one_procedure_out
     from tipseg.synth.generator import generate
     from tipseg.synth.stats import dataset_statistics
 
@@ -222,6 +224,7 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
         result["tip_offset_px_median_mean"] = round(sum(offsets) / len(offsets), 1) if offsets else None
         result["agreement"] = agreement
         result["look"] = dataset_statistics(root, look_frames)
+        result["domain_shift"] = leave_one_procedure_out(root)
     result["load_avg_1m_start"] = load_start
     result["provenance"] = provenance(cfg.model_dump(mode="json"), seed)
     return result

@@ -207,8 +207,9 @@ class DeviationConfig(StrictModel):
     """
 
     scale: float = Field(1.0, ge=0.0, le=10.0)
-    # 0.5-2 degrees rather than the issue's 1-3: with 1-3 the rendered tips landed 30-75 px (median per
-    # procedure, 1280x960) from the labels, above the 10-60 px target; with 0.5-2, 21-58 px.
+    # 0.5-2 degrees rather than the issue's 1-3: with 1-3 the rendered tips landed 35-90 px (median per
+    # procedure, small preset scaled to 1280x960) from the labels, above the 10-60 px target; with
+    # 0.5-2, 29-75 px (docs/synthetic-data.md).
     hand_eye_rotation_deg: tuple[float, float] = (0.5, 2.0)
     hand_eye_translation_mm: tuple[float, float] = (2.0, 8.0)
     hand_eye_axial_share: float = Field(0.9, ge=0.0, le=1.0)

@@ -13,6 +13,8 @@ import numpy as np
 from tipseg.data import iou
 
 TIP = 3
+#: The paper's image size; figures of smaller datasets are also given scaled to it.
+REF_SIZE = (1280, 960)
 
 
 def _centroid(mask: np.ndarray):
@@ -58,11 +60,17 @@ def dataset_agreement(dataset, frames_per_procedure: int | None = None, render_c
                 ious.append(a["tip_iou"])
             offsets += a["tip_offset_px"]
             areas += a["tip_area_px"]
+        cam = proc.camera_left
+        area_to_ref, px_to_ref = (REF_SIZE[0] * REF_SIZE[1]) / (cam.width * cam.height), REF_SIZE[0] / cam.width
         out[name] = {
             "frames": len(set(int(k) for k in idx)),
+            "image_size": [cam.width, cam.height],
             "tip_iou_mean": round(float(np.mean(ious)), 4) if ious else None,
             "tip_offset_px_median": round(float(np.median(offsets)), 1) if offsets else None,
             "tip_offset_px_mean": round(float(np.mean(offsets)), 1) if offsets else None,
             "visible_tip_area_px_mean": round(float(np.mean(areas)), 1) if areas else None,
+            # the same figures scaled to a 1280x960 image (the paper's size), for datasets made smaller
+            "tip_offset_px_median_at_1280x960": round(float(np.median(offsets)) * px_to_ref, 1) if offsets else None,
+            "visible_tip_area_px_mean_at_1280x960": round(float(np.mean(areas)) * area_to_ref, 1) if areas else None,
         }
     return out

@@ -2,9 +2,8 @@
 
 One row per procedure: the left image, the labels over it, and the mask rendered from the logged
 kinematics over it (with the labels' outlines in white, so the kinematics' offset shows). The frame
-shown per procedure is the one with the most visible tips and a median tip area among a few evenly
-spaced candidates,
-unless an index is given. Colours are the renderer's (:func:`tipseg.render.colour_labels`).
+shown per procedure is a typical one among a few evenly spaced candidates (most visible tips, sharp,
+median tip area), unless an index is given. Colours are the renderer's (:func:`tipseg.render.colour_labels`).
 """
 
 from __future__ import annotations
@@ -20,7 +19,8 @@ CANDIDATES = 12
 
 
 def _pick_frame(proc) -> int:
-    """A typical frame: most arms with a visible tip, then the tip area closest to the median."""
+    """A typical frame: most arms with a visible tip, sharp (not motion-blurred or defocused), then the
+    tip area closest to the median."""
     n = len(proc.frames)
     cands = []
     for i in sorted(set(np.linspace(0, n - 1, min(n, CANDIDATES)).round().astype(int).tolist())):
@@ -30,9 +30,11 @@ def _pick_frame(proc) -> int:
         labels, arms = m
         tip = labels == 3
         n_tips = len(np.unique(arms[tip])) if arms is not None else int(tip.any())
-        cands.append((i, n_tips, int(tip.sum())))
-    median = float(np.median([a for _, _, a in cands]))
-    return min(cands, key=lambda c: (-c[1], abs(c[2] - median)))[0]
+        gray = cv2.cvtColor(proc.load_frame(i, load_right=False, load_labels=False).left, cv2.COLOR_RGB2GRAY)
+        cands.append((i, n_tips, int(tip.sum()), float(cv2.Laplacian(gray, cv2.CV_32F).var())))
+    median_area = float(np.median([c[2] for c in cands]))
+    median_sharp = float(np.median([c[3] for c in cands]))
+    return min(cands, key=lambda c: (-c[1], c[3] < median_sharp, abs(c[2] - median_area)))[0]
 
 
 def _caption(img: np.ndarray, text: str) -> np.ndarray:
@@ -80,6 +82,6 @@ def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width
     sheet = np.concatenate(rows, axis=0)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), sheet[..., ::-1]):
+    if not cv2.imwrite(str(out), sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise TipsegError("could not write the contact sheet (a .png path?)", out)
     return out
