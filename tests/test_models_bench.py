@@ -36,3 +36,13 @@ def test_bench_model_cli_prints_one_json_object_and_rejects_unknown_presets(tmp_
     assert printed["benchmark"] == "model" and json.loads(out.read_text())["presets"].keys() == {"tiny"}
     res = runner.invoke(app, ["bench", "model", "--preset", "huge"])
     assert res.exit_code != 0 and "unknown model preset 'huge'" in str(res.exception)
+
+
+def test_simulated_fold_runs_every_epoch_and_the_test_frames():
+    from tipseg.bench import _simulated_fold
+
+    cfg = MODEL_PRESETS["tiny"].model_copy(update={"epochs": 2, "batch_size": 40})
+    fold = _simulated_fold(cfg, seed=0, test_frames=8)
+    assert fold["epochs"] == 2 and len(fold["elapsed_s_after_epoch"]) == 2
+    assert fold["elapsed_s_after_epoch"][0] <= fold["elapsed_s_after_epoch"][1] <= fold["train_s"] + 0.1
+    assert fold["test_frames"] == 8 and fold["test_s"] >= 0

@@ -39,13 +39,17 @@ FOLD_TRAIN_FRAMES = 160
 """Training frames of one leave-one-procedure-out fold of the ``small`` synthetic set (4 x 40)."""
 
 
-def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, train_steps: int = 10) -> dict:
+def bench_model(
+    presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, train_steps: int = 10, fold: bool = False
+) -> dict:
     """Parameters and per-frame inference latency of VKGL (both branches) and smp U-Net (resnet34).
 
     Inference: batch 1 at the preset's input size, ``torch.inference_mode``, channels-last, attention
     through SDPA. For every preset except ``paper`` also the training-step time at the preset's batch
     size (forward, L_seg + L_nc + L_ds, backward, AdamW; ``step_s`` channels-last,
     ``step_s_contiguous`` without) and the fold arithmetic ``epochs * ceil(160 / batch_size) * step_s``.
+    ``fold=True`` also times a whole simulated fold (``fold`` entry): ``epochs`` epochs over 160 random
+    frames in shuffled batches, then inference on 40 held-out frames, with the real losses.
     """
     import torch
 
@@ -77,6 +81,8 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
         entry["latency_ratio_vkgl_over_unet"] = round(entry["vkgl"]["latency_ms"] / entry["unet_resnet34"]["latency_ms"], 2)
         if name != "paper":
             entry["train"] = _bench_train_step(cfg, seed, train_steps)
+            if fold:
+                entry["fold"] = _simulated_fold(cfg, seed)
         results[name] = entry
     return {
         "benchmark": "model",
@@ -86,28 +92,74 @@ def bench_model(presets: tuple[str, ...] = ("paper", "cpu"), seed: int = 0, trai
     }
 
 
-def _train_step_ms(cfg, seed: int, steps: int, memory_format) -> list[float]:
-    """Wall times of training steps (forward, all losses, backward, AdamW) on one fixed random batch."""
+def _trainer(cfg, seed: int, memory_format) -> tuple[Callable, Callable]:
+    """(train_step(image, render, target), predict(image, render)) of a fresh VKGL with AdamW."""
     import torch
 
     from tipseg.losses import VKGLLoss
     from tipseg.models import build_model
 
     torch.manual_seed(seed)
-    b, s = cfg.batch_size, cfg.input_size
-    model = build_model(cfg).train().to(memory_format=memory_format)
+    model = build_model(cfg).to(memory_format=memory_format)
     loss_fn = VKGLLoss(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    image = torch.randn(b, 3, s, s).contiguous(memory_format=memory_format)
-    render = torch.randint(0, 4, (b, s, s))
-    target = torch.randint(0, 4, (b, s, s))
 
-    def step():
+    def train_step(image, render, target):
+        model.train()
         opt.zero_grad(set_to_none=True)
-        loss_fn(model(image, render), target, render).total.backward()
+        loss_fn(model(image.contiguous(memory_format=memory_format), render), target, render).total.backward()
         opt.step()
 
-    return _times_ms(step, 2, steps)
+    def predict(image, render):
+        model.eval()
+        with torch.inference_mode():
+            return model(image.contiguous(memory_format=memory_format), render).logits
+
+    return train_step, predict
+
+
+def _random_frames(n: int, size: int, seed: int):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, 3, size, size, generator=g), torch.randint(0, 4, (n, size, size), generator=g),
+            torch.randint(0, 4, (n, size, size), generator=g))
+
+
+def _train_step_ms(cfg, seed: int, steps: int, memory_format) -> list[float]:
+    """Wall times of training steps (forward, all losses, backward, AdamW) on one fixed random batch."""
+    train_step, _ = _trainer(cfg, seed, memory_format)
+    batch = _random_frames(cfg.batch_size, cfg.input_size, seed)
+    return _times_ms(lambda: train_step(*batch), 2, steps)
+
+
+def _simulated_fold(cfg, seed: int, test_frames: int = 40) -> dict:
+    """Wall time of one fold: ``cfg.epochs`` shuffled epochs over 160 random frames, then ``test_frames``."""
+    import torch
+
+    train_step, predict = _trainer(cfg, seed, torch.channels_last)
+    images, renders, targets = _random_frames(FOLD_TRAIN_FRAMES, cfg.input_size, seed)
+    g = torch.Generator().manual_seed(seed)
+    epoch_s, t0 = [], time.perf_counter()
+    for _ in range(cfg.epochs):
+        order = torch.randperm(FOLD_TRAIN_FRAMES, generator=g)
+        for i in range(0, FOLD_TRAIN_FRAMES, cfg.batch_size):
+            idx = order[i : i + cfg.batch_size]
+            train_step(images[idx], renders[idx], targets[idx])
+        epoch_s.append(round(time.perf_counter() - t0, 1))
+    train_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    for i in range(0, test_frames, cfg.batch_size):
+        predict(images[i : i + cfg.batch_size], renders[i : i + cfg.batch_size])
+    return {
+        "train_frames": FOLD_TRAIN_FRAMES,
+        "epochs": cfg.epochs,
+        "train_s": round(train_s, 1),
+        "elapsed_s_after_epoch": epoch_s,
+        "test_frames": test_frames,
+        "test_s": round(time.perf_counter() - t1, 1),
+        "load_avg_1m_end": round(os.getloadavg()[0], 2),
+    }
 
 
 def _bench_train_step(cfg, seed: int, steps: int) -> dict:

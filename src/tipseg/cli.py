@@ -119,9 +119,10 @@ def bench_render_cmd(
 @bench_app.command("model")
 def bench_model_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    preset_names: list[str] = typer.Option(["paper", "cpu"], "--preset", "-p", help="Model preset (repeatable)."),
+    preset_names: list[str] = typer.Option(None, "--preset", "-p", help="Model preset (repeatable; default paper, cpu)."),
     out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
     seed: int = typer.Option(0, help="Seed of the random weights and inputs."),
+    fold: bool = typer.Option(False, "--fold", help="Also time a whole simulated LOPO fold (minutes)."),
 ):
     """Parameters and per-frame latency of VKGL (both branches) vs smp U-Net, plus training-step time.
 
@@ -132,9 +133,10 @@ def bench_model_cmd(
     from tipseg.bench import bench_model
     from tipseg.config import MODEL_PRESETS, preset
 
-    for name in preset_names:
+    names = tuple(preset_names or ("paper", "cpu"))
+    for name in names:
         preset(MODEL_PRESETS, name, "model preset")  # unknown names fail before the slow part
-    result = bench_model(tuple(preset_names), seed=seed)
+    result = bench_model(names, seed=seed, fold=fold)
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(result, indent=2) + "\n")
