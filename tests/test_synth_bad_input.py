@@ -29,7 +29,7 @@ def _one(**kw) -> SynthConfig:
 
 
 def _run(*args, **kw):
-    return subprocess.run([*TIPSEG, *args], capture_output=True, text=True, timeout=300, **kw)
+    return subprocess.run([*TIPSEG, *args], capture_output=True, text=True, timeout=300, check=False, **kw)
 
 
 def test_bad_profile_field_via_cli_is_one_line_exit_2(tmp_path):

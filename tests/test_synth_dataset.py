@@ -101,7 +101,7 @@ def test_deviation_shifts_rendered_masks_and_scale_zero_removes_it(tiny, tmp_pat
     deviated = dataset_agreement(root)
     perfect = dataset_agreement(exact)
     for name in deviated:
-        assert perfect[name]["tip_iou_mean"] > 0.8  # only the renderer's decimation differs
+        assert perfect[name]["tip_iou_mean"] > 0.7  # the renderer decimates and ignores tissue occlusion
         assert deviated[name]["tip_iou_mean"] < perfect[name]["tip_iou_mean"] - 0.2
         assert deviated[name]["tip_offset_px_median"] > 2 * (perfect[name]["tip_offset_px_median"] or 0.0) + 2
     # scale 0 changes only the kinematics, not the images

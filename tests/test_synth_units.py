@@ -61,7 +61,7 @@ def test_motion_keeps_jaws_on_or_above_tissue_except_in_occlusion(tissue):
                        np.random.default_rng(3), slots=20, frame_period=2.0, t0=1.0)
     for t in np.linspace(0, 40, 41):
         for i in range(len(plan.arms)):
-            poses, jaw = plan.part_poses(i, t)
+            poses, _ = plan.part_poses(i, t)
             tip = poses["tip"].transform_points([[0, 0, 0.011], [0, 0, 0]])
             assert np.all(tip[:, 2] >= tissue.height_at(tip[:, :2]) - 1e-3)
     # events ramp smoothly between 0 and 1
@@ -124,3 +124,12 @@ def test_frame_statistics_on_a_known_image():
     assert 0 < s["specular_share"]["tissue"] < 0.03 and s["specular_share"]["tip"] == 0.0
     assert abs(s["tissue_hue_deg"] - 353) < 3
     assert s["value_corners"] > s["value_centre"]  # the white patch sits in a corner
+
+
+def test_set_up_does_not_depend_on_the_number_of_frames(tissue):
+    plans = [plan_motion(PORCINE.scene, PORCINE.artefacts, tissue, np.random.default_rng(4), slots=n,
+                         frame_period=2.0, t0=1.0) for n in (10, 300)]
+    a, b = plans
+    assert [x.instrument_type for x in a.arms] == [x.instrument_type for x in b.arms]
+    assert all(np.allclose(x.rcm.matrix, y.rcm.matrix) for x, y in zip(a.arms, b.arms))
+    assert a.camera.tilt == b.camera.tilt

@@ -148,6 +148,15 @@ def bench_model_cmd(
 
 
 # --- synthetic data (issue 3) -----------------------------------------------------------------------
+def _save_json(obj: dict, path: str | None) -> None:
+    """Write ``obj`` as indented JSON to ``path`` (folders created); nothing when ``path`` is None."""
+    if path:
+        from pathlib import Path
+
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(obj, indent=2) + "\n")
+
+
 def _interrupt_on_sigterm() -> None:
     """Turn SIGTERM into KeyboardInterrupt so writers clean up their temporary folders."""
     import signal
@@ -177,8 +186,6 @@ def synth_cmd(
 
     Example: tipseg synth data/synthetic --preset small --seed 0
     """
-    from pathlib import Path
-
     from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config, preset
     from tipseg.synth.generator import generate
 
@@ -195,11 +202,13 @@ def synth_cmd(
     cfg = load_config(SynthConfig, base, "command line")
     _interrupt_on_sigterm()
     result = generate(out, cfg, extra_profiles=profile or (), overwrite=overwrite).summary()
-    if report:
-        Path(report).parent.mkdir(parents=True, exist_ok=True)
-        Path(report).write_text(json.dumps(result, indent=2) + "\n")
+    _save_json(result, report)
     typer.echo(f"wrote {result['frames']} frames of {len(result['procedures'])} procedures to {out} "
                f"in {result['seconds']} s ({result['frames_per_second']} frames/s)")
+    for name, p in result["procedures"].items():
+        if p["frames"] < cfg.frames_per_procedure:
+            typer.echo(f"warning: {name}: only {p['frames']} of {cfg.frames_per_procedure} frame slots showed an "
+                       f"instrument within {p['slots_tried']} tried", err=True)
 
 
 @app.command("show")
@@ -231,14 +240,10 @@ def bench_synth_cmd(
 
     Example: tipseg bench synth --json --out docs/results/bench_synth.json
     """
-    from pathlib import Path
-
     from tipseg.bench import bench_synth
 
     result = bench_synth(preset_name, dataset, seed, agreement_frames=frames)
-    if out:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_text(json.dumps(result, indent=2) + "\n")
+    _save_json(result, out)
     if as_json:
         emit_json(result)
     else:

@@ -52,7 +52,7 @@ def dataset_agreement(dataset, frames_per_procedure: int | None = None, render_c
         n = len(proc.frames)
         idx = range(n) if not frames_per_procedure else np.linspace(0, n - 1, min(n, frames_per_procedure)).round().astype(int)
         ious, offsets, areas = [], [], []
-        for i in sorted(set(int(k) for k in idx)):
+        for i in sorted({int(k) for k in idx}):
             fr = proc.load_frame(i, load_right=False)
             res = renderer.render_frame(proc.camera_left, fr.kinematics, instruments)
             a = frame_agreement(fr.labels, fr.instances, res.labels, res.arm_ids)
@@ -63,7 +63,7 @@ def dataset_agreement(dataset, frames_per_procedure: int | None = None, render_c
         cam = proc.camera_left
         area_to_ref, px_to_ref = (REF_SIZE[0] * REF_SIZE[1]) / (cam.width * cam.height), REF_SIZE[0] / cam.width
         out[name] = {
-            "frames": len(set(int(k) for k in idx)),
+            "frames": len({int(k) for k in idx}),
             "image_size": [cam.width, cam.height],
             "tip_iou_mean": round(float(np.mean(ious)), 4) if ious else None,
             "tip_offset_px_median": round(float(np.median(offsets)), 1) if offsets else None,

@@ -126,12 +126,12 @@ def defocus(img: np.ndarray, depth: np.ndarray, focus_m: float, f_px: float, ape
 def motion_blur(img: np.ndarray, rng: np.random.Generator, length_px: float, mask: np.ndarray | None = None
                 ) -> np.ndarray:
     """Linear motion blur of ``length_px`` in a random direction; only inside ``mask`` if given."""
-    k = max(3, int(round(length_px)) | 1)
+    k = max(3, round(length_px) | 1)
     kernel = np.zeros((k, k), np.float32)
     a = rng.uniform(0, np.pi)
     c = (k - 1) / 2
     dx, dy = np.cos(a) * c, np.sin(a) * c
-    cv2.line(kernel, (int(round(c - dx)), int(round(c - dy))), (int(round(c + dx)), int(round(c + dy))), 1.0, 1,
+    cv2.line(kernel, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 1,
              cv2.LINE_AA)
     kernel /= kernel.sum()
     blurred = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
@@ -143,7 +143,7 @@ def motion_blur(img: np.ndarray, rng: np.random.Generator, length_px: float, mas
 
 def glare(img: np.ndarray, strength: float) -> np.ndarray:
     """Blooming around over-exposed highlights (light scattered in the optics)."""
-    H, W = img.shape[:2]
+    W = img.shape[1]
     over = np.clip(img - 0.9, 0.0, None)
     halo = cv2.GaussianBlur(over, (0, 0), W / 120.0) + 0.5 * cv2.GaussianBlur(over, (0, 0), W / 40.0)
     return img + strength * halo

@@ -22,6 +22,8 @@ def _pick_frame(proc) -> int:
     """A typical frame: most arms with a visible tip, sharp (not motion-blurred or defocused), then the
     tip area closest to the median."""
     n = len(proc.frames)
+    if n == 0:
+        raise TipsegError("procedure has no frames to show", proc.folder)
     cands = []
     for i in sorted(set(np.linspace(0, n - 1, min(n, CANDIDATES)).round().astype(int).tolist())):
         m = proc.load_mask(i)

@@ -53,16 +53,16 @@ def leave_one_procedure_out(dataset) -> dict:
     ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
     data = {name: _load(proc) for name, proc in ds.procedures.items()}
     out = {}
-    for held in data:
+    for held, held_samples in data.items():
         train, test_in = [], []
         for name, samples in data.items():
             if name == held:
                 continue
-            cut = int(round(0.7 * len(samples)))
+            cut = round(0.7 * len(samples))
             train += samples[:cut]
             test_in += samples[cut:]
         table = _fit(train)
-        a, b = _score(table, test_in), _score(table, data[held])
+        a, b = _score(table, test_in), _score(table, held_samples)
         out[held] = {"iou_in_domain": round(a, 4), "iou_held_out": round(b, 4), "drop": round(a - b, 4)}
     drops = [v["drop"] for v in out.values()]
     out["mean_drop"] = round(float(np.mean(drops)), 4) if drops else None

@@ -75,7 +75,7 @@ class ProcedureWorld:
 
         cfg, p = job.config, job.profile
         self.job = job
-        seed = lambda stream: np.random.default_rng([cfg.seed, job.index, stream])  # noqa: E731
+        seed = lambda stream: np.random.default_rng([cfg.seed, job.index, stream])
         self.tissue = build_tissue(p.tissue, seed(_TISSUE), cell=cfg.tissue_cell_mm * 1e-3, texel=cfg.texel_mm * 1e-3)
         self.plan = plan_motion(p.scene, p.artefacts, self.tissue, seed(_MOTION), max_slots(cfg), 1 / cfg.frame_fps, T0)
         self.deviation = sample_deviation(cfg.deviation, len(self.plan.arms), seed(_DEVIATION))

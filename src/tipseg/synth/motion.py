@@ -164,7 +164,11 @@ def event_times(rng: np.random.Generator, rate: float, slots: int, period: float
 
 def plan_motion(scene: SceneProfile, artefact_rates, tissue: Tissue, rng: np.random.Generator, slots: int,
                 frame_period: float, t0: float) -> MotionPlan:
-    """Draw one procedure's set-up (ports, instruments, working distance) and motion signals."""
+    """Draw one procedure's set-up (ports, instruments, working distance) and motion signals.
+
+    Event times come from their own stream, so the set-up does not depend on ``slots``.
+    """
+    events = np.random.default_rng(rng.integers(0, 2**63 - 1))
     tilt = np.deg2rad(rng.uniform(scene.camera_tilt_deg.low, scene.camera_tilt_deg.high))
     azimuth = -np.pi / 2 + rng.normal(0.0, 0.15)
     d_lo, d_hi = scene.working_distance_mm.low * 1e-3, scene.working_distance_mm.high * 1e-3
@@ -173,7 +177,7 @@ def plan_motion(scene: SceneProfile, artefact_rates, tissue: Tissue, rng: np.ran
         wander=(SmoothSignal.random(rng, 0.008, 0.004, 0.03), SmoothSignal.random(rng, 0.008, 0.004, 0.03)),
         distance=SmoothSignal.random(rng, (d_hi - d_lo) / 4, 0.004, 0.03, offset=(d_lo + d_hi) / 2),
         tilt=float(tilt), azimuth=float(azimuth),
-        close_events=event_times(rng, artefact_rates.close_focus, slots, frame_period, t0),
+        close_events=event_times(events, artefact_rates.close_focus, slots, frame_period, t0),
         close_factor=float(rng.uniform(0.4, 0.55)),
     )
     n_arms = 3 if rng.random() < scene.third_arm_probability else 2
@@ -194,7 +198,7 @@ def plan_motion(scene: SceneProfile, artefact_rates, tissue: Tissue, rng: np.ran
             roll=SmoothSignal.random(rng, 0.9, 0.01, 0.15, offset=rng.uniform(-1.5, 1.5)),
             wrist_pitch=SmoothSignal.random(rng, 0.45, 0.03, 0.3), wrist_yaw=SmoothSignal.random(rng, 0.45, 0.03, 0.3),
             jaw=SmoothSignal.random(rng, 1.0, 0.05, 0.5),
-            occlusion_events=event_times(rng, artefact_rates.occlusion, slots, frame_period, t0),
+            occlusion_events=event_times(events, artefact_rates.occlusion, slots, frame_period, t0),
             press_depth=float(rng.uniform(0.003, 0.007)),
         ))
     return MotionPlan(camera=camera, arms=tuple(arms), tissue=tissue)

@@ -21,7 +21,7 @@ def value_noise(rng: np.random.Generator, shape: tuple[int, int], cell: float) -
     gh, gw = max(2, int(np.ceil(h / cell)) + 3), max(2, int(np.ceil(w / cell)) + 3)
     coarse = rng.standard_normal((gh, gw)).astype(np.float32)
     # resize the coarse grid so that one coarse cell spans `cell` output pixels, then crop
-    big = cv2.resize(coarse, (int(round(gw * cell)), int(round(gh * cell))), interpolation=cv2.INTER_CUBIC)
+    big = cv2.resize(coarse, (round(gw * cell), round(gh * cell)), interpolation=cv2.INTER_CUBIC)
     oy = int(rng.integers(0, max(1, big.shape[0] - h + 1)))
     ox = int(rng.integers(0, max(1, big.shape[1] - w + 1)))
     out = big[oy : oy + h, ox : ox + w]

@@ -23,7 +23,6 @@ from tipseg.config import StrictModel, load_yaml_config
 from tipseg.errors import TipsegError
 
 
-
 def _check_rgb(v: tuple[float, float, float]) -> tuple[float, float, float]:
     if any(not (0.0 <= c <= 1.0) for c in v):
         raise ValueError(f"colour components must be in [0, 1], got {list(v)}")

@@ -199,7 +199,7 @@ class FrameScene:
         labels[idx] = self._label_of[g]
         arms[idx] = self._arm_of[g]
         depth = np.where(hit, t, np.inf).astype(np.float32).reshape(H, W)
-        f32 = dict(dtype=np.float32, copy=False)
+        f32 = {"dtype": np.float32, "copy": False}
         return Hits(H, W, hit.reshape(H, W), surf.reshape(H, W), depth, points.astype(**f32),
                     normals.astype(**f32), view.astype(**f32), dist.astype(**f32), labels.reshape(H, W),
                     arms.reshape(H, W))

@@ -123,5 +123,5 @@ def sensor(img: np.ndarray, noise_std: float, jpeg_quality: int, rng: np.random.
         sigma = noise_std * np.sqrt(0.25 + x)
         x = x + sigma * rng.standard_normal(x.shape, dtype=np.float32)
     u8 = np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", u8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    _, buf = cv2.imencode(".jpg", u8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()

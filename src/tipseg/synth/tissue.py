@@ -134,7 +134,7 @@ def _grid_mesh(heights: np.ndarray, half: float):
 def _vessel_trees(rng: np.random.Generator, size: int, texel: float, density: float) -> np.ndarray:
     """Branching vessel trees, alpha in [0, 1] (trunks ~0.5 mm wide and strong, twigs faint)."""
     canvas = np.zeros((size, size), np.float32)
-    trees = int(round(density * 70 * (size * texel / 0.18) ** 2))
+    trees = round(density * 70 * (size * texel / 0.18) ** 2)
     for _ in range(trees):
         trunk = rng.uniform(0.25, 0.6) * 1e-3 / texel  # width in texels
         stack = [(rng.uniform(0, size, 2), rng.uniform(0, 2 * np.pi), trunk, 0)]
@@ -143,7 +143,7 @@ def _vessel_trees(rng: np.random.Generator, size: int, texel: float, density: fl
             seg_len = rng.uniform(0.003, 0.008) / texel * (0.85**depth)
             pts = _curve(rng, start, heading, steps=10, step=seg_len / 10, wander=0.18)
             alpha = float(np.clip(0.35 + 0.12 * width, 0.35, 0.95))
-            cv2.polylines(canvas, [np.round(pts).astype(np.int32)], False, alpha, max(1, int(round(width))),
+            cv2.polylines(canvas, [np.round(pts).astype(np.int32)], False, alpha, max(1, round(width)),
                           lineType=cv2.LINE_AA)
             if depth < 7 and width > 0.7:
                 end_heading = float(np.arctan2(*(pts[-1] - pts[-2])[::-1]))
@@ -166,11 +166,11 @@ def _capillaries(rng: np.random.Generator, size: int, px: float) -> np.ndarray:
 
 def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ: np.ndarray, half: float,
           map_half: float, texel: float) -> TissueMaps:
-    size = int(round(2 * map_half / texel))
+    size = round(2 * map_half / texel)
     n = heights.shape[0]
     cell = 2 * half / (n - 1)
     # the part of the height grid under the maps, resampled to texels (for cavities and organ colour)
-    lo = int(round((half - map_half) / cell))
+    lo = round((half - map_half) / cell)
     hi = n - lo
     h_tex = cv2.resize(heights[lo:hi, lo:hi].astype(np.float32), (size, size), interpolation=cv2.INTER_LINEAR)
     organ_tex = cv2.resize(organ[lo:hi, lo:hi], (size, size), interpolation=cv2.INTER_LINEAR)
@@ -221,7 +221,7 @@ def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ
 def build_tissue(profile: TissueProfile, rng: np.random.Generator, half: float = 0.15, cell: float = 0.001,
                  map_half: float = 0.09, texel: float = 0.0001) -> Tissue:
     """A random tissue field for one procedure (deterministic given ``rng``'s state)."""
-    n = int(round(2 * half / cell)) + 1
+    n = round(2 * half / cell) + 1
     heights, organ = _heights(profile, rng, n, half)
     verts, tris, nrm = _grid_mesh(heights, half)
     maps = _maps(profile, rng, heights, organ, half, map_half, texel)
