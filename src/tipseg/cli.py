@@ -128,8 +128,6 @@ def bench_model_cmd(
 
     Example: tipseg bench model --json --out docs/results/bench_model.json
     """
-    from pathlib import Path
-
     from tipseg.bench import bench_model
     from tipseg.config import MODEL_PRESETS, preset
 
@@ -137,9 +135,7 @@ def bench_model_cmd(
     for name in names:
         preset(MODEL_PRESETS, name, "model preset")  # unknown names fail before the slow part
     result = bench_model(names, seed=seed, fold=fold)
-    if out:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Path(out).write_text(json.dumps(result, indent=2) + "\n")
+    _save_json(result, out)
     if as_json:
         emit_json(result)
     else:
