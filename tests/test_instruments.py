@@ -3,9 +3,15 @@ import pytest
 import yaml
 
 from tipseg.errors import TipsegError
-from tipseg.geometry import Pose, look_at
+from tipseg.geometry import look_at
 from tipseg.instruments import (
-    BUILTIN_MODELS, JAW_RANGE, PSMJoints, builtin_model, forward_kinematics, load_cad_instrument, load_instrument,
+    BUILTIN_MODELS,
+    JAW_RANGE,
+    PSMJoints,
+    builtin_model,
+    forward_kinematics,
+    load_cad_instrument,
+    load_instrument,
     write_cad_instrument,
 )
 from tipseg.instruments.kinematics import WRIST_LINK_A

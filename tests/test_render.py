@@ -66,7 +66,7 @@ def test_labels_arms_and_depth_of_a_known_pose():
     arm = ArmState(builtin_model("large_needle_driver"), forward_kinematics(q, rcm), 0.0)
     res = KinematicsRenderer(RenderConfig(decimation=1, scale=1, cull_rays=False)).render(CAM, Pose.identity(), [arm])
     row = res.labels[124]  # 0.5 mm below the axis (the closed jaws leave a 0.3 mm slit along it)
-    px = lambda x_m: int(160 + 300 * x_m / 0.08)  # noqa: E731  image column of world x at 8 cm
+    px = lambda x_m: int(160 + 300 * x_m / 0.08)
     assert row[5] == 1 and row[px(-0.012)] == 2 and row[px(0.004)] == 3 and row[px(0.009)] == 0
     assert res.depth[120, 40] == pytest.approx(0.08 - 0.004, abs=2e-4)  # shaft surface facing the camera
     assert set(np.unique(res.arm_ids)) == {-1, 0}

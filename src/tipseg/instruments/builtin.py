@@ -53,7 +53,7 @@ def _wrist() -> list[MeshPiece]:
            [MeshPiece("wrist", m, material="dark") for m in pins]
 
 
-def _jaw(shape: JawShape, side: int) -> "o3d.geometry.TriangleMesh":  # noqa: F821
+def _jaw(shape: JawShape, side: int) -> o3d.geometry.TriangleMesh:  # noqa: F821
     """One jaw along +z from the hinge; ``side`` +1 = upper (towards +y), -1 = lower."""
     L, gap = shape.length, 0.00015
 

@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 import open3d as o3d
 import yaml
+from pydantic import Field
 
 from tipseg.config import StrictModel, load_yaml_config
 from tipseg.errors import TipsegError
@@ -50,7 +51,7 @@ class InstrumentSpec(StrictModel):
     name: str
     units: Literal["m", "cm", "mm"] = "m"
     parts: PartFiles
-    materials: dict[Literal["base", "wrist", "tip"], Literal["shaft", "metal", "dark"]] = {}
+    materials: dict[Literal["base", "wrist", "tip"], Literal["shaft", "metal", "dark"]] = Field(default_factory=dict)
 
 
 def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:

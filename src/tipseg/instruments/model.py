@@ -161,7 +161,7 @@ def decimate(mesh: o3d.geometry.TriangleMesh, rate: float, min_triangles: int = 
     Rate 1 (or a mesh already at the floor) returns the mesh itself.
     """
     n = len(mesh.triangles)
-    target = max(min_triangles, int(round(n / rate)))
+    target = max(min_triangles, round(n / rate))
     if rate <= 1.0 or target >= n:
         return mesh
     out = mesh.simplify_quadric_decimation(target_number_of_triangles=target)

@@ -29,9 +29,9 @@ def two_arm_scene(width: int = 1280, height: int = 960):
     arms = []
     for model, rcm_pos, wrist, q in (
         ("large_needle_driver", (-0.075, -0.03, 0.01), (-0.016, 0.004, 0.062),
-         dict(roll=1.2, wrist_pitch=0.45, wrist_yaw=-0.5, jaw=0.6)),
+         {"roll": 1.2, "wrist_pitch": 0.45, "wrist_yaw": -0.5, "jaw": 0.6}),
         ("maryland_bipolar_forceps", (0.075, -0.035, 0.012), (0.018, 0.008, 0.066),
-         dict(roll=-1.4, wrist_pitch=-0.35, wrist_yaw=0.55, jaw=0.35)),
+         {"roll": -1.4, "wrist_pitch": -0.35, "wrist_yaw": 0.55, "jaw": 0.35}),
     ):
         rcm = rcm_towards(rcm_pos, wrist)
         joints = PSMJoints(insertion=insertion_to_reach(rcm, wrist), **q)
