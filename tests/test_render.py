@@ -53,6 +53,7 @@ def test_behind_camera_or_outside_view_gives_empty_map():
     behind = look_at((0, 0, 0.3), (0, 0, 1.0))  # the instruments are all behind this camera
     res = r.render(CAM, behind, [arm])
     assert res.labels.shape == (240, 240 * 4 // 3) and not res.labels.any() and res.rays_cast == 0
+    assert np.isinf(res.depth).all() and (res.arm_ids == -1).all() and res.depth.shape == (240, 320)
     aside = look_at((0, 0, 0), (1.0, 0, 0))  # looking away to the side
     assert not r.render(CAM, aside, [arm]).labels.any()
     assert not r.render(CAM, Pose.identity(), []).labels.any()

@@ -136,7 +136,8 @@ class KinematicsRenderer:
         h, w = small.height, small.width
         key_type = np.uint8 if 4 * len(arms) < 256 else np.int32
         keys = np.zeros((h, w), key_type)
-        u_idx = v_idx = t_hit = np.zeros(0)
+        u_idx = v_idx = np.zeros(0, np.int64)
+        t_hit = np.zeros(0, np.float32)
         if pieces:
             if cfg.cull_rays:
                 cast, keys = _culling_masks(small, pieces, key_of, key_type)
