@@ -31,8 +31,10 @@ setup: system-deps $(STAMP)
 demo: setup
 	$(BIN)/tipseg demo --out demo-out
 
+# Two pytest workers share the two cores: passive OpenMP waiting stops torch's threads spinning while the
+# other worker holds a core (measured 5-60x on forward passes under load, docs/performance.md).
 test: setup
-	$(BIN)/python -m pytest -n 2 tests
+	OMP_WAIT_POLICY=PASSIVE $(BIN)/python -m pytest -n 2 tests
 
 lint: setup
 	$(BIN)/ruff check src tests
