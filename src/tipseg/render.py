@@ -197,7 +197,7 @@ def _culling_masks(camera: PinholeCamera, pieces, key_of: list[int], key_type=np
     owner = np.zeros((h, w), np.int32)  # 0 uncovered, key if one key covers the pixel, -1 if several
     sure = np.zeros((h, w), bool)  # inside a convex piece's projection for certain
     for (v_cam, f, convex), key in zip(pieces, key_of):
-        hull = _projected_hull(camera, v_cam, f)
+        hull = projected_hull(camera, v_cam, f)
         if hull is None:
             continue
         x, y, bw, bh = cv2.boundingRect(hull >> _SHIFT)
@@ -222,7 +222,15 @@ def _culling_masks(camera: PinholeCamera, pieces, key_of: list[int], key_type=np
     return (owner != 0) & ~known, keys
 
 
-def _projected_hull(camera: PinholeCamera, v_cam: np.ndarray, f: np.ndarray) -> np.ndarray | None:
+def fill_projected_hull(mask: np.ndarray, camera: PinholeCamera, v_cam: np.ndarray, triangles: np.ndarray,
+                        value: int = 1) -> None:
+    """Fill (conservatively) every pixel of ``mask`` that a camera-frame mesh can cover with ``value``."""
+    hull = projected_hull(camera, v_cam, triangles)
+    if hull is not None:
+        cv2.fillConvexPoly(mask, hull, value, cv2.LINE_8, _SHIFT)
+
+
+def projected_hull(camera: PinholeCamera, v_cam: np.ndarray, f: np.ndarray) -> np.ndarray | None:
     """Convex hull of the projection of the part of a mesh in front of the near plane.
 
     Returned as an int32 fixed-point pixel polygon with :data:`_SHIFT` fractional bits.

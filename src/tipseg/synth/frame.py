@@ -12,11 +12,11 @@ import numpy as np
 import open3d as o3d
 
 from tipseg.geometry import PinholeCamera, Pose
-from tipseg.instruments import InstrumentModel
+from tipseg.instruments import PART_LABELS, InstrumentModel
 from tipseg.synth import artefacts
 from tipseg.synth.motion import MotionPlan
 from tipseg.synth.profiles import ProcedureProfile
-from tipseg.synth.scene import METAL, PART_LABEL, SHAFT, TISSUE, FrameScene, Hits, StaticScene, Surface
+from tipseg.synth.scene import METAL, SHAFT, TISSUE, FrameScene, Hits, StaticScene, Surface
 from tipseg.synth.shading import sensor, shade, vignette
 from tipseg.synth.tissue import Tissue
 
@@ -82,7 +82,7 @@ def instrument_surfaces(model: InstrumentModel, part_poses: dict[str, Pose], jaw
     out = []
     for (part, kind), parts in groups.items():
         v, f, n = _merge(parts)
-        out.append(Surface(v, f.astype(np.uint32), n, kind, PART_LABEL[part], arm, part_poses[part]))
+        out.append(Surface(v, f.astype(np.uint32), n, kind, PART_LABELS[part], arm, part_poses[part]))
     return out
 
 

@@ -15,11 +15,10 @@ import numpy as np
 import open3d as o3d
 
 from tipseg.geometry import PinholeCamera, Pose
+from tipseg.render import fill_projected_hull
 
 #: Surface kinds for shading.
 TISSUE, SHAFT, METAL = 0, 1, 2
-#: Label id of each part name (the contract: 0 bg, 1 base, 2 wrist, 3 tip).
-PART_LABEL = {"base": 1, "wrist": 2, "tip": 3}
 
 
 @dataclass
@@ -118,11 +117,7 @@ class FrameScene:
             p = to_cam.transform_points(s.vertices)
             if np.any(p[:, 2] <= 1e-3):
                 return None
-            uv, _ = camera.project(p)
-            if (uv[:, 0].max() < -2 or uv[:, 0].min() > W + 2 or uv[:, 1].max() < -2 or uv[:, 1].min() > H + 2):
-                continue
-            hull = cv2.convexHull(np.clip(uv - 0.5, -4 * W, 4 * W).astype(np.float32)).round().astype(np.int32)
-            cv2.fillConvexPoly(mask, hull, 1)
+            fill_projected_hull(mask, camera, p, s.triangles)
         mask = cv2.dilate(mask, np.ones((5, 5), np.uint8))
         return np.flatnonzero(mask.reshape(-1))
 
