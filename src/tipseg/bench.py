@@ -196,6 +196,7 @@ def bench_render(width: int = 1280, height: int = 960, runs: int = 200, seed: in
     import numpy as np
 
     from tipseg.config import RENDER_PRESETS, RenderConfig
+    from tipseg.data import iou
     from tipseg.instruments.scene import two_arm_scene
     from tipseg.provenance import provenance
     from tipseg.render import ArmState, KinematicsRenderer
@@ -222,7 +223,7 @@ def bench_render(width: int = 1280, height: int = 960, runs: int = 200, seed: in
         "speedup": round(round(fps, 1) / round(fps_full, 1), 2),
         "fps_no_culling": round(fps_no_culling, 1),
         "fps_plain_full": round(fps_plain_full, 1),
-        "tip_iou_vs_full": round(float((a & b).sum() / max((a | b).sum(), 1)), 4),
+        "tip_iou_vs_full": round(iou(a, b), 4),
         "exact_culling": bool(np.array_equal(r_fast.labels, r_plain.labels)),
         "rays_cast": int(r_fast.rays_cast),
         "rays_cast_full": int(r_full.rays_cast),

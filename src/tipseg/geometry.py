@@ -175,7 +175,7 @@ class PinholeCamera:
         return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
 
 
-def default_endoscope_camera(width: int = 1280, height: int = 960) -> PinholeCamera:
-    """A da Vinci-like endoscope: about 70 degrees horizontal field of view, principal point centred."""
-    fx = (width / 2) / np.tan(np.deg2rad(70.0) / 2)
+def default_endoscope_camera(width: int = 1280, height: int = 960, fov_deg: float = 70.0) -> PinholeCamera:
+    """A da Vinci-like endoscope: ``fov_deg`` horizontal field of view, square pixels, centred principal point."""
+    fx = (width / 2) / np.tan(np.deg2rad(fov_deg) / 2)
     return PinholeCamera(fx, fx, width / 2, height / 2, width, height)

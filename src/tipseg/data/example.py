@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tipseg.data.format import DatasetWriter, ProcedureWriter
-from tipseg.geometry import PinholeCamera, Pose
+from tipseg.geometry import PinholeCamera, Pose, default_endoscope_camera
 
 EXAMPLE_INSTRUMENTS = {"large_needle_driver": "builtin:large_needle_driver",
                        "maryland_bipolar_forceps": "builtin:maryland_bipolar_forceps"}
@@ -87,8 +87,7 @@ def write_example_procedure(pw: ProcedureWriter, n_frames: int = 4, kinematics_h
 def write_example_dataset(root: str | Path, procedures=("porcine_distal_gastrectomy", "cadaver_tme"), n_frames: int = 4,
                           width: int = 160, height: int = 120, overwrite: bool = False, seed: int = 0) -> Path:
     """Write a small valid dataset (two arms with different instruments, stereo, labels and masks)."""
-    fx = (width / 2) / np.tan(np.deg2rad(35.0))
-    cam = PinholeCamera(fx, fx, width / 2, height / 2, width, height)
+    cam = default_endoscope_camera(width, height, fov_deg=70.0)
     with DatasetWriter(root, name="example", instruments=EXAMPLE_INSTRUMENTS, overwrite=overwrite,
                        meta={"generator": "tipseg.data.example", "seed": seed}) as dw:
         for i, name in enumerate(procedures):

@@ -24,7 +24,7 @@ import numpy as np
 
 from tipseg.config import SynthConfig
 from tipseg.errors import TipsegError
-from tipseg.geometry import PinholeCamera, Pose
+from tipseg.geometry import PinholeCamera, Pose, default_endoscope_camera
 from tipseg.progress import track
 from tipseg.synth.profiles import ProcedureProfile, load_profiles
 
@@ -40,8 +40,7 @@ PARTS = ("base", "wrist", "tip")
 
 def stereo_cameras(cfg: SynthConfig) -> tuple[PinholeCamera, Pose | None]:
     """The left camera (same intrinsics on the right) and T_left_right (right camera in the left frame)."""
-    fx = (cfg.width / 2) / np.tan(np.deg2rad(cfg.fov_deg) / 2)
-    cam = PinholeCamera(fx, fx, cfg.width / 2, cfg.height / 2, cfg.width, cfg.height)
+    cam = default_endoscope_camera(cfg.width, cfg.height, cfg.fov_deg)
     return cam, (Pose([cfg.baseline_mm * 1e-3, 0.0, 0.0]) if cfg.stereo else None)
 
 
