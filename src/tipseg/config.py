@@ -97,13 +97,21 @@ class ModelConfig(StrictModel):
     ``vis+gcn`` (+ part graph), ``vis+kin`` (+ kinematics encoder and fusion, no graphs),
     ``vis+kin+gcn`` (both part graphs) and ``full`` (``vis+kin+gcn`` + node contrastive loss).
     ``embed_dim`` is C: split into 3 part partitions, so it must divide by 3 and by ``num_heads``.
-    ``input_size``: the square side images and renders are resized to (multiple of 32, which the
-    smp U-Net baseline needs). ``backbone_weights``: optional local ResNet state dict (no downloads).
-    ``batch_size`` / ``epochs``: the training schedule the preset was sized for (see docs/model.md).
+    ``input_size``: the network's input width, and its height unless ``input_height`` is set (both
+    multiples of 32, which the smp baselines need). Frames are letterboxed into it: resized with their
+    aspect ratio kept, the rest padded (``tipseg.data.letterbox``). ``backbone_weights``: optional local
+    ResNet state dict (no downloads). ``batch_size`` / ``epochs``: the training schedule the preset was
+    sized for (see docs/training.md).
+
+    Losses: ``similarity`` is s(.,.) of equation 3, ``dot`` as the paper writes it or ``cosine``;
+    ``nc_negatives`` ``nodes`` takes the negatives of an anchor from the other nodes of the same sample
+    (the paper), ``batch`` also from every node of the other samples in the batch. ``ds_kinematics``
+    also puts deep supervision on the kinematics graph's partitions (the paper supervises G only).
     """
 
     variant: ModelVariant = "full"
     input_size: int = Field(960, ge=32, le=4096, multiple_of=32)
+    input_height: int | None = Field(None, ge=32, le=4096, multiple_of=32)
     backbone: Literal["resnet18", "resnet34"] = "resnet34"
     backbone_weights: str | None = None
     embed_dim: int = Field(768, ge=12, le=4096)
@@ -114,6 +122,9 @@ class ModelConfig(StrictModel):
     decoder_channels: tuple[int, int, int, int, int] = (512, 256, 128, 64, 16)
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
     tau: float = Field(0.1, gt=0.0, le=10.0)
+    similarity: Literal["dot", "cosine"] = "dot"
+    nc_negatives: Literal["nodes", "batch"] = "nodes"
+    ds_kinematics: bool = False
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -128,6 +139,11 @@ class ModelConfig(StrictModel):
         if min(self.decoder_channels) < 1:
             raise ValueError("decoder_channels must all be >= 1")
         return self
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        """(height, width) of the network input."""
+        return (self.input_height or self.input_size, self.input_size)
 
     @property
     def uses_kinematics(self) -> bool:
@@ -145,7 +161,8 @@ class ModelConfig(StrictModel):
 # Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset
 # (160 training frames) trains in <= 5 minutes on 2 CPU cores (arithmetic in docs/model.md).
 _CPU_MODEL = ModelConfig(
-    input_size=192,
+    input_size=256,
+    input_height=192,
     backbone="resnet18",
     embed_dim=192,
     num_heads=4,
@@ -164,7 +181,7 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     # For tests: the cpu preset narrower and at 64 px; still every module.
     "tiny": ModelConfig.model_validate(
         _CPU_MODEL.model_dump()
-        | {"input_size": 64, "embed_dim": 48, "transformer_layers": 1,
+        | {"input_size": 64, "input_height": None, "embed_dim": 48, "transformer_layers": 1,
            "decoder_channels": (32, 16, 16, 8, 8), "batch_size": 2, "epochs": 1}
     ),
 }
