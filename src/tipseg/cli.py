@@ -248,6 +248,163 @@ def bench_synth_cmd(
                 typer.echo(f"{k}: {json.dumps(v)}")
 
 
+# --- training, evaluation, cross-validation (issue 7) -----------------------------------------------
+def _train_config(preset_name: str, method: str, variant: str | None, epochs: int | None, batch_size: int | None,
+                  seed: int, config: str | None = None, **extra):
+    """The TrainConfig of a preset (or of a YAML file) with the command line's overrides."""
+    from tipseg.config import TrainConfig, load_config, load_yaml_config, train_config
+
+    if config:
+        base = load_yaml_config(TrainConfig, config).model_dump()
+        over = {"method": method, "seed": seed} | {k: v for k, v in extra.items() if v is not None}
+        model = base["model"] | {k: v for k, v in (("variant", variant), ("epochs", epochs),
+                                                   ("batch_size", batch_size)) if v is not None}
+        return load_config(TrainConfig, base | over | {"model": model}, config)
+    return train_config(preset_name, method=method, variant=variant, epochs=epochs, batch_size=batch_size,
+                        seed=seed, **extra)
+
+
+_METHOD_HELP = "vkgl (ours), unet, deeplabv3, swin or colleoni."
+_VARIANT_HELP = "VKGL ablation (Table III): vis, vis+gcn, vis+kin, vis+kin+gcn, full."
+
+
+@app.command("train")
+def train_cmd(
+    dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
+    procedures: list[str] = typer.Option(..., "--procedures", "-p", help="Training procedures (repeatable)."),
+    out: str = typer.Option(..., "--out", help="Run folder (checkpoints, logs, curves)."),
+    method: str = typer.Option("vkgl", "--method", help=_METHOD_HELP),
+    variant: str = typer.Option(None, "--variant", help=_VARIANT_HELP),
+    preset_name: str = typer.Option("cpu", "--preset", help="paper (960x960, 100 epochs), cpu (160x128, 20), tiny."),
+    config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="Override the preset's epochs."),
+    batch_size: int = typer.Option(None, "--batch-size", min=1),
+    seed: int = typer.Option(0, "--seed", min=0),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.ckpt."),
+    devices: str = typer.Option("1", "--devices", help="Devices per node (a number, or 'auto')."),
+    num_nodes: int = typer.Option(1, "--num-nodes", min=1, help="Nodes (multi-node DDP; docs/training.md)."),
+    accelerator: str = typer.Option("auto", "--accelerator", help="auto, cpu, gpu."),
+    strategy: str = typer.Option("auto", "--strategy", help="auto, ddp, ddp_spawn, ... (Lightning)."),
+    workers: int = typer.Option(None, "--workers", min=0, help="DataLoader worker processes."),
+    cache_dir: str = typer.Option(None, "--cache-dir", help="Where rendered masks R are cached (default DATASET/.tipseg-cache)."),
+    max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
+):
+    """Train a network on some procedures of a dataset (Lightning; seeded; CSV + TensorBoard logs).
+
+    Example: tipseg train data/synthetic -p cadaver_tme -p cadaver_fundoplication --out runs/tme --method vkgl
+    """
+    from tipseg.engine.train import train
+
+    if method not in ("vkgl",) and variant:
+        from tipseg.errors import TipsegError
+
+        raise TipsegError(f"--variant is for vkgl only, not {method!r}")
+    _check_method(method)
+    cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers)
+    dev = devices if devices == "auto" else int(devices)
+    res = train(dataset, procedures, out, cfg, preset_name if not config else config, resume=resume, devices=dev,
+                num_nodes=num_nodes, accelerator=accelerator, strategy=strategy, cache_dir=cache_dir,
+                limit_train_batches=max_batches)
+    typer.echo(f"trained {cfg.label} for {res.epochs} epochs in {res.seconds:.0f} s; best checkpoint {res.best} "
+               f"(validation tip Dice {res.best_val_tip_dice})")
+
+
+def _check_method(method: str) -> None:
+    from tipseg.errors import TipsegError
+    from tipseg.models import METHODS
+
+    if method not in METHODS:
+        raise TipsegError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    checkpoint: str = typer.Argument(..., help="A checkpoint (RUN/checkpoints/best.ckpt)."),
+    dataset: str = typer.Argument(..., help="Dataset folder; may be one the network never saw."),
+    procedure: str = typer.Option(..., "--procedure", "-p", help="Procedure to score."),
+    out: str = typer.Option(None, "--out", help="Folder for per-image CSVs and evaluation.json."),
+    test_time: list[str] = typer.Option(None, "--test-time", help="none, bn (default, with none beside it) or tent; repeatable."),
+    method: str = typer.Option(None, "--method", help="Refuse a checkpoint of another method."),
+    preset_name: str = typer.Option(None, "--preset", help="Refuse a checkpoint of another preset."),
+    cache_dir: str = typer.Option(None, "--cache-dir"),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
+):
+    """Score a checkpoint on one procedure: Dice / IoU of tip, wrist, base, instrument, with and without test-time BN.
+
+    Example: tipseg evaluate runs/tme/checkpoints/best.ckpt data/synthetic -p cadaver_tme
+    """
+    from tipseg.engine.evaluate import evaluate_checkpoint
+    from tipseg.errors import TipsegError
+
+    modes = test_time or ["bn", "none"]
+    for m in modes:
+        if m not in ("none", "bn", "tent"):
+            raise TipsegError(f"unknown --test-time {m!r}; choose none, bn or tent")
+    res = evaluate_checkpoint(checkpoint, dataset, procedure, modes, out, cache_dir,
+                              expect_method=method, expect_preset=preset_name)
+    if as_json:
+        emit_json(res)
+        return
+    for mode, s in res["modes"].items():
+        typer.echo(f"{res['label']} on {procedure} (test-time {mode}): tip Dice {100 * s['tip_dice']:.1f}, "
+                   f"IoU {100 * s['tip_iou']:.1f}; wrist {100 * s['wrist_dice']:.1f}, base {100 * s['base_dice']:.1f}, "
+                   f"instrument {100 * s['instrument_dice']:.1f} ({s['images']} images, "
+                   f"{100 * s['tip_empty_share']:.0f} % with no tip in label and prediction)")
+
+
+@app.command("cv")
+def cv_cmd(
+    dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml, >= 2 procedures)."),
+    methods: list[str] = typer.Option(..., "--methods", "-m", help="Methods (repeatable): vkgl, unet, deeplabv3, swin, "
+                                      "colleoni, or a VKGL ablation such as 'vkgl[vis+gcn]'."),
+    out: str = typer.Option(..., "--out", help="Results folder (runs/, tables, figures)."),
+    variants: list[str] = typer.Option(None, "--variants", help="Also run these VKGL ablations (Table III)."),
+    seeds: list[int] = typer.Option(None, "--seeds", help="Training seeds (repeatable; default 0)."),
+    folds: list[str] = typer.Option(None, "--fold", help="Only these held-out procedures (default: all)."),
+    preset_name: str = typer.Option("cpu", "--preset", help="paper, cpu or tiny."),
+    config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
+    epochs: int = typer.Option(None, "--epochs", min=1),
+    test_time: str = typer.Option("bn", "--test-time", help="Test-time adaptation for the tables: bn, none, tent."),
+    cache_dir: str = typer.Option(None, "--cache-dir"),
+    max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
+    robustness: list[str] = typer.Option(None, "--robustness", help="SCALE=DATASET: score the fold models on the same "
+                                         "images with kinematics errors x SCALE (repeatable)."),
+):
+    """Leave-one-procedure-out cross-validation; resumable; writes Tables I-III, statistics and figures.
+
+    Example: tipseg cv data/synthetic --methods vkgl unet colleoni --out results/cv
+    """
+    from tipseg.engine.cross_validation import cross_validate
+    from tipseg.errors import TipsegError
+
+    if test_time not in ("none", "bn", "tent"):
+        raise TipsegError(f"unknown --test-time {test_time!r}; choose none, bn or tent")
+    base = _train_config(preset_name, "vkgl", None, epochs, None, 0, config, test_time=test_time)
+    specs = list(methods) + [f"vkgl[{v}]" for v in (variants or [])]
+    scales = _parse_scales(robustness or [])
+    res = cross_validate(dataset, specs, out, base, preset_name if not config else config, seeds or [0], folds,
+                         cache_dir, limit_train_batches=max_batches, robustness=scales)
+    typer.echo(f"{res['folds_run']} fold(s) trained, {res['folds_skipped']} already done; results in {out}")
+    for f in res["files"]:
+        if f.endswith((".md", ".png")):
+            typer.echo(f"  {f}")
+
+
+def _parse_scales(items: list[str]) -> dict[float, str]:
+    from tipseg.errors import TipsegError
+
+    scales = {}
+    for item in items:
+        scale, sep, path = item.partition("=")
+        try:
+            scales[float(scale)] = path
+        except ValueError:
+            sep = ""
+        if not sep or not path:
+            raise TipsegError(f"--robustness {item!r}: expected SCALE=DATASET, e.g. 0.5=data/dev0.5")
+    return scales
+
+
 @app.command("demo")
 def demo_cmd(
     out: str = typer.Option("demo-out", "--out", help="Folder for the demo's dataset, renders and pictures."),

@@ -158,11 +158,12 @@ class ModelConfig(StrictModel):
         return self.variant == "full"
 
 
-# Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset
-# (160 training frames) trains in <= 5 minutes on 2 CPU cores (arithmetic in docs/model.md).
+# Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset (144 training
+# + 16 validation frames) trains 20 epochs in about 5 minutes on 2 CPU cores: 0.33 s per step of 4 at
+# 160x128 (1.1 s at 256x192), docs/training.md. 640x480 frames letterbox to 160x120 (8 rows of padding).
 _CPU_MODEL = ModelConfig(
-    input_size=256,
-    input_height=192,
+    input_size=160,
+    input_height=128,
     backbone="resnet18",
     embed_dim=192,
     num_heads=4,
@@ -170,7 +171,7 @@ _CPU_MODEL = ModelConfig(
     transformer_layers=2,
     decoder_channels=(128, 64, 32, 16, 16),
     batch_size=4,
-    epochs=10,
+    epochs=20,
 )
 
 MODEL_PRESETS: dict[str, ModelConfig] = {
@@ -288,3 +289,78 @@ SYNTH_PRESETS: dict[str, SynthConfig] = {
     "tiny": SynthConfig(procedures=("porcine_distal_gastrectomy", "cadaver_tme"), frames_per_procedure=3,
                         width=320, height=240, texel_mm=0.4, tissue_cell_mm=2.0),
 }
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training (issue 7, tipseg.engine; docs/training.md)
+# ---------------------------------------------------------------------------------------------------
+Method = Literal["vkgl", "unet", "deeplabv3", "swin", "colleoni"]
+TestTimeMode = Literal["none", "bn", "tent"]
+
+
+class AugmentConfig(StrictModel):
+    """Training augmentation (torchvision.transforms.v2).
+
+    Geometric transforms (flip, affine) move the image, the label and the rendered mask R together
+    (R is a kinematics render, so it moves with the image; the label never enters R). Photometric
+    ones (colour jitter) touch the image only. ``enabled: false`` switches all of it off.
+    """
+
+    enabled: bool = True
+    hflip: float = Field(0.5, ge=0.0, le=1.0)
+    rotate_deg: float = Field(10.0, ge=0.0, le=180.0)
+    scale: tuple[float, float] = (0.85, 1.15)
+    translate: float = Field(0.08, ge=0.0, le=0.5)
+    brightness: float = Field(0.25, ge=0.0, le=1.0)
+    contrast: float = Field(0.25, ge=0.0, le=1.0)
+    saturation: float = Field(0.2, ge=0.0, le=1.0)
+    hue: float = Field(0.03, ge=0.0, le=0.5)
+
+    @model_validator(mode="after")
+    def _scale(self):
+        if not 0 < self.scale[0] <= self.scale[1]:
+            raise ValueError(f"scale needs 0 < low <= high, got {list(self.scale)}")
+        return self
+
+
+class TrainConfig(StrictModel):
+    """How a network is trained (the paper's schedule by default) and scored.
+
+    ``method``: vkgl (``model.variant`` picks the Table III row) or a baseline. Adam at ``lr``, StepLR
+    multiplying it by ``lr_gamma`` every ``lr_step`` epochs. ``model.epochs`` / ``model.batch_size`` are
+    the schedule's length and batch. ``val_fraction``: the last frames (in time) of each training
+    procedure held out for the "best" checkpoint; never the test procedure. ``test_time``: adaptation
+    before scoring a held-out procedure (``bn``: the paper's test-time BN update).
+    """
+
+    method: Method = "vkgl"
+    model: ModelConfig = ModelConfig()
+    lr: float = Field(1e-3, gt=0.0, le=1.0)
+    lr_step: int = Field(5, ge=1)
+    lr_gamma: float = Field(0.8, gt=0.0, le=1.0)
+    val_fraction: float = Field(0.1, ge=0.0, lt=0.9)
+    augment: AugmentConfig = AugmentConfig()
+    render: RenderConfig = RenderConfig()
+    test_time: TestTimeMode = "bn"
+    num_workers: int = Field(0, ge=0, le=64)
+    seed: int = Field(0, ge=0)
+
+    @property
+    def label(self) -> str:
+        """Display name of the run: ``vkgl`` for the full model, ``vkgl[<variant>]`` for an ablation."""
+        if self.method != "vkgl":
+            return self.method
+        extra = "+batchneg" if self.model.nc_negatives == "batch" and self.model.uses_contrastive else ""
+        if self.model.variant == "full" and not extra:
+            return "vkgl"
+        return f"vkgl[{self.model.variant}{extra}]"
+
+
+def train_config(preset_name: str = "cpu", **overrides) -> TrainConfig:
+    """The training config of a model preset (paper, cpu, tiny) with top-level field overrides."""
+    model = preset(MODEL_PRESETS, preset_name, "preset")
+    model_fields = set(ModelConfig.model_fields)
+    m_over = {k: v for k, v in overrides.items() if k in model_fields and v is not None}
+    t_over = {k: v for k, v in overrides.items() if k not in model_fields and v is not None}
+    data = {"model": model.model_dump() | m_over} | t_over
+    return load_config(TrainConfig, data, "training options")

@@ -3,7 +3,8 @@
     L = L_seg + lambda1 * L_nc + lambda2 * L_ds            (lambda1 = 1, lambda2 = 0.05 in the paper)
 
 * ``L_seg``: cross entropy over the 4 classes + soft Dice over the 3 parts (MONAI ``DiceCELoss``).
-* ``L_ds``: per partition head of each graph, binary CE + Dice between the head's logits (bilinearly
+* ``L_ds``: per partition head of the image graph G (and of G' too with ``ds_kinematics``; the
+  paper writes ``L_ds(F_I, y)``), binary CE + Dice between the head's logits (bilinearly
   upsampled to the label size) and the binary mask of its own part.
 * ``L_nc``: the node-wise contrastive loss (InfoNCE) between image graph G and kinematics graph G'.
   For anchor node v of G its positive is node v of G', its negatives the other parts' nodes of G'
@@ -12,7 +13,10 @@
       l(h_v, h'_.) = -log( exp(s(h_v, h'_v) / tau) / sum_{u in V} exp(s(h_v, h'_u) / tau) )
       L_nc = mean over the batch and the 2|V| anchors of l(h_v, h'_.) and l(h'_v, h_.)
 
-  with s the cosine similarity (``normalize=True``) or the raw dot product (``normalize=False``).
+  with s the raw dot product (``ModelConfig.similarity = "dot"``, equation 3 as the paper writes it)
+  or the cosine similarity (``"cosine"``). With ``nc_negatives = "batch"`` the candidates u of an
+  anchor are every node of every sample in the batch (its own sample's node v is still the only
+  positive), so fixed per-partition slots that ignore the image no longer satisfy the loss.
   A part absent from both the label and R is no anchor (so no positive pair) in that sample; it
   still serves as a negative of the other anchors. (The paper reports failures on missing parts;
   pulling two empty nodes together teaches nothing.)
@@ -38,9 +42,12 @@ def node_contrastive_loss(
     tau: float,
     normalize: bool = True,
     present: torch.Tensor | None = None,
+    batch_negatives: bool = False,
 ) -> torch.Tensor:
     """Equation 3 on node states ``h_img``, ``h_kin`` (B, V, D); ``present`` (B, V) bool masks anchors.
 
+    ``normalize``: cosine similarity instead of the dot product. ``batch_negatives``: the candidates of
+    an anchor are all B*V nodes of the other graph in the batch instead of the V of its own sample.
     Returns the mean over the kept anchors (0 when none is kept).
     """
     if h_img.shape != h_kin.shape or h_img.dim() != 3:
@@ -48,11 +55,18 @@ def node_contrastive_loss(
     if normalize:
         h_img, h_kin = F.normalize(h_img, dim=-1), F.normalize(h_kin, dim=-1)
     b, v, _ = h_img.shape
-    sim = torch.bmm(h_img, h_kin.transpose(1, 2)) / tau  # (B, V, V): s(h_v, h'_u) / tau
-    positives = torch.arange(v, device=h_img.device).repeat(b)
     # Cross entropy of row v against class v is exactly -log(exp(s_vv) / sum_u exp(s_vu)).
-    from_img = F.cross_entropy(sim.reshape(b * v, v), positives, reduction="none")
-    from_kin = F.cross_entropy(sim.transpose(1, 2).reshape(b * v, v), positives, reduction="none")
+    if batch_negatives:
+        a, k = h_img.reshape(b * v, -1), h_kin.reshape(b * v, -1)
+        sim = a @ k.T / tau  # (BV, BV): every node of G against every node of G' in the batch
+        positives = torch.arange(b * v, device=h_img.device)
+        from_img = F.cross_entropy(sim, positives, reduction="none")
+        from_kin = F.cross_entropy(sim.T, positives, reduction="none")
+    else:
+        sim = torch.bmm(h_img, h_kin.transpose(1, 2)) / tau  # (B, V, V): s(h_v, h'_u) / tau
+        positives = torch.arange(v, device=h_img.device).repeat(b)
+        from_img = F.cross_entropy(sim.reshape(b * v, v), positives, reduction="none")
+        from_kin = F.cross_entropy(sim.transpose(1, 2).reshape(b * v, v), positives, reduction="none")
     per_anchor = torch.cat([from_img.reshape(b, v), from_kin.reshape(b, v)], dim=1)  # (B, 2V)
     if present is None:
         return per_anchor.mean()
@@ -86,6 +100,9 @@ class VKGLLoss(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.tau = cfg.tau
+        self.cosine = cfg.similarity == "cosine"
+        self.batch_negatives = cfg.nc_negatives == "batch"
+        self.ds_kinematics = cfg.ds_kinematics
         self.lambda_nc = cfg.lambda_nc if cfg.uses_contrastive else 0.0
         self.lambda_ds = cfg.lambda_ds
         self.seg_loss = DiceCELoss(include_background=False, to_onehot_y=True, softmax=True)
@@ -103,10 +120,14 @@ class VKGLLoss(nn.Module):
     def forward(self, out: VKGLOutput, target: torch.Tensor, render: torch.Tensor | None = None) -> LossTerms:
         zero = out.logits.new_zeros(())
         seg = self.seg_loss(out.logits, target[:, None])
-        heads = [d for d in (out.ds_img, out.ds_kin) if d is not None]
-        ds = torch.stack([self.deep_supervision(d, target) for d in heads]).mean() if heads else zero
+        # The paper's L_ds(F_I, y): the image graph's heads; the kinematics graph's only on request, so
+        # every Table III row with a graph has the same deep-supervision weight lambda_ds.
+        ds = self.deep_supervision(out.ds_img, target) if out.ds_img is not None else zero
+        if self.ds_kinematics and out.ds_kin is not None:
+            ds = ds + self.deep_supervision(out.ds_kin, target)
         nc = zero
         if self.lambda_nc > 0 and out.nodes_img is not None and out.nodes_kin is not None:
             present = part_presence(target, render if render is not None else target)
-            nc = node_contrastive_loss(out.nodes_img, out.nodes_kin, self.tau, present=present)
+            nc = node_contrastive_loss(out.nodes_img, out.nodes_kin, self.tau, normalize=self.cosine,
+                                       present=present, batch_negatives=self.batch_negatives)
         return LossTerms(seg + self.lambda_nc * nc + self.lambda_ds * ds, seg, nc, ds)

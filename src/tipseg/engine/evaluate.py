@@ -1,0 +1,188 @@
+"""``tipseg evaluate``: score a network on a procedure of any dataset in our format.
+
+Each test frame is letterboxed into the network's input, predicted, and the logits are cropped and
+resized back to the label's size before the argmax, so scores are computed on the original labels
+(``tipseg.engine.metrics``: Dice, IoU per part and for the whole instrument, empty-mask convention).
+With ``test_time="bn"`` (the paper's test-time BN update, on by default) the BatchNorm statistics are
+first re-estimated on the test procedure's images and renders (no labels); ``tent`` also adapts the BN
+affine parameters; ``none`` scores the trained weights as they are.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from tipseg.config import TestTimeConfig, TrainConfig
+from tipseg.data.torch_dataset import FrameSet
+from tipseg.engine.metrics import SCORE_KEYS, image_scores, summarise
+from tipseg.engine.test_time import adapt
+from tipseg.errors import TipsegError
+
+ROW_KEYS = ("method", "label", "seed", "fold", "frame_id", *SCORE_KEYS, "tip_empty")
+
+
+def _batches(frames: FrameSet, batch_size: int, device):
+    for batch in DataLoader(frames, batch_size=batch_size, shuffle=False):
+        yield batch["image"].to(device), batch["render"].to(device), batch["index"].tolist()
+
+
+def node_cosine(nodes: list[torch.Tensor]) -> dict | None:
+    """Mean cosine between the same graph node of different test images (near 1: the node ignores the image)."""
+    if not nodes:
+        return None
+    h = torch.nn.functional.normalize(torch.cat(nodes).float(), dim=-1)  # (N, 3, D)
+    n = h.shape[0]
+    if n < 2:
+        return None
+    out = {}
+    for v, part in enumerate(("base", "wrist", "tip")):
+        sim = h[:, v] @ h[:, v].T
+        out[part] = round(float((sim.sum() - sim.diagonal().sum()) / (n * (n - 1))), 4)
+    return out
+
+
+def predict_procedure(net, frames: FrameSet, batch_size: int = 4, device="cpu", predictions_dir: Path | None = None):
+    """Yield ``(index, label-size prediction uint8)`` per frame; collects VKGL node states in ``net._nodes``."""
+    nodes = []
+    net.eval()
+    with torch.inference_mode():
+        for image, render, idx in _batches(frames, batch_size, device):
+            out = net(image, render)
+            if getattr(out, "nodes_img", None) is not None:
+                nodes.append(out.nodes_img.cpu())
+            for k, i in enumerate(idx):
+                logits = frames.letterbox(i).logits_back(out.logits[k : k + 1])
+                pred = logits.argmax(1)[0].to(torch.uint8).cpu().numpy()
+                if predictions_dir is not None:
+                    _write_prediction(predictions_dir, frames, i, pred)
+                yield i, pred
+    net._nodes = nodes
+
+
+def _write_prediction(folder: Path, frames: FrameSet, i: int, pred: np.ndarray) -> None:
+    import os
+
+    import cv2
+
+    proc, idx = frames.frames[i]
+    rec = frames.dataset.procedures[proc].record(idx)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".{rec.frame_id}.tmp.png"
+    cv2.imwrite(str(tmp), pred)
+    os.replace(tmp, folder / f"{rec.frame_id}.png")
+
+
+def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, test_time: str = "bn",
+                     batch_size: int | None = None, device="cpu", predictions_dir: Path | None = None
+                     ) -> tuple[list[dict], dict]:
+    """(per-image rows, summary) of ``net`` on ``procedure``; ``net`` is adapted on a copy, never in place."""
+    batch_size = batch_size or cfg.model.batch_size
+    proc = dataset.procedures[procedure]
+    refs = [(procedure, i) for i in range(len(proc.frames))]
+    if not refs:
+        raise TipsegError(f"procedure {procedure} has no frames", proc.folder / "frames.csv")
+    inputs = FrameSet(dataset, refs, cfg.model.input_hw, renders, labels=False)
+    net = copy.deepcopy(net).to(device)
+    t0 = time.perf_counter()
+    adapted = adapt(net, ((im, r) for im, r, _ in _batches(inputs, batch_size, device)), TestTimeConfig(mode=test_time))
+    rows = []
+    for i, pred in predict_procedure(net, inputs, batch_size, device, predictions_dir):
+        _, labels, _ = inputs_with_labels(dataset, refs[i], inputs)
+        rec = proc.record(i)
+        rows.append({"method": cfg.method, "label": cfg.label, "seed": cfg.seed, "fold": procedure,
+                     "frame_id": rec.frame_id, **image_scores(pred, labels)})
+    summary = summarise(rows) | {"test_time": adapted, "seconds": round(time.perf_counter() - t0, 2)}
+    cos = node_cosine(getattr(net, "_nodes", []))
+    if cos is not None:
+        summary["node_cosine_between_images"] = cos
+    return rows, summary
+
+
+def inputs_with_labels(dataset, ref, inputs: FrameSet):
+    """The frame's own-size (image, labels, render) — labels read from its LabelMe file."""
+    proc = dataset.procedures[ref[0]]
+    frame = proc.load_frame(ref[1], inputs.tolerance_s, load_right=False, load_labels=True)
+    if frame.labels is None:
+        raise TipsegError(f"frame {frame.frame_id} has no label file; it cannot be scored", proc.folder / "frames.csv")
+    return frame.left, frame.labels, None
+
+
+def measure_fps(net, input_hw: tuple[int, int], runs: int = 20, warmup: int = 3, device="cpu") -> float:
+    """Network-only frames per second at batch 1 and the preset's input size (inference_mode)."""
+    net = net.eval().to(device)
+    image = torch.randn(1, 3, *input_hw, device=device)
+    render = torch.randint(0, 4, (1, *input_hw), device=device)
+    with torch.inference_mode():
+        for _ in range(warmup):
+            net(image, render)
+        t0 = time.perf_counter()
+        for _ in range(runs):
+            net(image, render)
+        if device != "cpu" and torch.cuda.is_available():
+            torch.cuda.synchronize()
+    return round(runs / (time.perf_counter() - t0), 2)
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=ROW_KEYS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.5f}" if isinstance(r[k], float) else r[k]) for k in ROW_KEYS})
+    tmp.replace(path)
+
+
+def read_rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k in SCORE_KEYS:
+            r[k] = float(r[k])
+        r["seed"] = int(r["seed"])
+        r["tip_empty"] = r["tip_empty"] in ("True", "true", "1")
+    return rows
+
+
+def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str] | tuple[str, ...] = ("bn", "none"),
+                        out: str | Path | None = None, cache_dir=None, device: str = "cpu",
+                        expect_method: str | None = None, expect_preset: str | None = None) -> dict:
+    """Score a checkpoint on ``procedure`` under each test-time mode; writes per-image CSVs + JSON to ``out``."""
+    from tipseg.data import read_dataset
+    from tipseg.data.render_cache import RenderCache
+    from tipseg.data.splits import check_procedures
+    from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+    from tipseg.models import uses_kinematics
+    from tipseg.provenance import provenance
+
+    ckpt = load_checkpoint(ckpt_path, expect_method, expect_preset)
+    ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
+    check_procedures(ds, [procedure])
+    needs_r = uses_kinematics(ckpt.config.method, ckpt.config.model)
+    if needs_r and not ds.instruments:
+        raise TipsegError(f"{ckpt.config.label} needs kinematics; the dataset has no instruments", f"{ds.root}/dataset.yaml")
+    out = Path(out) if out is not None else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise TipsegError("exists and is a file; --out must be a folder", out)
+    net = build_from_checkpoint(ckpt)
+    renders = RenderCache(ds, ckpt.config.render, cache_dir) if needs_r else None
+    result = {"checkpoint": str(ckpt.path), "method": ckpt.config.method, "label": ckpt.config.label,
+              "preset": ckpt.preset, "dataset": str(ds.root), "procedure": procedure, "modes": {}}
+    for mode in test_time:
+        rows, summary = evaluate_network(net, ckpt.config, ds, procedure, renders, mode, device=device)
+        result["modes"][mode] = summary
+        if out is not None:
+            write_rows(out / f"per_image_tt-{mode}.csv", rows)
+    result["provenance"] = provenance(ckpt.config.model_dump(mode="json"), ckpt.config.seed)
+    if out is not None:
+        (out / "evaluation.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result

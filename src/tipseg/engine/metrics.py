@@ -1,0 +1,51 @@
+"""Per-image Dice and IoU of each part and of the whole instrument.
+
+For a part c with predicted pixels A = {pred == c} and labelled pixels B = {label == c}::
+
+    Dice = 2 |A n B| / (|A| + |B|)        IoU = |A n B| / |A u B|
+
+and the whole instrument is A = {pred > 0}, B = {label > 0}. Empty-mask convention (EndoVis 2017
+practice): when both A and B are empty the image scores 1 for that part (a correct "no tip"); when only
+one is empty it scores 0. ``tip_empty`` flags the images scored 1 that way, so the share of such
+images is reported next to every mean (docs/training.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PART_IDS = {"base": 1, "wrist": 2, "tip": 3}
+SCORE_KEYS = tuple(f"{p}_{m}" for p in ("tip", "wrist", "base", "instrument") for m in ("dice", "iou"))
+
+
+def dice_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float, bool]:
+    """(Dice, IoU, both empty) of two boolean masks."""
+    inter = int(np.count_nonzero(a & b))
+    sa, sb = int(np.count_nonzero(a)), int(np.count_nonzero(b))
+    if sa + sb == 0:
+        return 1.0, 1.0, True
+    return 2.0 * inter / (sa + sb), inter / (sa + sb - inter), False
+
+
+def image_scores(pred: np.ndarray, label: np.ndarray) -> dict:
+    """Scores of one image: ``tip_dice``, ``tip_iou``, ... ``instrument_iou`` and ``tip_empty``."""
+    if pred.shape != label.shape:
+        raise ValueError(f"prediction {pred.shape} and label {label.shape} differ in size")
+    out: dict = {}
+    for part, c in PART_IDS.items():
+        d, i, empty = dice_iou(pred == c, label == c)
+        out[f"{part}_dice"], out[f"{part}_iou"] = d, i
+        if part == "tip":
+            out["tip_empty"] = empty
+    out["instrument_dice"], out["instrument_iou"], _ = dice_iou(pred > 0, label > 0)
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Means of every score over the images, the image count and the share of empty-tip images."""
+    if not rows:
+        return {"images": 0}
+    out = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in SCORE_KEYS}
+    out["images"] = len(rows)
+    out["tip_empty_share"] = round(float(np.mean([bool(r["tip_empty"]) for r in rows])), 4)
+    return out
