@@ -35,6 +35,7 @@ from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset
 from tipseg.errors import TipsegError
 
 _SPEC = re.compile(r"^(?P<method>[a-z0-9]+)(\[(?P<variant>[a-z+]+)\])?$")
+IMAGE_ONLY_LABELS = ("unet", "deeplabv3", "swin", "vkgl[vis]", "vkgl[vis+gcn]")
 _COMPARED = ("method", "seed")  # fields that may differ between the runs of one table
 _MODEL_COMPARED = ("variant", "nc_negatives")
 
@@ -153,6 +154,8 @@ def run_fold(run: Run, ds: Dataset, fold, folder: Path, cache_dir=None, progress
         "provenance": provenance(run.cfg.model_dump(mode="json"), run.cfg.seed) | {"preset": run.preset},
     }
     _write_json(folder / "metrics.json", metrics)
+    if res.last.is_file() and res.last != res.best:
+        res.last.unlink()  # only needed to resume; best.ckpt stays for evaluation and robustness
     return metrics
 
 
@@ -308,6 +311,7 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], 
               "tip_dice_ci_low": float(np.mean([p["tip_dice_ci_low"] for p in v])),
               "tip_dice_ci_high": float(np.mean([p["tip_dice_ci_high"] for p in v])), "seeds": len(v)}
              for k, v in merged.items()]
+    flat |= {r["label"] for r in rows if r["label"] in IMAGE_ONLY_LABELS}
     for lab in sorted(flat):
         vals = [r["tip_dice"] for r in rows if r["label"] == lab]
         if vals:
