@@ -37,9 +37,11 @@ def load_checkpoint(path: str | Path, expect_method: str | None = None, expect_p
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
-        raise TipsegError("refused: the file holds pickled objects other than tensors (weights_only load "
-                          f"failed: {first[:160]})", path) from None
+        msg = str(err)
+        if "Unsupported global" in msg or "GLOBAL" in msg:
+            what = next((ln.strip() for ln in msg.splitlines() if "Unsupported" in ln), "")[:160]
+            raise TipsegError(f"refused: the file holds pickled code or objects other than tensors ({what})", path) from None
+        raise TipsegError(f"not a readable tipseg checkpoint ({msg.strip().splitlines()[0][:160]})", path) from None
     except Exception as err:  # noqa: BLE001 - truncated / foreign files raise many types
         raise TipsegError(f"not a readable tipseg checkpoint ({type(err).__name__}: {str(err)[:160]})", path) from None
     hp = raw.get("hyper_parameters") if isinstance(raw, dict) else None

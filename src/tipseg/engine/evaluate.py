@@ -34,6 +34,14 @@ def _batches(frames: FrameSet, batch_size: int, device):
         yield batch["image"].to(device), batch["render"].to(device), batch["index"].tolist()
 
 
+def _adaptation_batches(frames: FrameSet, batch_size: int, device):
+    """(image, render) batches for test-time BN; a trailing batch of one image is left out when there are
+    others (BatchNorm cannot take the statistics of one value per channel, e.g. DeepLabV3's pooled branch)."""
+    for image, render, _ in _batches(frames, max(2, batch_size), device):
+        if image.shape[0] > 1 or len(frames) == 1:
+            yield image, render
+
+
 def node_cosine(nodes: list[torch.Tensor]) -> dict | None:
     """Mean cosine between the same graph node of different test images (near 1: the node ignores the image)."""
     if not nodes:
@@ -92,7 +100,7 @@ def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
     inputs = FrameSet(dataset, refs, cfg.model.input_hw, renders, labels=False)
     net = copy.deepcopy(net).to(device)
     t0 = time.perf_counter()
-    adapted = adapt(net, ((im, r) for im, r, _ in _batches(inputs, batch_size, device)), TestTimeConfig(mode=test_time))
+    adapted = adapt(net, _adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
     rows = []
     for i, pred in predict_procedure(net, inputs, batch_size, device, predictions_dir):
         _, labels, _ = inputs_with_labels(dataset, refs[i], inputs)

@@ -1,0 +1,129 @@
+"""Training, evaluation and cross-validation through the entry point: a one-epoch `tiny` cv run of every
+method and ablation, skip of finished folds, resume after an interruption, determinism, and DDP on gloo."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+FAST = ("--preset", "tiny", "--epochs", "1", "--max-batches", "1")
+ALL = ("vkgl", "unet", "deeplabv3", "swin", "colleoni")
+VARIANTS = ("vis", "vis+gcn", "vis+kin", "vis+kin+gcn")
+
+
+def _procs(root: Path) -> list[str]:
+    import yaml
+
+    return yaml.safe_load((root / "dataset.yaml").read_text())["procedures"]
+
+
+def test_cv_trains_every_method_and_ablation_and_writes_the_tables(tiny_dataset, tmp_path, tipseg_main):
+    out = tmp_path / "cv"
+    test_fold = _procs(tiny_dataset)[0]
+    args = ["cv", tiny_dataset, "--out", out, "--fold", test_fold, *FAST]
+    for m in ALL:
+        args += ["--methods", m]
+    for v in VARIANTS:
+        args += ["--variants", v]
+    code, stdout, err = tipseg_main(*args)
+    assert code == 0, err
+    assert "9 fold(s) trained" in stdout
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert len(runs) == 9 and any(r.startswith("vkgl-vis_gcn-seed0-") for r in runs)
+    for name in ("table1", "table2", "table3", "statistics"):
+        for ext in ("md", "csv", "json"):
+            assert (out / f"{name}.{ext}").is_file(), f"{name}.{ext}"
+    t1 = json.loads((out / "table1.json").read_text())
+    assert {r["label"] for r in t1["rows"]} >= set(ALL)
+    assert "made by: tipseg cv" in (out / "table1.md").read_text().splitlines()[0]
+    t3 = (out / "table3.md").read_text()
+    assert "vis+kin+gcn" in t3
+    assert (out / "boxplot_tip_dice.png").stat().st_size > 5000 and (out / "qualitative.png").is_file()
+    metrics = json.loads(next((out / "runs").glob("vkgl-seed0-*/*/metrics.json")).read_text())
+    assert set(metrics["modes"]) == {"bn", "none"} and metrics["params_m"] > 0 and metrics["fps"] > 0
+    assert metrics["provenance"]["seed"] == 0 and metrics["provenance"]["config"]["method"] == "vkgl"
+    assert "node_cosine_between_images" in metrics["modes"]["bn"]
+
+    # finished folds are never rerun: the small files are enough
+    code, stdout, _ = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", test_fold, "--methods", "unet", *FAST)
+    assert code == 0 and "0 fold(s) trained, 1 already done" in stdout
+
+    # evaluate a fold checkpoint on the procedure it never saw, with and without test-time BN
+    ckpt = next((out / "runs").glob("colleoni-seed0-*/*/checkpoints/best.ckpt"))
+    code, stdout, err = tipseg_main("evaluate", ckpt, tiny_dataset, "-p", test_fold, "--json")
+    assert code == 0, err
+    res = json.loads(stdout)
+    assert set(res["modes"]) == {"bn", "none"} and res["modes"]["bn"]["images"] == 3
+    assert res["modes"]["bn"]["test_time"] == {"mode": "bn", "batches": 1}  # 3 frames: [2, 1], the 1 left out
+
+    # a checkpoint of another method or preset is refused
+    code, _, err = tipseg_main("evaluate", ckpt, tiny_dataset, "-p", test_fold, "--method", "vkgl")
+    assert code == 2 and "of method 'colleoni', not 'vkgl'" in err
+    code, _, err = tipseg_main("evaluate", ckpt, tiny_dataset, "-p", test_fold, "--preset", "cpu")
+    assert code == 2 and "of preset 'tiny', not 'cpu'" in err
+
+
+def test_an_interrupted_fold_resumes_from_its_last_checkpoint(tiny_dataset, tmp_path, monkeypatch):
+    from tipseg.config import train_config
+    from tipseg.engine import cross_validation as cv
+    from tipseg.engine.module import SegmentationModule
+
+    base = train_config("tiny", epochs=2)
+    fold = _procs(tiny_dataset)[1]
+
+    def crash_in_second_epoch(self):
+        if self.current_epoch == 1:
+            raise KeyboardInterrupt
+    monkeypatch.setattr(SegmentationModule, "on_train_epoch_start", crash_in_second_epoch, raising=False)
+    with pytest.raises((KeyboardInterrupt, SystemExit)):
+        cv.cross_validate(tiny_dataset, ["vkgl"], tmp_path / "cv", base, "tiny", folds=[fold], log=lambda m: None)
+    fdir = next((tmp_path / "cv" / "runs").glob("vkgl-*")) / fold
+    assert (fdir / "checkpoints" / "last.ckpt").is_file() and not (fdir / "metrics.json").exists()
+
+    monkeypatch.undo()
+    res = cv.cross_validate(tiny_dataset, ["vkgl"], tmp_path / "cv", base, "tiny", folds=[fold], log=lambda m: None)
+    assert res["folds_run"] == 1
+    metrics = json.loads((fdir / "metrics.json").read_text())
+    assert metrics["epochs"] == 2
+    curves = (fdir / "curves.csv").read_text().splitlines()
+    assert [c.split(",")[0] for c in curves[1:]] == ["0", "1"]  # both parts of the learning curve kept
+    assert not (fdir / "checkpoints" / "last.ckpt").exists() and (fdir / "checkpoints" / "best.ckpt").is_file()
+
+
+def test_training_is_seeded_and_deterministic_on_cpu(tiny_dataset, tmp_path):
+    from tipseg.config import train_config
+    from tipseg.engine.checkpoint import load_checkpoint
+    from tipseg.engine.train import train
+
+    procs = _procs(tiny_dataset)
+    states = []
+    for k in range(2):
+        r = train(tiny_dataset, procs[:1], tmp_path / f"r{k}", train_config("tiny", epochs=1), "tiny",
+                  progress=False, limit_train_batches=2)
+        states.append(load_checkpoint(r.last).state_dict)
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    other = train(tiny_dataset, procs[:1], tmp_path / "r2", train_config("tiny", epochs=1, seed=1), "tiny",
+                  progress=False, limit_train_batches=2)
+    s2 = load_checkpoint(other.last).state_dict
+    assert not all(torch.equal(states[0][k], s2[k]) for k in s2)
+
+
+def test_ddp_on_two_cpu_processes_with_gloo(tiny_dataset, tmp_path):
+    tipseg = Path(sys.executable).with_name("tipseg")
+    out = tmp_path / "ddp"
+    env = os.environ | {"OMP_NUM_THREADS": "1", "MASTER_PORT": "29517"}
+    done = subprocess.run(
+        [str(tipseg), "train", str(tiny_dataset), "-p", _procs(tiny_dataset)[0], "--out", str(out), "--preset", "tiny",
+         "--epochs", "1", "--max-batches", "2", "--devices", "2", "--accelerator", "cpu", "--strategy", "ddp"],
+        check=False, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    record = json.loads((out / "train.json").read_text())
+    assert record["devices"] == 2
+    assert (out / "checkpoints" / "last.ckpt").is_file()

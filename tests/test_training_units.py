@@ -1,0 +1,142 @@
+"""The pieces under training: metrics and the empty-mask convention, letterbox, joint augmentation, splits,
+the render cache and its invalidation, the paper's loss options."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tipseg.config import AugmentConfig, RenderConfig, train_config
+from tipseg.data import read_dataset
+from tipseg.data.augment import JointAugment
+from tipseg.data.letterbox import Letterbox
+from tipseg.data.render_cache import RenderCache
+from tipseg.data.splits import lopo_folds, train_val_split
+from tipseg.engine.metrics import dice_iou, image_scores, summarise
+from tipseg.errors import TipsegError
+from tipseg.losses import VKGLLoss, node_contrastive_loss
+from tipseg.models import build_model
+
+
+def test_dice_and_iou_by_hand_and_the_empty_convention():
+    a = np.zeros((4, 4), bool)
+    b = np.zeros((4, 4), bool)
+    assert dice_iou(a, b) == (1.0, 1.0, True)  # both empty: a correct "no tip" scores 1
+    a[0, :2] = True
+    assert dice_iou(a, b) == (0.0, 0.0, False)  # only one empty scores 0
+    b[0, 1:3] = True  # |A| = 2, |B| = 2, overlap 1
+    d, i, _ = dice_iou(a, b)
+    assert d == pytest.approx(0.5) and i == pytest.approx(1 / 3)
+
+
+def test_image_scores_cover_every_part_and_the_instrument():
+    label = np.zeros((8, 8), np.uint8)
+    label[0:2] = 3
+    label[2:4] = 1
+    pred = label.copy()
+    pred[2:4] = 2  # base predicted as wrist: instrument still perfect
+    s = image_scores(pred, label)
+    assert s["tip_dice"] == 1.0 and s["base_dice"] == 0.0 and s["wrist_dice"] == 0.0
+    assert s["instrument_dice"] == 1.0 and not s["tip_empty"]
+    summary = summarise([s, image_scores(np.zeros_like(label), np.zeros_like(label))])
+    assert summary["images"] == 2 and summary["tip_empty_share"] == 0.5
+    with pytest.raises(ValueError, match="size"):
+        image_scores(pred[:4], label)
+
+
+def test_letterbox_keeps_the_aspect_ratio_and_maps_logits_back():
+    lb = Letterbox.fit((480, 640), (128, 160))
+    assert lb.inner_hw == (120, 160)  # 640x480 -> 160x120, 8 rows of padding
+    img = np.full((480, 640, 3), 200, np.uint8)
+    boxed = lb.image(img)
+    assert boxed.shape == (128, 160, 3) and boxed[:120].min() == 200 and boxed[120:].max() == 0
+    labels = np.zeros((480, 640), np.uint8)
+    labels[:, 320:] = 3
+    small = lb.labels(labels)
+    logits = torch.nn.functional.one_hot(torch.from_numpy(small.astype(np.int64)), 4).permute(2, 0, 1)[None].float()
+    back = lb.logits_back(logits).argmax(1)[0].numpy()
+    assert back.shape == (480, 640)
+    assert (back == labels).mean() > 0.99  # the padding rows never reach the label-size prediction
+
+
+def test_geometric_augmentation_moves_image_label_and_render_together_and_colour_touches_the_image_only():
+    torch.manual_seed(0)
+    aug = JointAugment(AugmentConfig(hflip=1.0, rotate_deg=20, brightness=0.5))
+    label = torch.zeros(64, 80, dtype=torch.int64)
+    label[10:30, 5:40] = 3
+    render = label.clone()  # R equal to the label before: the same transform must keep them equal
+    image = torch.zeros(3, 64, 80, dtype=torch.uint8)
+    image[:, label == 3] = 255
+    img2, lab2, ren2 = aug(image, label, render)
+    assert torch.equal(lab2, ren2) and not torch.equal(lab2, label)
+    assert set(lab2.unique().tolist()) <= {0, 3}  # nearest neighbour: no invented label values
+    assert ((img2.float().mean(0) > 0) == (lab2 == 3)).float().mean() > 0.95
+    off = JointAugment(AugmentConfig(enabled=False))
+    assert all(torch.equal(a, b) for a, b in zip(off(image, label, render), (image, label, render)))
+
+
+def test_lopo_folds_and_the_validation_split(tiny_dataset):
+    ds = read_dataset(tiny_dataset)
+    folds = lopo_folds(ds)
+    assert [f.test for f in folds] == list(ds.procedures)
+    assert all(f.test not in f.train for f in folds)
+    train, val = train_val_split(ds, folds[0].train, 0.34)
+    assert len(val) == 1 and val[0][1] == 2  # the last frame in time
+    assert not set(train) & set(val)
+
+
+def test_render_cache_is_reused_and_invalidated_by_render_settings_or_kinematics(tiny_dataset, tmp_path):
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, root)
+    ds = read_dataset(root)
+    proc = next(iter(ds.procedures))
+    cache = RenderCache(ds, RenderConfig())
+    assert cache.fill([(proc, 0), (proc, 1)], progress=False) == 2
+    assert cache.fill([(proc, 0), (proc, 1)], progress=False) == 0  # cached on disk
+    r = cache.labels(proc, 0)
+    assert r.dtype == np.uint8 and r.shape == (240, 320) and r.max() > 0
+    other = RenderCache(ds, RenderConfig(scale=1))
+    assert other.folder(proc) != cache.folder(proc)
+    kin = root / proc / "kinematics.csv"
+    lines = kin.read_text().splitlines()
+    lines[1] = lines[1].replace(lines[1].split(",")[4], str(float(lines[1].split(",")[4]) + 1e-3), 1)
+    kin.write_text("\n".join(lines) + "\n")
+    assert RenderCache(read_dataset(root), RenderConfig()).folder(proc) != cache.folder(proc)
+
+
+def test_lopo_needs_two_procedures(tiny_dataset, tmp_path):
+    import shutil
+
+    import yaml
+
+    root = tmp_path / "one"
+    shutil.copytree(tiny_dataset, root)
+    meta = yaml.safe_load((root / "dataset.yaml").read_text())
+    meta["procedures"] = meta["procedures"][:1]
+    (root / "dataset.yaml").write_text(yaml.safe_dump(meta))
+    with pytest.raises(TipsegError, match="at least 2 procedures"):
+        lopo_folds(read_dataset(root))
+
+
+def test_deep_supervision_follows_the_paper_by_default():
+    cfg = train_config("tiny").model
+    model = build_model(cfg).eval()
+    x, r = torch.randn(2, 3, 64, 64), torch.randint(0, 4, (2, 64, 64))
+    out = model(x, r)
+    target = torch.randint(0, 4, (2, 64, 64))
+    paper = VKGLLoss(cfg)(out, target, r)
+    both = VKGLLoss(cfg.model_copy(update={"ds_kinematics": True}))(out, target, r)
+    only_img = VKGLLoss(cfg).deep_supervision(out.ds_img, target)
+    assert paper.ds.item() == pytest.approx(only_img.item())  # L_ds(F_I, y): the image graph's heads only
+    assert both.ds.item() > paper.ds.item()
+
+
+def test_batch_negatives_reject_fixed_per_partition_slots():
+    slots = torch.randn(1, 3, 8).repeat(4, 1, 1)  # the same node states for every image
+    within = node_contrastive_loss(slots, slots.clone(), 0.1, normalize=True)
+    across = node_contrastive_loss(slots, slots.clone(), 0.1, normalize=True, batch_negatives=True)
+    assert within.item() < 0.01  # equation 3 is met by slots that ignore the image ...
+    assert across.item() > 1.0  # ... the batch's other samples as negatives are not (log 4 = 1.39)
