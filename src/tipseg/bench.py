@@ -64,10 +64,10 @@ def bench_model(
         cfg = preset(MODEL_PRESETS, name, "model preset")
         warmup, runs = MODEL_BENCH_RUNS.get(name, (2, 10))
         torch.manual_seed(seed)
-        s = cfg.input_size
-        image = torch.randn(1, 3, s, s).contiguous(memory_format=cl)
-        render = torch.randint(0, 4, (1, s, s))
-        entry: dict = {"input_size": s, "variant": cfg.variant, "warmup": warmup, "runs": runs}
+        h, w = cfg.input_hw
+        image = torch.randn(1, 3, h, w).contiguous(memory_format=cl)
+        render = torch.randint(0, 4, (1, h, w))
+        entry: dict = {"input_size": w, "input_hw": [h, w], "variant": cfg.variant, "warmup": warmup, "runs": runs}
         for key, model in (("vkgl", build_model(cfg)), ("unet_resnet34", UnetBaseline("resnet34"))):
             model = model.eval().to(memory_format=cl)
             with torch.inference_mode():
@@ -118,18 +118,18 @@ def _trainer(cfg, seed: int, memory_format) -> tuple[Callable, Callable]:
     return train_step, predict
 
 
-def _random_frames(n: int, size: int, seed: int):
+def _random_frames(n: int, hw: tuple[int, int], seed: int):
     import torch
 
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(n, 3, size, size, generator=g), torch.randint(0, 4, (n, size, size), generator=g),
-            torch.randint(0, 4, (n, size, size), generator=g))
+    return (torch.randn(n, 3, *hw, generator=g), torch.randint(0, 4, (n, *hw), generator=g),
+            torch.randint(0, 4, (n, *hw), generator=g))
 
 
 def _train_step_ms(cfg, seed: int, steps: int, memory_format) -> list[float]:
     """Wall times of training steps (forward, all losses, backward, AdamW) on one fixed random batch."""
     train_step, _ = _trainer(cfg, seed, memory_format)
-    batch = _random_frames(cfg.batch_size, cfg.input_size, seed)
+    batch = _random_frames(cfg.batch_size, cfg.input_hw, seed)
     return _times_ms(lambda: train_step(*batch), 2, steps)
 
 
@@ -138,7 +138,7 @@ def _simulated_fold(cfg, seed: int, test_frames: int = 40) -> dict:
     import torch
 
     train_step, predict = _trainer(cfg, seed, torch.channels_last)
-    images, renders, targets = _random_frames(FOLD_TRAIN_FRAMES, cfg.input_size, seed)
+    images, renders, targets = _random_frames(FOLD_TRAIN_FRAMES, cfg.input_hw, seed)
     g = torch.Generator().manual_seed(seed)
     epoch_s, t0 = [], time.perf_counter()
     for _ in range(cfg.epochs):

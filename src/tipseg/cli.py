@@ -407,16 +407,19 @@ def _parse_scales(items: list[str]) -> dict[float, str]:
 
 @app.command("demo")
 def demo_cmd(
-    out: str = typer.Option("demo-out", "--out", help="Folder for the demo's dataset, renders and pictures."),
-    frames: int = typer.Option(4, "--frames", min=1, help="Frames per procedure."),
+    out: str = typer.Option("demo-out", "--out", help="Folder for the demo's dataset, runs, pictures and report."),
+    frames: int = typer.Option(24, "--frames", min=2, help="Frames per procedure."),
+    epochs: int = typer.Option(15, "--epochs", min=1, help="Training epochs of each network."),
     seed: int = typer.Option(0, "--seed", min=0),
 ):
-    """Generate a small synthetic dataset, validate it, render its kinematics and draw its contact sheet.
+    """Synthesise a small dataset, train ours and a U-Net on four procedures, test both on the fifth, write a report.
 
     Example: tipseg demo --out demo-out
     """
     from tipseg.demo import run_demo
 
-    res = run_demo(out, frames, seed)
+    res = run_demo(out, frames, seed, epochs, log=lambda m: typer.echo(m, err=True))
     typer.echo("\n".join(res.summary))
-    typer.echo(f"dataset: {res.dataset}\nrendered masks ({res.frames} frames): {res.renders}\ncontact sheet: {res.sheet}")
+    for label, s in res.scores.items():
+        typer.echo(f"{label}: tip Dice {s['tip_dice']:.1f}, IoU {s['tip_iou']:.1f} on the unseen procedure")
+    typer.echo(f"dataset: {res.dataset}\ncontact sheet: {res.sheet}\nreport: {res.report}")
