@@ -59,9 +59,9 @@ def run_demo(out: str | Path, frames: int = 24, seed: int = 0, epochs: int = 15,
     lines = [
         "# tipseg demo",
         "",
-        f"Synthetic data: 5 procedures x {frames} frames (`small` look, seed {seed}); trained on four procedures, "
-        f"tested on **{DEMO_TEST_PROCEDURE}**, which neither network saw. Preset `{preset}`, {epochs} epochs, "
-        "test-time BN update on.",
+        (f"Synthetic data: 5 procedures x {frames} frames (`small` look, seed {seed}); trained on four procedures, "
+         f"tested on **{DEMO_TEST_PROCEDURE}**, which neither network saw. Preset `{preset}`, {epochs} epochs, "
+         "test-time BN update on."),
         "",
         "| method | tip Dice | tip IoU |",
         "|---|---|---|",
