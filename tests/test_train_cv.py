@@ -127,3 +127,30 @@ def test_ddp_on_two_cpu_processes_with_gloo(tiny_dataset, tmp_path):
     record = json.loads((out / "train.json").read_text())
     assert record["devices"] == 2
     assert (out / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_robustness_sweep_scores_the_fold_models_on_scaled_kinematics_errors(tiny_dataset, tmp_path, tipseg_main):
+    from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
+    from tipseg.synth.generator import generate
+
+    d = SYNTH_PRESETS["tiny"].model_dump()
+    exact = tmp_path / "dev0"
+    generate(exact, load_config(SynthConfig, d | {"workers": 1, "deviation": d["deviation"] | {"scale": 0.0}}),
+             progress=False)
+    out = tmp_path / "cv"
+    fold = _procs(tiny_dataset)[0]
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", "colleoni",
+                                    "--methods", "unet", *FAST, "--robustness", f"0={exact}",
+                                    "--robustness", f"1={tiny_dataset}")
+    assert code == 0, err
+    points = json.loads((out / "robustness.json").read_text())["points"]
+    by = {(p["label"], p["scale"]): p["tip_dice"] for p in points}
+    assert set(by) == {("colleoni", 0.0), ("colleoni", 1.0), ("unet", 0.0), ("unet", 1.0)}
+    assert by[("unet", 0.0)] == by[("unet", 1.0)]  # image-only: a flat reference
+    # at scale 1 the sweep re-scores the very data the fold was tested on: the same number as the cv run
+    t2 = {r["label"]: r for r in json.loads((out / "table1.json").read_text())["rows"]}
+    assert by[("colleoni", 1.0)] * 100 == pytest.approx(t2["colleoni"]["tip_dice"], abs=1e-2)
+    assert (out / "robustness.png").stat().st_size > 5000 and "image only" in (out / "robustness.md").read_text()
+    assert next(out.glob("runs/colleoni-*/*/robustness/scale-0.csv")).is_file()
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--methods", "unet", *FAST, "--robustness", "two=x")
+    assert code == 2 and "SCALE=DATASET" in err
