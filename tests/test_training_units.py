@@ -140,3 +140,24 @@ def test_batch_negatives_reject_fixed_per_partition_slots():
     across = node_contrastive_loss(slots, slots.clone(), 0.1, normalize=True, batch_negatives=True)
     assert within.item() < 0.01  # equation 3 is met by slots that ignore the image ...
     assert across.item() > 1.0  # ... the batch's other samples as negatives are not (log 4 = 1.39)
+
+
+def test_a_fold_is_claimed_by_one_process_and_a_dead_ones_lock_is_taken_over(tmp_path):
+    import os
+    import subprocess
+
+    from tipseg.engine.cross_validation import _claim, _release
+
+    fdir = tmp_path / "fold"
+    assert _claim(fdir) and (fdir / ".lock").read_text() == str(os.getpid())
+    assert _claim(fdir)  # our own lock
+    _release(fdir)
+    live = subprocess.Popen(["sleep", "30"])
+    try:
+        fdir.mkdir(exist_ok=True)
+        (fdir / ".lock").write_text(str(live.pid))
+        assert not _claim(fdir)  # another live process holds it
+    finally:
+        live.kill()
+        live.wait()
+    assert _claim(fdir)  # its process is gone: the stale lock is taken over

@@ -116,6 +116,38 @@ class Run:
                 "config": self.cfg.model_dump(mode="json")}
 
 
+def _claim(fdir: Path) -> bool:
+    """Take the fold for this process (``fdir/.lock`` holding our pid); False if a live process holds it.
+
+    Lets several ``tipseg cv`` processes (cluster jobs, or two on one machine) share one ``--out``: each
+    fold is trained by one of them; a lock left by a process that died is taken over."""
+    import os
+
+    fdir.mkdir(parents=True, exist_ok=True)
+    lock = fdir / ".lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+                os.kill(pid, 0)
+                return pid == os.getpid()
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                lock.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            except PermissionError:
+                return False
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return True
+    return False
+
+
+def _release(fdir: Path) -> None:
+    (fdir / ".lock").unlink(missing_ok=True)
+
+
 def _write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
@@ -347,7 +379,7 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     runs = [Run(c, preset, fingerprint) for c in configs]
     key = comparison_key(base, preset, fingerprint)
     made_by = "tipseg " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "tipseg.engine.cross_validation"
-    done, ran = 0, 0
+    done, ran, busy = 0, 0, 0
     for run in runs:
         folder = out / "runs" / run.run_id
         folder.mkdir(parents=True, exist_ok=True)
@@ -357,8 +389,15 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
             if (fdir / "metrics.json").is_file():
                 done += 1
                 continue
+            if not _claim(fdir):
+                log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: another process is running it, skipped")
+                busy += 1
+                continue
             log(f"[cv] {run.cfg.label} seed {run.cfg.seed}: train on {len(fold.train)} procedures, test {fold.test}")
-            m = run_fold(run, ds, fold, fdir, cache_dir, progress, log, limit_train_batches)
+            try:
+                m = run_fold(run, ds, fold, fdir, cache_dir, progress, log, limit_train_batches)
+            finally:
+                _release(fdir)
             ran += 1
             s = m["modes"][run.cfg.test_time]
             log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: tip Dice {100 * s['tip_dice']:.1f} "
@@ -368,5 +407,5 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     if robustness:
         rows, _, _ = collect(out, key)
         paths += run_robustness(out, runs, all_folds, robustness, rows, made_by, cache_dir, log)
-    return {"out": str(out), "folds_skipped": done, "folds_run": ran, "files": [str(p) for p in paths],
+    return {"out": str(out), "folds_skipped": done, "folds_run": ran, "folds_busy": busy, "files": [str(p) for p in paths],
             "comparison_key": key}
