@@ -266,7 +266,7 @@ def qualitative(out: Path, ds: Dataset, rows: list[dict], key: str, render_cfg, 
             cells.append(img)
         grid.append(cells)
         titles.append(f"{fold} {frame_id}")
-    return qualitative_grid(grid, out / "qualitative.png", ["image", "label", "R (kinematics)", *labels], titles,
+    return qualitative_grid(grid, out / "qualitative.png", ["image", "label (base blue, wrist yellow, tip red)", "R from the kinematics", *labels], titles,
                             made_by=made_by)
 
 
