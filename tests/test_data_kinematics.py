@@ -158,3 +158,31 @@ def test_parsing_many_rows_is_fast(tmp_path):
         table.match(k * 0.6 + 0.01)
     t2 = time.perf_counter()
     assert t1 - t0 < 2.0 and (t2 - t1) / 1000 < 2e-3, (t1 - t0, t2 - t1)
+
+
+def test_interpolated_matching_against_hand_computed_poses(tmp_path):
+    rows = []
+    for t, angle in ((0.0, 0.0), (0.2, np.pi / 2)):  # 5 Hz: 90 deg about z and 2 cm along x in 0.2 s
+        rows.append(KinematicsRow(t, "camera", "endoscope", "camera", Pose((0, 0, 10 * t))))
+        for part in ("base", "wrist", "tip"):
+            q = (0, 0, np.sin(angle / 2), np.cos(angle / 2))
+            rows.append(KinematicsRow(t, "psm1", "lnd", part, Pose((0.1 * t, 0.0, 0.1), q),
+                                      jaw=0.2 + t if part == "tip" else None))
+    p = tmp_path / "k.csv"
+    write_kinematics(p, rows)
+    table = read_kinematics(p, TYPES)
+    fk = table.match(0.05, 0.15, mode="interpolate")  # a quarter of the way
+    tip = fk.arms["psm1"].parts["tip"]
+    np.testing.assert_allclose(tip.position, [0.005, 0.0, 0.1], atol=1e-12)
+    a = np.pi / 2 / 4  # slerp: a quarter of the angle, about the same axis
+    np.testing.assert_allclose(np.abs(tip.quaternion), [0, 0, np.sin(a / 2), np.cos(a / 2)], atol=1e-9)
+    assert fk.arms["psm1"].jaw == pytest.approx(0.25)
+    np.testing.assert_allclose(fk.camera.position, [0, 0, 0.5], atol=1e-12)
+    near = table.match(0.05, 0.15)  # nearest (the paper): the t = 0 row set, unchanged
+    np.testing.assert_allclose(near.arms["psm1"].parts["tip"].position, [0.0, 0.0, 0.1])
+    with pytest.raises(DataFormatError, match="no camera kinematics within 0.15 s"):
+        table.match(0.5, 0.15, mode="interpolate")  # after the log: nothing is extrapolated
+    with pytest.raises(DataFormatError, match="within 0.04 s"):
+        table.match(0.1, 0.04, mode="interpolate")  # 0.1 s from either sample: too stale for 0.04 s
+    with pytest.raises(ValueError, match="mode"):
+        table.match(0.1, mode="cubic")

@@ -157,23 +157,66 @@ class KinematicsTable:
                 f"in {self.path}", where)
         return j
 
+    def _bracket(self, track: _Track, t: float, tol: float, who: str, where: str) -> tuple[int, int, float]:
+        """(i, j, w) with t = (1 - w) ts[i] + w ts[j] inside the track, else the nearest sample (w = 0).
+
+        The nearer of the two samples must lie within ``tol`` (a frame is never matched to stale
+        kinematics); outside the track's time range nothing is extrapolated."""
+        ts = track.timestamps
+        k = int(np.searchsorted(ts, t))
+        if 0 < k < len(ts) and track.instrument_types[k - 1] == track.instrument_types[k]:
+            i, j = k - 1, k
+            if min(t - ts[i], ts[j] - t) > tol:
+                self._nearest(track, t, tol, who, where)  # raises, naming the gap
+            span = float(ts[j] - ts[i])
+            return i, j, (t - float(ts[i])) / span if span > 0 else 0.0
+        n = self._nearest(track, t, tol, who, where)
+        return n, n, 0.0
+
+    def _interpolated(self, track: _Track, part: str, i: int, j: int, w: float) -> Pose:
+        """Linear in position, spherical-linear (slerp, scipy) in rotation."""
+        if i == j or w == 0.0:
+            return track.pose(part, i)
+        from scipy.spatial.transform import Rotation, Slerp
+
+        q = Slerp([0.0, 1.0], Rotation.from_quat(track.quaternions[part][[i, j]]))([w]).as_quat()[0]
+        x = (1 - w) * track.positions[part][i] + w * track.positions[part][j]
+        return Pose(x, q)
+
     def match(self, timestamp_s: float, tolerance_s: float = DEFAULT_TOLERANCE_S,
-              where: str | None = None) -> FrameKinematics:
-        """The camera and every arm's nearest row set; raises :class:`DataFormatError` naming ``where``."""
+              where: str | None = None, mode: str = "nearest") -> FrameKinematics:
+        """The camera's and every arm's kinematics at ``timestamp_s``; raises :class:`DataFormatError` naming ``where``.
+
+        ``mode="nearest"`` takes each track's nearest row set (the paper); ``"interpolate"`` blends the two
+        row sets around the frame (position linearly, rotation by slerp, jaw linearly). Either way a frame
+        whose nearest kinematics are more than ``tolerance_s`` away is an error, never silently used.
+        """
+        if mode not in ("nearest", "interpolate"):
+            raise ValueError(f"mode must be 'nearest' or 'interpolate', not {mode!r}")
         where = where or f"{self.path} (t={timestamp_s:g} s)"
         t = float(timestamp_s)
         if self.camera is None or not len(self.camera.timestamps):
             raise DataFormatError(f"{self.path} has no camera rows (arm={CAMERA_ARM})", where)
-        c = self._nearest(self.camera, t, tolerance_s, "camera", where)
+        if mode == "nearest":
+            c = self._nearest(self.camera, t, tolerance_s, "camera", where)
+            camera = self.camera.pose(CAMERA_PART, c)
+        else:
+            ci, cj, cw = self._bracket(self.camera, t, tolerance_s, "camera", where)
+            camera = self._interpolated(self.camera, CAMERA_PART, ci, cj, cw)
         arms = {}
         for name, tr in self.arms.items():
-            j = self._nearest(tr, t, tolerance_s, f"arm {name}", where)
-            jaw = float(tr.jaw[j])
+            if mode == "nearest":
+                i = j = self._nearest(tr, t, tolerance_s, f"arm {name}", where)
+                w = 0.0
+            else:
+                i, j, w = self._bracket(tr, t, tolerance_s, f"arm {name}", where)
+            jaw = float((1 - w) * tr.jaw[i] + w * tr.jaw[j])
             arms[name] = ArmKinematics(
-                arm=name, instrument_type=tr.instrument_types[j],
-                parts={p: tr.pose(p, j) for p in PARTS},
-                jaw=None if math.isnan(jaw) else jaw, timestamp_s=float(tr.timestamps[j]))
-        return FrameKinematics(timestamp_s=t, camera=self.camera.pose(CAMERA_PART, c), arms=arms)
+                arm=name, instrument_type=tr.instrument_types[i],
+                parts={p: self._interpolated(tr, p, i, j, w) for p in PARTS},
+                jaw=None if math.isnan(jaw) else jaw,
+                timestamp_s=float(tr.timestamps[i] if w <= 0.5 else tr.timestamps[j]))
+        return FrameKinematics(timestamp_s=t, camera=camera, arms=arms)
 
 
 def _parse_float(text: str) -> float | None:
