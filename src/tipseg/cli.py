@@ -390,6 +390,30 @@ def cv_cmd(
             typer.echo(f"  {f}")
 
 
+@app.command("predict")
+def predict_cmd(
+    checkpoint: str = typer.Argument(..., help="A checkpoint (RUN/checkpoints/best.ckpt)."),
+    dataset: str = typer.Argument(..., help="Dataset folder holding the procedure."),
+    procedure: str = typer.Option(..., "--procedure", "-p", help="Procedure to segment."),
+    out: str = typer.Option(..., "--out", help="Folder for labels/, overlays/ and predictions.jsonl."),
+    fmt: str = typer.Option("ours", "--format", help="Label values: ours (0/1/2/3) or endovis (0/10/20/30)."),
+    match: str = typer.Option("nearest", "--match", help="Frame-kinematics matching: nearest or interpolate (slerp)."),
+    tolerance: float = typer.Option(0.15, "--tolerance", min=0.0, help="Max age of the kinematics for a frame (s)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+):
+    """Segment every frame of a procedure: label PNGs, overlays and one JSON line per frame; resumable.
+
+    Example: tipseg predict runs/a/checkpoints/best.ckpt data/synthetic -p cadaver_tme --out pred/
+    """
+    from tipseg.errors import TipsegError
+    from tipseg.inference.predict import predict_procedure
+
+    if match not in ("nearest", "interpolate"):
+        raise TipsegError(f"unknown --match {match!r}; choose nearest or interpolate")
+    res = predict_procedure(checkpoint, dataset, procedure, out, fmt, match, tolerance, device)
+    typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there)")
+
+
 def _parse_scales(items: list[str]) -> dict[float, str]:
     from tipseg.errors import TipsegError
 

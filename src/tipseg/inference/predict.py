@@ -1,0 +1,96 @@
+"""``tipseg predict``: segment every frame of a procedure and write what a robot team reads back.
+
+``<out>/labels/<frame>.png``      label map, ours (0/1/2/3) or EndoVis 2017's (0/10/20/30, ``endovis``)
+``<out>/overlays/<frame>.jpg``    prediction blended over the frame, with R's outline (the kinematics)
+``<out>/predictions.jsonl``       one JSON object per frame: frame, timestamp, per arm tip pixel count,
+                                  centroid and bounding box, latency split (render, network, other)
+
+Resumable: a frame whose label PNG and JSON line are both written is skipped; files are written to a
+temporary name and renamed, and each JSON line is flushed when its frame is done, so an interrupted run
+leaves whole files only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tipseg.errors import TipsegError
+from tipseg.progress import track
+
+ENDOVIS_VALUES = np.array([0, 10, 20, 30], np.uint8)
+
+
+def _atomic_png(path: Path, img: np.ndarray, ext: str = ".png") -> None:
+    tmp = path.with_name(f".{path.stem}.tmp{ext}")
+    if not cv2.imwrite(str(tmp), img):
+        raise OSError(f"could not write {path}")
+    os.replace(tmp, path)
+
+
+def overlay(image: np.ndarray, labels: np.ndarray, render: np.ndarray | None) -> np.ndarray:
+    """RGB: the prediction's colours over the frame, R's instrument outline in white."""
+    from tipseg.render import colour_labels
+
+    out = colour_labels(labels, image, 0.5)
+    if render is not None:
+        edge = cv2.morphologyEx((render > 0).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        out[edge] = 255
+    return out
+
+
+def _done_frames(jsonl: Path) -> set[str]:
+    if not jsonl.is_file():
+        return set()
+    done = set()
+    for line in jsonl.read_text().splitlines():
+        try:
+            done.add(json.loads(line)["frame"])
+        except (ValueError, KeyError):
+            continue  # a line cut by an interruption: that frame is redone
+    return done
+
+
+def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours", match: str = "nearest",
+                      tolerance_s: float = 0.15, device: str = "cpu", progress: bool | None = None) -> dict:
+    from tipseg.data import read_dataset
+    from tipseg.data.splits import check_procedures
+    from tipseg.inference.segmenter import Segmenter, tip_per_arm
+
+    if fmt not in ("ours", "endovis"):
+        raise TipsegError(f"unknown --format {fmt!r}; choose ours or endovis")
+    ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
+    check_procedures(ds, [procedure])
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise TipsegError("exists and is a file; --out must be a folder", out)
+    seg = Segmenter.from_checkpoint(checkpoint, device, ds.root if ds.instruments else None)
+    proc = ds.procedures[procedure]
+    (out / "labels").mkdir(parents=True, exist_ok=True)
+    (out / "overlays").mkdir(exist_ok=True)
+    jsonl = out / "predictions.jsonl"
+    done = _done_frames(jsonl)
+    todo = [i for i, rec in enumerate(proc.frames)
+            if not (rec.frame_id in done and (out / "labels" / f"{rec.frame_id}.png").is_file())]
+    written = 0
+    with jsonl.open("a") as log:
+        for i in track(todo, f"predicting {procedure}", enabled=progress):
+            rec = proc.frames[i]
+            frame = proc.load_frame(i, tolerance_s, load_right=False, load_labels=False)
+            kin = proc.kinematics.match(rec.timestamp_s, tolerance_s, f"frame {rec.frame_id}", mode=match) \
+                if seg.uses_kinematics else None
+            pred = seg.predict(frame.left, kin, proc.camera_left)
+            labels = ENDOVIS_VALUES[pred.labels] if fmt == "endovis" else pred.labels
+            _atomic_png(out / "labels" / f"{rec.frame_id}.png", labels)
+            _atomic_png(out / "overlays" / f"{rec.frame_id}.jpg",
+                        overlay(frame.left, pred.labels, pred.render)[..., ::-1], ".jpg")
+            arms = tip_per_arm(pred.labels, pred.render_arm_ids, proc.arms if seg.uses_kinematics else ())
+            log.write(json.dumps({"frame": rec.frame_id, "timestamp_s": rec.timestamp_s, "arms": arms,
+                                  "latency_ms": pred.timings_ms}) + "\n")
+            log.flush()
+            written += 1
+    return {"out": str(out), "frames": len(proc.frames), "written": written, "skipped": len(proc.frames) - written}

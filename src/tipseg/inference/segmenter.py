@@ -1,0 +1,136 @@
+"""``Segmenter``: a trained checkpoint as a per-frame function of the image and the kinematics.
+
+    seg = Segmenter.from_checkpoint("run/checkpoints/best.ckpt", instruments="data/synthetic")
+    pred = seg.predict(image_rgb, frame_kinematics, camera)      # pred.labels (H, W) uint8 0..3
+
+Per frame: render R from the kinematics (``tipseg.render``, the checkpoint's render settings), letterbox
+image and R into the network's input, run the network (``torch.inference_mode``), crop and resize the
+logits back to the image's size, argmax. The same steps as ``tipseg evaluate``, one frame at a time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tipseg.config import TrainConfig
+from tipseg.data.letterbox import Letterbox
+from tipseg.data.torch_dataset import normalise
+from tipseg.errors import TipsegError
+
+
+@dataclass
+class Prediction:
+    labels: np.ndarray  #: (H, W) uint8 0 background, 1 base, 2 wrist, 3 tip
+    render: np.ndarray | None  #: (H, W) uint8 R rendered from the kinematics (None for image-only methods)
+    render_arm_ids: np.ndarray | None  #: (H, W) int16 arm index of R's pixels (-1 none), arms sorted by name
+    probabilities: np.ndarray | None = None  #: (4, H, W) float32 softmax, on request
+    timings_ms: dict = field(default_factory=dict)  #: render, network, other
+
+
+class Segmenter:
+    def __init__(self, net: torch.nn.Module, config: TrainConfig, instruments: dict | None = None,
+                 device: str = "cpu", preset: str = "custom"):
+        from tipseg.models import uses_kinematics
+
+        self.net = net.eval().to(device)
+        self.config = config
+        self.preset = preset
+        self.device = torch.device(device)
+        self.instruments = instruments or {}
+        self.uses_kinematics = uses_kinematics(config.method, config.model)
+        self._renderer = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None) -> Segmenter:
+        """Load a checkpoint; ``instruments``: a dataset folder (its dataset.yaml's models), or a
+        ``{type: InstrumentModel or spec}`` mapping. Needed only for methods that use the kinematics."""
+        from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+
+        ckpt = load_checkpoint(path)
+        return cls(build_from_checkpoint(ckpt), ckpt.config, _instruments(instruments), device, ckpt.preset)
+
+    def render(self, kinematics, camera):
+        """R of one frame (a :class:`tipseg.render.RenderResult`)."""
+        from tipseg.render import KinematicsRenderer
+
+        missing = sorted({a.instrument_type for a in kinematics.arms.values()} - set(self.instruments))
+        if missing:
+            raise TipsegError(f"no instrument model for type(s) {', '.join(missing)}; pass instruments= "
+                              f"(known: {', '.join(sorted(self.instruments)) or 'none'})")
+        if self._renderer is None:
+            self._renderer = KinematicsRenderer(self.config.render)
+        return self._renderer.render_frame(camera, kinematics, self.instruments)
+
+    def predict(self, image: np.ndarray, kinematics=None, camera=None, probabilities: bool = False) -> Prediction:
+        """Segment one RGB frame (H, W, 3) uint8, with its matched kinematics and camera."""
+        t0 = time.perf_counter()
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise TipsegError(f"expected an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}")
+        h, w = image.shape[:2]
+        render = arm_ids = None
+        t_render = 0.0
+        if self.uses_kinematics:
+            if kinematics is None or camera is None:
+                raise TipsegError(f"{self.config.label} needs the frame's kinematics and camera")
+            if (camera.width, camera.height) != (w, h):
+                raise TipsegError(f"the frame is {w}x{h} but the camera is {camera.width}x{camera.height}")
+            tr = time.perf_counter()
+            res = self.render(kinematics, camera)
+            render, arm_ids = res.labels, res.arm_ids
+            t_render = time.perf_counter() - tr
+        lb = Letterbox.fit((h, w), self.config.model.input_hw)
+        x = normalise(torch.from_numpy(lb.image(image)).permute(2, 0, 1))[None].to(self.device)
+        r = torch.from_numpy(lb.labels(render if render is not None else np.zeros((h, w), np.uint8)).astype(np.int64))
+        tn = time.perf_counter()
+        with torch.inference_mode():
+            logits = lb.logits_back(self.net(x, r[None].to(self.device)).logits)
+            labels = logits.argmax(1)[0].to(torch.uint8).cpu().numpy()
+            probs = torch.softmax(logits, 1)[0].cpu().numpy() if probabilities else None
+        t_net = time.perf_counter() - tn
+        total = time.perf_counter() - t0
+        timings = {"render": 1000 * t_render, "network": 1000 * t_net, "other": 1000 * (total - t_render - t_net)}
+        return Prediction(labels, render, arm_ids, probs, {k: round(v, 2) for k, v in timings.items()})
+
+
+def _instruments(spec) -> dict:
+    from tipseg.instruments import load_instrument
+
+    if spec is None:
+        return {}
+    if isinstance(spec, (str, Path)):
+        from tipseg.data import read_dataset
+
+        ds = read_dataset(spec)
+        return {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
+    return {t: (load_instrument(m) if isinstance(m, str) else m) for t, m in dict(spec).items()}
+
+
+def tip_per_arm(labels: np.ndarray, arm_ids: np.ndarray | None, arms: tuple[str, ...]) -> dict:
+    """Per arm: tip pixel count, centroid (x, y) and bounding box (x0, y0, x1, y1) of the predicted tip.
+
+    A predicted tip pixel belongs to the arm whose rendered instrument pixel is nearest (the prediction has
+    no instances; R's arm ids do). Without R all tip pixels go to ``"all"``."""
+    from scipy import ndimage
+
+    tip = labels == 3
+    if arm_ids is None or not (arm_ids >= 0).any():
+        owner = np.where(tip, 0, -1)
+        names = ("all",)
+    else:
+        _, (iy, ix) = ndimage.distance_transform_edt(arm_ids < 0, return_indices=True)
+        owner = np.where(tip, arm_ids[iy, ix], -1)
+        names = arms
+    out = {}
+    for k, name in enumerate(names):
+        ys, xs = np.nonzero(owner == k)
+        if len(xs) == 0:
+            out[name] = {"tip_pixels": 0, "tip_centroid": None, "tip_bbox": None}
+            continue
+        out[name] = {"tip_pixels": len(xs), "tip_centroid": [round(float(xs.mean()), 1), round(float(ys.mean()), 1)],
+                     "tip_bbox": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())]}
+    return out

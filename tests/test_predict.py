@@ -1,0 +1,76 @@
+"""Segmenter API and `tipseg predict` on a briefly trained `tiny` checkpoint (issue 8, first part)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from tipseg.data import read_dataset
+from tipseg.errors import TipsegError
+from tipseg.inference import Segmenter
+from tipseg.inference.segmenter import tip_per_arm
+
+
+@pytest.fixture(scope="module")
+def ckpt(tiny_dataset, tmp_path_factory):
+    from tipseg.config import train_config
+    from tipseg.engine.train import train
+
+    procs = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"]
+    res = train(tiny_dataset, procs[:1], tmp_path_factory.mktemp("run") / "run", train_config("tiny", epochs=1),
+                "tiny", progress=False, limit_train_batches=1)
+    return res.best, procs
+
+
+def test_segmenter_predicts_a_frame_at_its_own_size(ckpt, tiny_dataset):
+    path, procs = ckpt
+    seg = Segmenter.from_checkpoint(path, instruments=tiny_dataset)
+    proc = read_dataset(tiny_dataset).procedures[procs[1]]
+    frame = proc.load_frame(0, load_right=False)
+    pred = seg.predict(frame.left, frame.kinematics, proc.camera_left, probabilities=True)
+    assert pred.labels.shape == frame.left.shape[:2] and pred.labels.dtype == np.uint8
+    assert pred.probabilities.shape == (4, *frame.left.shape[:2])
+    np.testing.assert_allclose(pred.probabilities.sum(0), 1.0, atol=1e-4)
+    assert pred.render.max() > 0 and set(pred.timings_ms) == {"render", "network", "other"}
+    with pytest.raises(TipsegError, match="the frame is 160x120 but the camera is 320x240"):
+        seg.predict(cv2.resize(frame.left, (160, 120)), frame.kinematics, proc.camera_left)
+    with pytest.raises(TipsegError, match="needs the frame's kinematics"):
+        seg.predict(frame.left)
+    with pytest.raises(TipsegError, match="no instrument model"):
+        Segmenter.from_checkpoint(path).predict(frame.left, frame.kinematics, proc.camera_left)
+
+
+def test_tip_pixels_go_to_the_arm_whose_render_is_nearest():
+    labels = np.zeros((10, 20), np.uint8)
+    labels[2:4, 1:3] = 3  # near arm 0's render
+    labels[5:7, 15:19] = 3  # near arm 1's render
+    arm_ids = np.full((10, 20), -1, np.int16)
+    arm_ids[0:2, 0:4] = 0
+    arm_ids[8:10, 14:20] = 1
+    out = tip_per_arm(labels, arm_ids, ("psm1", "psm2"))
+    assert out["psm1"] == {"tip_pixels": 4, "tip_centroid": [1.5, 2.5], "tip_bbox": [1, 2, 2, 3]}
+    assert out["psm2"]["tip_pixels"] == 8 and out["psm2"]["tip_bbox"] == [15, 5, 18, 6]
+
+
+def test_predict_writes_labels_overlays_and_json_lines_and_resumes(ckpt, tiny_dataset, tmp_path, tipseg_main):
+    path, procs = ckpt
+    out = tmp_path / "pred"
+    code, stdout, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out,
+                                    "--format", "endovis", "--match", "interpolate")
+    assert code == 0, err
+    assert "wrote 3 frames" in stdout
+    lines = [json.loads(x) for x in (out / "predictions.jsonl").read_text().splitlines()]
+    assert len(lines) == 3 and set(lines[0]) == {"frame", "timestamp_s", "arms", "latency_ms"}
+    lab = cv2.imread(str(out / "labels" / f"{lines[0]['frame']}.png"), cv2.IMREAD_UNCHANGED)
+    assert lab.shape == (240, 320) and set(np.unique(lab)) <= {0, 10, 20, 30}
+    assert len(list((out / "overlays").glob("*.jpg"))) == 3
+    # an interrupted run: the last frame's files are gone; only it is redone
+    (out / "labels" / f"{lines[-1]['frame']}.png").unlink()
+    code, stdout, _ = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out)
+    assert code == 0 and "wrote 1 frames" in stdout and "(2 already there)" in stdout
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out, "--match", "cubic")
+    assert code == 2 and "unknown --match" in err
