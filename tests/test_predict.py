@@ -68,6 +68,7 @@ def test_predict_writes_labels_overlays_and_json_lines_and_resumes(ckpt, tiny_da
     lab = cv2.imread(str(out / "labels" / f"{lines[0]['frame']}.png"), cv2.IMREAD_UNCHANGED)
     assert lab.shape == (240, 320) and set(np.unique(lab)) <= {0, 10, 20, 30}
     assert len(list((out / "overlays").glob("*.jpg"))) == 3
+    assert (out / "overlay.mp4").stat().st_size > 1000
     # an interrupted run: the last frame's files are gone; only it is redone
     (out / "labels" / f"{lines[-1]['frame']}.png").unlink()
     code, stdout, _ = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out)

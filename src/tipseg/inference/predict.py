@@ -2,6 +2,7 @@
 
 ``<out>/labels/<frame>.png``      label map, ours (0/1/2/3) or EndoVis 2017's (0/10/20/30, ``endovis``)
 ``<out>/overlays/<frame>.jpg``    prediction blended over the frame, with R's outline (the kinematics)
+``<out>/overlay.mp4``             the overlays as a video (H.264 through imageio-ffmpeg), at the frames' rate
 ``<out>/predictions.jsonl``       one JSON object per frame: frame, timestamp, per arm tip pixel count,
                                   centroid and bounding box, latency split (render, network, other)
 
@@ -41,6 +42,31 @@ def overlay(image: np.ndarray, labels: np.ndarray, render: np.ndarray | None) ->
         edge = cv2.morphologyEx((render > 0).astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
         out[edge] = 255
     return out
+
+
+def write_video(frames: list[Path], timestamps: list[float], path: Path) -> Path | None:
+    """The overlay JPEGs as an MP4 at the median frame rate of ``timestamps`` (1 fps when unknown)."""
+    import imageio_ffmpeg
+
+    if not frames:
+        return None
+    dt = np.diff(np.asarray(timestamps, float))
+    fps = float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else 1.0
+    first = cv2.imread(str(frames[0]))
+    h, w = first.shape[:2]
+    tmp = path.with_name(f".{path.stem}.tmp.mp4")
+    writer = imageio_ffmpeg.write_frames(str(tmp), (w + w % 2, h + h % 2), fps=max(fps, 0.1), quality=7,
+                                         macro_block_size=2, ffmpeg_log_level="error")
+    writer.send(None)
+    for f in frames:
+        img = cv2.imread(str(f))
+        if img is None or img.shape[:2] != (h, w):
+            continue
+        img = np.pad(img[..., ::-1], ((0, h % 2), (0, w % 2), (0, 0)))
+        writer.send(np.ascontiguousarray(img).tobytes())
+    writer.close()
+    os.replace(tmp, path)
+    return path
 
 
 def _done_frames(jsonl: Path) -> set[str]:
@@ -93,4 +119,8 @@ def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours
                                   "latency_ms": pred.timings_ms}) + "\n")
             log.flush()
             written += 1
-    return {"out": str(out), "frames": len(proc.frames), "written": written, "skipped": len(proc.frames) - written}
+    overlays = [out / "overlays" / f"{rec.frame_id}.jpg" for rec in proc.frames]
+    kept = [(p, rec.timestamp_s) for p, rec in zip(overlays, proc.frames) if p.is_file()]
+    video = write_video([p for p, _ in kept], [t for _, t in kept], out / "overlay.mp4")
+    return {"out": str(out), "frames": len(proc.frames), "written": written, "skipped": len(proc.frames) - written,
+            "video": str(video) if video else None}
