@@ -75,3 +75,22 @@ def test_predict_writes_labels_overlays_and_json_lines_and_resumes(ckpt, tiny_da
     assert code == 0 and "wrote 1 frames" in stdout and "(2 already there)" in stdout
     code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out, "--match", "cubic")
     assert code == 2 and "unknown --match" in err
+
+
+def test_stream_matches_kinematics_reports_stale_frames_and_adapts_bn(ckpt, tiny_dataset):
+    path, procs = ckpt
+    seg = Segmenter.from_checkpoint(path, instruments=tiny_dataset)
+    proc = read_dataset(tiny_dataset).procedures[procs[1]]
+    frames = [(rec.timestamp_s, proc.load_frame(i, load_right=False).left) for i, rec in enumerate(proc.frames)]
+    t_end = proc.kinematics.time_range[1]
+    frames.append((t_end + 5.0, frames[0][1]))  # long after the log ends: stale
+    out = list(seg.stream(frames, proc.kinematics, proc.camera_left, match="interpolate"))
+    assert [r.prediction is None for r in out] == [False, False, False, True]
+    assert "no camera kinematics within 0.15 s" in out[-1].problem
+    before = {k: v.clone() for k, v in seg.net.state_dict().items() if "running_mean" in k}
+    adapted = list(seg.stream(frames[:3], proc.kinematics, proc.camera_left, adapt_bn=True, warmup=1))
+    assert [r.adapted for r in adapted] == [False, True, True]
+    # the first frame (warm-up) is predicted with the checkpoint's statistics: the same labels as without
+    assert np.array_equal(adapted[0].prediction.labels, out[0].prediction.labels)
+    after = {k: v for k, v in seg.net.state_dict().items() if "running_mean" in k}
+    assert any(not np.allclose(before[k], after[k]) for k in before)  # the stream's statistics are in use

@@ -54,6 +54,10 @@ class Segmenter:
         ckpt = load_checkpoint(path)
         return cls(build_from_checkpoint(ckpt), ckpt.config, _instruments(instruments), device, ckpt.preset)
 
+    def stream(self, frames, kinematics_log, camera, **kw):
+        """Segment a stream of ``(timestamp_s, image)`` frames; see :func:`stream`."""
+        return stream(self, frames, kinematics_log, camera, **kw)
+
     def render(self, kinematics, camera):
         """R of one frame (a :class:`tipseg.render.RenderResult`)."""
         from tipseg.render import KinematicsRenderer
@@ -95,6 +99,67 @@ class Segmenter:
         total = time.perf_counter() - t0
         timings = {"render": 1000 * t_render, "network": 1000 * t_net, "other": 1000 * (total - t_render - t_net)}
         return Prediction(labels, render, arm_ids, probs, {k: round(v, 2) for k, v in timings.items()})
+
+
+@dataclass
+class StreamResult:
+    timestamp_s: float
+    prediction: Prediction | None  #: None when the frame was not segmented (``problem`` says why)
+    kinematics: object | None  #: the matched FrameKinematics
+    problem: str | None = None  #: e.g. stale kinematics: reported, never silently used
+    adapted: bool = False  #: the prediction used BN statistics updated over the stream
+
+
+def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "nearest", tolerance_s: float = 0.15,
+           adapt_bn: bool = False, warmup: int = 20, momentum: float = 0.05):
+    """Segment ``frames`` (an iterable of ``(timestamp_s, RGB image)``) against ``kinematics_log`` (a
+    :class:`tipseg.data.KinematicsTable`, e.g. 5 Hz while frames come at any rate).
+
+    Each frame takes the kinematics ``match``ed to its timestamp (``nearest`` as in the paper, or
+    ``interpolate``: linear position, slerp rotation). A frame whose kinematics are more than
+    ``tolerance_s`` old is yielded with ``prediction=None`` and the reason in ``problem``.
+
+    ``adapt_bn``: streaming test-time BN update. Every frame first updates each BatchNorm's running
+    statistics (``momentum``: the weight of the new frame), then is predicted with eval-mode BN. During the
+    first ``warmup`` frames the predictions use the checkpoint's own statistics (the running estimate is
+    still noisy); from then on the adapted ones (``adapted=True``).
+    """
+    from tipseg.errors import DataFormatError
+
+    bn_layers = []
+    if adapt_bn:
+        from tipseg.engine.test_time import batchnorm_layers
+
+        bn_layers = batchnorm_layers(segmenter.net)
+        original = {id(b): (b.running_mean.clone(), b.running_var.clone()) for b in bn_layers}
+        stream_stats = {id(b): (b.running_mean.clone(), b.running_var.clone()) for b in bn_layers}
+    for n, (t, image) in enumerate(frames):
+        try:
+            kin = kinematics_log.match(t, tolerance_s, f"frame at t={t:g} s", mode=match) if segmenter.uses_kinematics else None
+        except DataFormatError as err:
+            yield StreamResult(float(t), None, None, err.problem)
+            continue
+        adapted = False
+        if bn_layers:
+            for b in bn_layers:  # update the stream's statistics with this frame
+                b.running_mean.copy_(stream_stats[id(b)][0])
+                b.running_var.copy_(stream_stats[id(b)][1])
+                b.momentum = momentum
+                b.train()
+            try:
+                segmenter.predict(image, kin, camera)
+            except ValueError as err:
+                raise TipsegError(f"streaming BN adaptation does not work for {segmenter.config.label}: {err}") from None
+            finally:
+                for b in bn_layers:
+                    b.eval()
+            stream_stats = {id(b): (b.running_mean.clone(), b.running_var.clone()) for b in bn_layers}
+            adapted = n + 1 > warmup
+            use = stream_stats if adapted else original
+            for b in bn_layers:
+                b.running_mean.copy_(use[id(b)][0])
+                b.running_var.copy_(use[id(b)][1])
+        yield StreamResult(float(t), segmenter.predict(image, kin, camera), kin, None, adapted)
 
 
 def _instruments(spec) -> dict:
