@@ -94,6 +94,23 @@ class HybridEncoder(nn.Module):
         self.out_channels = embed_dim
         self.skip_channels = SKIP_CHANNELS
 
+    def _position_embedding(self, h: int, w: int) -> torch.Tensor:
+        """E_pos on an (h, w) token grid. Outside training the resampled table is cached per grid (keyed by
+        the parameter's version, so loading weights invalidates it): inference skips the bicubic resample,
+        and an ONNX export traced after one warm-up call sees a constant (ONNX has no antialiased bicubic)."""
+        if (h, w) == self.grid_size:
+            return self.pos_embed
+        if self.training or torch.is_grad_enabled() and self.pos_embed.requires_grad:
+            return resample_abs_pos_embed(self.pos_embed, [h, w], old_size=list(self.grid_size), num_prefix_tokens=0)
+        key = (h, w, self.pos_embed._version, self.pos_embed.data_ptr())
+        cache = self.__dict__.setdefault("_pos_cache", {})
+        if key not in cache:
+            cache.clear()
+            with torch.inference_mode(False), torch.no_grad():  # a normal tensor: usable by TENT's backward too
+                cache[key] = resample_abs_pos_embed(self.pos_embed, [h, w], old_size=list(self.grid_size),
+                                                    num_prefix_tokens=0)
+        return cache[key]
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         s1 = self.stem(x)
         s2 = self.layer1(self.pool(s1))
@@ -101,7 +118,7 @@ class HybridEncoder(nn.Module):
         f = self.proj(self.layer3(s3))
         b, c, h, w = f.shape
         tokens = f.flatten(2).transpose(1, 2)
-        pos = resample_abs_pos_embed(self.pos_embed, [h, w], old_size=list(self.grid_size), num_prefix_tokens=0)
+        pos = self._position_embedding(h, w)
         tokens = self.norm(self.transformer(tokens + pos))
         f = tokens.transpose(1, 2).reshape(b, c, h, w)
         return f, [s1, s2, s3]
