@@ -94,3 +94,45 @@ def test_stream_matches_kinematics_reports_stale_frames_and_adapts_bn(ckpt, tiny
     assert np.array_equal(adapted[0].prediction.labels, out[0].prediction.labels)
     after = {k: v for k, v in seg.net.state_dict().items() if "running_mean" in k}
     assert any(not np.allclose(before[k], after[k]) for k in before)  # the stream's statistics are in use
+
+
+@pytest.mark.parametrize("method", ["vkgl", "unet"])
+def test_onnx_export_matches_pytorch_on_real_frames_and_predicts(method, tiny_dataset, tmp_path, tipseg_main):
+    from tipseg.config import train_config
+    from tipseg.engine.train import train
+
+    procs = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"]
+    run = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method=method, epochs=1), "tiny",
+                progress=False, limit_train_batches=1)
+    onnx = tmp_path / "m.onnx"
+    code, stdout, err = tipseg_main("export", run.best, "--onnx", onnx, "--dataset", tiny_dataset, "-p", procs[1])
+    assert code == 0, err
+    diff = float(stdout.split("max abs logit difference ")[1].split(",")[0])
+    assert diff < 1e-3 and "2 real input(s)" in stdout
+    code, _, err = tipseg_main("export", run.best, "--onnx", onnx)
+    assert code == 2 and "exists" in err
+    out_t, out_o = tmp_path / "t", tmp_path / "o"
+    assert tipseg_main("predict", run.best, tiny_dataset, "-p", procs[1], "--out", out_t)[0] == 0
+    code, _, err = tipseg_main("predict", run.best, tiny_dataset, "-p", procs[1], "--out", out_o, "--backend", "onnx",
+                               "--onnx", onnx)
+    assert code == 0, err
+    for f in sorted((out_t / "labels").glob("*.png")):
+        a = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        b = cv2.imread(str(out_o / "labels" / f.name), cv2.IMREAD_UNCHANGED)
+        assert (a == b).mean() > 0.999
+
+
+def test_an_onnx_file_of_another_network_is_refused(ckpt, tiny_dataset, tmp_path, tipseg_main):
+    from tipseg.config import train_config
+    from tipseg.engine.train import train
+
+    path, procs = ckpt
+    other = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method="unet", epochs=1), "tiny",
+                  progress=False, limit_train_batches=1)
+    onnx = tmp_path / "unet.onnx"
+    assert tipseg_main("export", other.best, "--onnx", onnx)[0] == 0
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", tmp_path / "p",
+                               "--backend", "onnx", "--onnx", onnx)
+    assert code == 2 and "exported from another network (method unet" in err
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", tmp_path / "p", "--backend", "onnx")
+    assert code == 2 and "needs --onnx" in err

@@ -400,8 +400,10 @@ def predict_cmd(
     match: str = typer.Option("nearest", "--match", help="Frame-kinematics matching: nearest or interpolate (slerp)."),
     tolerance: float = typer.Option(0.15, "--tolerance", min=0.0, help="Max age of the kinematics for a frame (s)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    backend: str = typer.Option("torch", "--backend", help="torch, or onnx (with --onnx FILE from tipseg export)."),
+    onnx: str = typer.Option(None, "--onnx", help="The ONNX file exported from this checkpoint (--backend onnx)."),
 ):
-    """Segment every frame of a procedure: label PNGs, overlays and one JSON line per frame; resumable.
+    """Segment every frame of a procedure: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
     Example: tipseg predict runs/a/checkpoints/best.ckpt data/synthetic -p cadaver_tme --out pred/
     """
@@ -410,8 +412,35 @@ def predict_cmd(
 
     if match not in ("nearest", "interpolate"):
         raise TipsegError(f"unknown --match {match!r}; choose nearest or interpolate")
-    res = predict_procedure(checkpoint, dataset, procedure, out, fmt, match, tolerance, device)
+    if backend not in ("torch", "onnx") or (backend == "onnx") != (onnx is not None):
+        raise TipsegError("--backend onnx needs --onnx FILE (and --onnx needs --backend onnx); backends: torch, onnx")
+    res = predict_procedure(checkpoint, dataset, procedure, out, fmt, match, tolerance, device, onnx=onnx)
     typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there)")
+
+
+@app.command("export")
+def export_cmd(
+    checkpoint: str = typer.Argument(..., help="A checkpoint (RUN/checkpoints/best.ckpt)."),
+    onnx: str = typer.Option(..., "--onnx", help="ONNX file to write."),
+    dataset: str = typer.Option(None, "--dataset", help="Check on real frames (and their R) of this dataset."),
+    procedure: str = typer.Option(None, "--procedure", "-p", help="Procedure of --dataset to check on."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing ONNX file."),
+):
+    """Export the network to ONNX (inputs: image and rendered part mask) and check it against PyTorch.
+
+    Example: tipseg export runs/a/checkpoints/best.ckpt --onnx vkgl.onnx --dataset data/synthetic -p cadaver_tme
+    """
+    from pathlib import Path
+
+    from tipseg.errors import TipsegError
+    from tipseg.inference.export import export_onnx
+
+    if Path(onnx).is_file() and not overwrite:
+        raise TipsegError("exists; pass --overwrite to replace it", onnx)
+    res = export_onnx(checkpoint, onnx, dataset, procedure)
+    typer.echo(f"wrote {res['onnx']} ({res['method']}, preset {res['preset']}, input {res['input_hw']}); onnxruntime "
+               f"vs PyTorch on {res['checked_frames']} {'real' if res['real_inputs'] else 'random'} input(s): max abs "
+               f"logit difference {res['max_abs_logit_diff']:.2e}, labels agree on {100 * res['label_agreement']:.2f} %")
 
 
 def _parse_scales(items: list[str]) -> dict[float, str]:

@@ -82,7 +82,8 @@ def _done_frames(jsonl: Path) -> set[str]:
 
 
 def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours", match: str = "nearest",
-                      tolerance_s: float = 0.15, device: str = "cpu", progress: bool | None = None) -> dict:
+                      tolerance_s: float = 0.15, device: str = "cpu", progress: bool | None = None,
+                      onnx=None) -> dict:
     from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures
     from tipseg.inference.segmenter import Segmenter, tip_per_arm
@@ -94,7 +95,7 @@ def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise TipsegError("exists and is a file; --out must be a folder", out)
-    seg = Segmenter.from_checkpoint(checkpoint, device, ds.root if ds.instruments else None)
+    seg = Segmenter.from_checkpoint(checkpoint, device, ds.root if ds.instruments else None, onnx=onnx)
     proc = ds.procedures[procedure]
     (out / "labels").mkdir(parents=True, exist_ok=True)
     (out / "overlays").mkdir(exist_ok=True)

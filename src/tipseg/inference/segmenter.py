@@ -46,13 +46,21 @@ class Segmenter:
         self._renderer = None
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None) -> Segmenter:
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None, onnx: str | Path | None = None
+                        ) -> Segmenter:
         """Load a checkpoint; ``instruments``: a dataset folder (its dataset.yaml's models), or a
-        ``{type: InstrumentModel or spec}`` mapping. Needed only for methods that use the kinematics."""
+        ``{type: InstrumentModel or spec}`` mapping, needed only for methods that use the kinematics.
+        ``onnx``: run the network exported from this checkpoint with onnxruntime instead of PyTorch."""
         from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
 
         ckpt = load_checkpoint(path)
-        return cls(build_from_checkpoint(ckpt), ckpt.config, _instruments(instruments), device, ckpt.preset)
+        if onnx is not None:
+            from tipseg.inference.export import OnnxNetwork
+
+            net = OnnxNetwork(onnx, ckpt.config, ckpt.preset)
+        else:
+            net = build_from_checkpoint(ckpt)
+        return cls(net, ckpt.config, _instruments(instruments), device, ckpt.preset)
 
     def stream(self, frames, kinematics_log, camera, **kw):
         """Segment a stream of ``(timestamp_s, image)`` frames; see :func:`stream`."""
@@ -127,6 +135,8 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
     from tipseg.errors import DataFormatError
 
     bn_layers = []
+    if adapt_bn and not isinstance(segmenter.net, torch.nn.Module):
+        raise TipsegError("streaming BN adaptation needs the PyTorch backend (an ONNX network's statistics are constants)")
     if adapt_bn:
         from tipseg.engine.test_time import batchnorm_layers
 
