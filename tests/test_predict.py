@@ -136,3 +136,14 @@ def test_an_onnx_file_of_another_network_is_refused(ckpt, tiny_dataset, tmp_path
     assert code == 2 and "exported from another network (method unet" in err
     code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", tmp_path / "p", "--backend", "onnx")
     assert code == 2 and "needs --onnx" in err
+
+
+def test_bench_pipeline_prints_one_json_object(tipseg_main):
+    code, stdout, err = tipseg_main("bench", "pipeline", "--json", "-p", "tiny", "--frames", "3", "--width", "320",
+                                    "--height", "240")
+    assert code == 0, err
+    res = json.loads(stdout)
+    tiny = res["presets"]["tiny"]
+    assert set(tiny) >= {"fps", "latency_ms_p50", "latency_ms_p95", "split_ms", "network_only_fps"}
+    assert tiny["frames"] == 3 and tiny["fps"] > 0 and tiny["split_ms"]["render"] > 0
+    assert res["provenance"]["config"]["tiny"]["input_size"] == 64

@@ -286,3 +286,82 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
     result["load_avg_1m_start"] = load_start
     result["provenance"] = provenance(cfg.model_dump(mode="json"), seed)
     return result
+
+
+# ---------------------------------------------------------------------------------------------------
+# Pipeline (issue 8): kinematics -> R -> network -> labels at the camera's size, per frame
+# ---------------------------------------------------------------------------------------------------
+PIPELINE_FRAMES = {"paper": 4, "cpu": 60, "tiny": 20}
+"""Frames streamed per preset (the paper preset costs seconds per frame on a CPU)."""
+
+
+def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 1280, height: int = 960,
+                   frames: int | None = None, seed: int = 0, method: str = "vkgl") -> dict:
+    """End-to-end fps of ``Segmenter.stream`` (pipelined: the next frame's render beside this frame's
+    network) on the built-in two-arm scene at ``width`` x ``height``, against network-only fps in the
+    same run.
+
+    ``fps`` = frames / wall time of the stream after one warm-up frame; ``latency_ms_p50/p95``: per frame,
+    from the start of its preparation to its labels; ``split_ms``: median render, network and other
+    (letterbox, normalise, logits back to the camera's size, argmax) per frame; ``network_only_fps``: the
+    network alone on the same input tensors, batch 1, ``torch.inference_mode``. Random weights (speed does
+    not depend on them) and random images.
+    """
+    import numpy as np
+    import torch
+
+    from tipseg.config import MODEL_PRESETS, TrainConfig, preset
+    from tipseg.data.kinematics import ArmKinematics, FrameKinematics
+    from tipseg.inference.segmenter import Segmenter
+    from tipseg.instruments.scene import two_arm_scene
+    from tipseg.models import build_network
+    from tipseg.provenance import provenance
+
+    camera, camera_pose, arms = two_arm_scene(width, height)
+    instruments = {m.name if hasattr(m, "name") else f"type{i}": m for i, (m, _, _) in enumerate(arms)}
+    types = list(instruments)
+    kin = FrameKinematics(0.0, camera_pose, {f"psm{i + 1}": ArmKinematics(f"psm{i + 1}", types[i], poses, jaw, 0.0)
+                                             for i, (_, poses, jaw) in enumerate(arms)})
+
+    class _Log:  # a kinematics log that always has this frame's kinematics
+        def match(self, t, tol, where=None, mode="nearest"):
+            return kin
+
+    results, load_start = {}, round(os.getloadavg()[0], 2)
+    for name in presets:
+        cfg = preset(MODEL_PRESETS, name, "model preset")
+        n = frames or PIPELINE_FRAMES.get(name, 20)
+        torch.manual_seed(seed)
+        tcfg = TrainConfig(method=method, model=cfg)
+        seg = Segmenter(build_network(method, cfg), tcfg, instruments)
+        rng = np.random.default_rng(seed)
+        images = [rng.integers(0, 255, (height, width, 3), dtype=np.uint8) for _ in range(min(n, 8))]
+        stream_frames = [(0.1 * k, images[k % len(images)]) for k in range(n + 1)]
+        prep = seg.prepare(images[0], kin, camera)
+        net = seg.net
+        with torch.inference_mode():
+            net(prep.image, prep.render_input)
+            t0 = time.perf_counter()
+            for _ in range(max(3, n // 2)):
+                net(prep.image, prep.render_input)
+            network_only_fps = max(3, n // 2) / (time.perf_counter() - t0)
+        out, stamps = [], []
+        it = seg.stream(stream_frames, _Log(), camera)
+        next(it)  # warm-up frame
+        t0 = time.perf_counter()
+        for r in it:
+            stamps.append(time.perf_counter())
+            out.append(r.prediction.timings_ms)
+        wall = time.perf_counter() - t0
+        lat = [sum(t.values()) for t in out]
+        results[name] = {
+            "input_hw": list(cfg.input_hw), "frames": n, "fps": round(n / wall, 2),
+            "latency_ms_p50": round(float(np.percentile(lat, 50)), 1),
+            "latency_ms_p95": round(float(np.percentile(lat, 95)), 1),
+            "split_ms": {k: round(float(np.median([t[k] for t in out])), 1) for k in ("render", "network", "other")},
+            "network_only_fps": round(network_only_fps, 2),
+            "end_to_end_over_network_only": round((n / wall) / network_only_fps, 3),
+        }
+    return {"benchmark": "pipeline", "camera": [width, height], "method": method, "load_avg_1m_start": load_start,
+            "presets": results,
+            "provenance": provenance({p: MODEL_PRESETS[p].model_dump(mode="json") for p in presets}, seed)}

@@ -143,6 +143,35 @@ def bench_model_cmd(
             typer.echo(f"{name}: {json.dumps(entry)}")
 
 
+@bench_app.command("pipeline")
+def bench_pipeline_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    preset_names: list[str] = typer.Option(None, "--preset", "-p", help="Model preset (repeatable; default cpu, paper)."),
+    frames: int = typer.Option(None, "--frames", min=2, help="Frames streamed per preset (default: cpu 60, paper 4)."),
+    method: str = typer.Option("vkgl", "--method"),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    width: int = typer.Option(1280, min=32), height: int = typer.Option(960, min=32),
+):
+    """End-to-end fps, p50/p95 latency and its split (render, network, other) against network-only fps.
+
+    Example: tipseg bench pipeline --json --out docs/results/bench_pipeline.json
+    """
+    from tipseg.bench import bench_pipeline
+    from tipseg.config import MODEL_PRESETS, preset
+
+    names = tuple(preset_names or ("cpu", "paper"))
+    for name in names:
+        preset(MODEL_PRESETS, name, "model preset")
+    _check_method(method)
+    result = bench_pipeline(names, width, height, frames, method=method)
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+    else:
+        for name, entry in result["presets"].items():
+            typer.echo(f"{name}: {json.dumps(entry)}")
+
+
 # --- synthetic data (issue 3) -----------------------------------------------------------------------
 def _save_json(obj: dict, path: str | None) -> None:
     """Write ``obj`` as indented JSON to ``path`` (folders created); nothing when ``path`` is None."""

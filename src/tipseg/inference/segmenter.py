@@ -78,8 +78,8 @@ class Segmenter:
             self._renderer = KinematicsRenderer(self.config.render)
         return self._renderer.render_frame(camera, kinematics, self.instruments)
 
-    def predict(self, image: np.ndarray, kinematics=None, camera=None, probabilities: bool = False) -> Prediction:
-        """Segment one RGB frame (H, W, 3) uint8, with its matched kinematics and camera."""
+    def prepare(self, image: np.ndarray, kinematics=None, camera=None) -> Prepared:
+        """The CPU side of a frame: check, render R, letterbox, normalise (runs beside the network in streams)."""
         t0 = time.perf_counter()
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise TipsegError(f"expected an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}")
@@ -96,17 +96,37 @@ class Segmenter:
             render, arm_ids = res.labels, res.arm_ids
             t_render = time.perf_counter() - tr
         lb = Letterbox.fit((h, w), self.config.model.input_hw)
-        x = normalise(torch.from_numpy(lb.image(image)).permute(2, 0, 1))[None].to(self.device)
-        r = torch.from_numpy(lb.labels(render if render is not None else np.zeros((h, w), np.uint8)).astype(np.int64))
+        x = normalise(torch.from_numpy(lb.image(image)).permute(2, 0, 1))[None]
+        r = torch.from_numpy(lb.labels(render if render is not None else np.zeros((h, w), np.uint8)).astype(np.int64))[None]
+        return Prepared(x, r, lb, render, arm_ids, 1000 * t_render, 1000 * (time.perf_counter() - t0 - t_render))
+
+    def infer(self, prep: Prepared, probabilities: bool = False) -> Prediction:
+        """The network side of a frame: forward, crop and resize the logits back, argmax."""
         tn = time.perf_counter()
         with torch.inference_mode():
-            logits = lb.logits_back(self.net(x, r[None].to(self.device)).logits)
+            logits = self.net(prep.image.to(self.device), prep.render_input.to(self.device)).logits
+            t_net = time.perf_counter() - tn
+            logits = prep.letterbox.logits_back(logits)
             labels = logits.argmax(1)[0].to(torch.uint8).cpu().numpy()
             probs = torch.softmax(logits, 1)[0].cpu().numpy() if probabilities else None
-        t_net = time.perf_counter() - tn
-        total = time.perf_counter() - t0
-        timings = {"render": 1000 * t_render, "network": 1000 * t_net, "other": 1000 * (total - t_render - t_net)}
-        return Prediction(labels, render, arm_ids, probs, {k: round(v, 2) for k, v in timings.items()})
+        other = prep.prepare_ms + 1000 * (time.perf_counter() - tn - t_net)
+        timings = {"render": prep.render_ms, "network": 1000 * t_net, "other": other}
+        return Prediction(labels, prep.render, prep.arm_ids, probs, {k: round(v, 2) for k, v in timings.items()})
+
+    def predict(self, image: np.ndarray, kinematics=None, camera=None, probabilities: bool = False) -> Prediction:
+        """Segment one RGB frame (H, W, 3) uint8, with its matched kinematics and camera."""
+        return self.infer(self.prepare(image, kinematics, camera), probabilities)
+
+
+@dataclass
+class Prepared:
+    image: torch.Tensor  #: (1, 3, H, W) network input
+    render_input: torch.Tensor  #: (1, H, W) int64 letterboxed R (zeros for image-only methods)
+    letterbox: Letterbox
+    render: np.ndarray | None
+    arm_ids: np.ndarray | None
+    render_ms: float
+    prepare_ms: float
 
 
 @dataclass
@@ -119,7 +139,7 @@ class StreamResult:
 
 
 def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "nearest", tolerance_s: float = 0.15,
-           adapt_bn: bool = False, warmup: int = 20, momentum: float = 0.05):
+           adapt_bn: bool = False, warmup: int = 20, momentum: float = 0.05, pipelined: bool = True):
     """Segment ``frames`` (an iterable of ``(timestamp_s, RGB image)``) against ``kinematics_log`` (a
     :class:`tipseg.data.KinematicsTable`, e.g. 5 Hz while frames come at any rate).
 
@@ -131,6 +151,10 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
     statistics (``momentum``: the weight of the new frame), then is predicted with eval-mode BN. During the
     first ``warmup`` frames the predictions use the checkpoint's own statistics (the running estimate is
     still noisy); from then on the adapted ones (``adapted=True``).
+
+    ``pipelined`` (without ``adapt_bn``): the next frame is matched, rendered and letterboxed in a worker
+    thread while the network runs on this one (Open3D and torch release the GIL), so the render hides
+    beside the network.
     """
     from tipseg.errors import DataFormatError
 
@@ -143,9 +167,15 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
         bn_layers = batchnorm_layers(segmenter.net)
         original = {id(b): (b.running_mean.clone(), b.running_var.clone()) for b in bn_layers}
         stream_stats = {id(b): (b.running_mean.clone(), b.running_var.clone()) for b in bn_layers}
+    def matched(t):
+        return kinematics_log.match(t, tolerance_s, f"frame at t={t:g} s", mode=match) if segmenter.uses_kinematics else None
+
+    if not adapt_bn and pipelined:
+        yield from _pipelined(segmenter, frames, matched, camera)
+        return
     for n, (t, image) in enumerate(frames):
         try:
-            kin = kinematics_log.match(t, tolerance_s, f"frame at t={t:g} s", mode=match) if segmenter.uses_kinematics else None
+            kin = matched(t)
         except DataFormatError as err:
             yield StreamResult(float(t), None, None, err.problem)
             continue
@@ -170,6 +200,34 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
                 b.running_mean.copy_(use[id(b)][0])
                 b.running_var.copy_(use[id(b)][1])
         yield StreamResult(float(t), segmenter.predict(image, kin, camera), kin, None, adapted)
+
+
+def _pipelined(segmenter: Segmenter, frames, matched, camera):
+    """Prepare frame n + 1 in a thread while the network runs frame n."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tipseg.errors import DataFormatError
+
+    def prep(t, image):
+        try:
+            kin = matched(t)
+        except DataFormatError as err:
+            return float(t), None, err.problem
+        return float(t), (kin, segmenter.prepare(image, kin, camera)), None
+
+    it = iter(frames)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        first = next(it, None)
+        pending = pool.submit(prep, *first) if first is not None else None
+        while pending is not None:
+            t, ready, problem = pending.result()
+            nxt = next(it, None)
+            pending = pool.submit(prep, *nxt) if nxt is not None else None
+            if ready is None:
+                yield StreamResult(t, None, None, problem)
+                continue
+            kin, prepared = ready
+            yield StreamResult(t, segmenter.infer(prepared), kin, None, False)
 
 
 def _instruments(spec) -> dict:
