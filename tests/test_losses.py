@@ -102,10 +102,12 @@ def test_full_loss_masks_a_part_missing_from_label_and_render():
     target[target == 3] = 1  # no tip anywhere
     out = build_model(TINY)(image, render)
     nc = VKGLLoss(TINY)(out, target, render).nc
-    masked = node_contrastive_loss(out.nodes_img, out.nodes_kin, TINY.tau,
+    cosine = TINY.similarity == "cosine"  # the paper's dot product by default
+    masked = node_contrastive_loss(out.nodes_img, out.nodes_kin, TINY.tau, normalize=cosine,
                                    present=torch.tensor([[True, True, False]] * 2))
     assert nc.item() == pytest.approx(masked.item(), rel=1e-6)
-    assert nc.item() != pytest.approx(node_contrastive_loss(out.nodes_img, out.nodes_kin, TINY.tau).item(), rel=1e-4)
+    assert nc.item() != pytest.approx(
+        node_contrastive_loss(out.nodes_img, out.nodes_kin, TINY.tau, normalize=cosine).item(), rel=1e-4)
 
 
 def test_segmentation_and_deep_supervision_reward_the_right_answer():

@@ -90,7 +90,7 @@ def test_render_cache_is_reused_and_invalidated_by_render_settings_or_kinematics
     import shutil
 
     root = tmp_path / "ds"
-    shutil.copytree(tiny_dataset, root)
+    shutil.copytree(tiny_dataset, root, ignore=shutil.ignore_patterns(".tipseg-cache"))  # other tests' renders
     ds = read_dataset(root)
     proc = next(iter(ds.procedures))
     cache = RenderCache(ds, RenderConfig())
