@@ -147,3 +147,12 @@ def test_bench_pipeline_prints_one_json_object(tipseg_main):
     assert set(tiny) >= {"fps", "latency_ms_p50", "latency_ms_p95", "split_ms", "network_only_fps"}
     assert tiny["frames"] == 3 and tiny["fps"] > 0 and tiny["split_ms"]["render"] > 0
     assert res["provenance"]["config"]["tiny"]["input_size"] == 64
+
+
+def test_resident_memory_stays_flat_over_a_stream(tipseg_main):
+    code, stdout, err = tipseg_main("bench", "memory", "--json", "-p", "tiny", "--frames", "240", "--settle", "60",
+                                    "--width", "320", "--height", "240")
+    assert code == 0, err
+    res = json.loads(stdout)
+    assert res["frames"] == 240 and len(res["samples"]) >= 3
+    assert res["growth_mb"] < 20, res["samples"]  # 2,000 frames at full size: docs/performance.md

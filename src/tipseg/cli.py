@@ -172,6 +172,30 @@ def bench_pipeline_cmd(
             typer.echo(f"{name}: {json.dumps(entry)}")
 
 
+@bench_app.command("memory")
+def bench_memory_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    preset_name: str = typer.Option("cpu", "--preset", "-p"),
+    frames: int = typer.Option(2000, "--frames", min=2),
+    settle: int = typer.Option(100, "--settle", min=1, help="Frames before the reference measurement."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    width: int = typer.Option(1280, min=32), height: int = typer.Option(960, min=32),
+):
+    """Resident memory over a long prediction stream: growth after the first frames (target < 50 MB / 2,000).
+
+    Example: tipseg bench memory --json --frames 2000 --out docs/results/bench_memory.json
+    """
+    from tipseg.bench import bench_memory
+
+    result = bench_memory(preset_name, frames, width, height, min(settle, frames))
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+    else:
+        typer.echo(f"{result['frames']} frames: {result['rss_mb_after_settle']} MB after {settle}, "
+                   f"{result['rss_mb_end']} MB at the end (growth {result['growth_mb']} MB)")
+
+
 # --- synthetic data (issue 3) -----------------------------------------------------------------------
 def _save_json(obj: dict, path: str | None) -> None:
     """Write ``obj`` as indented JSON to ``path`` (folders created); nothing when ``path`` is None."""
