@@ -580,7 +580,8 @@ def boxplot(rows: Sequence[Row], path: str | Path, metric: str = "tip_dice", mad
             ax.text(0.5, 0.5, NO_RUNS, ha="center", va="center", transform=ax.transAxes)
         images = {f: len({r["frame_id"] for r in rows if r["fold"] == f and r["label"] in labels}) for f in folds}
         images["all"] = sum(images.values())
-        ax.set_xticks(range(len(groups)), [f"{g}\n(n={images[g]})" for g in groups])
+        names = [textwrap.fill(str(g).replace("_", " "), 16) for g in groups]  # long procedure names wrap
+        ax.set_xticks(range(len(groups)), [f"{n}\n(n={images[g]})" for n, g in zip(names, groups)])
         ax.set_xlim(-0.6, len(groups) - 0.4)
         ax.set_ylim(-2, 102)
         ax.set_yticks(range(0, 101, 20))
