@@ -156,3 +156,50 @@ def test_resident_memory_stays_flat_over_a_stream(tipseg_main):
     res = json.loads(stdout)
     assert res["frames"] == 240 and len(res["samples"]) >= 3
     assert res["growth_mb"] < 20, res["samples"]  # 2,000 frames at full size: docs/performance.md
+
+
+def test_predict_a_folder_of_images_and_a_video_reporting_bad_frames(ckpt, tiny_dataset, tmp_path, tipseg_main):
+    import shutil
+
+    import imageio_ffmpeg
+
+    path, procs = ckpt
+    proc = read_dataset(tiny_dataset).procedures[procs[1]]
+    folder = tmp_path / "live"
+    folder.mkdir()
+    shutil.copy(proc.folder / "camera.yaml", folder)
+    shutil.copy(proc.folder / "kinematics.csv", folder)
+    lines = ["file,timestamp_s"]
+    for rec in proc.frames:
+        shutil.copy(rec.left, folder / rec.left.name)
+        lines.append(f"{rec.left.name},{rec.timestamp_s}")
+    (folder / "zz_broken.png").write_bytes(b"not a png")
+    lines.append(f"zz_broken.png,{proc.frames[-1].timestamp_s}")
+    (folder / "timestamps.csv").write_text("\n".join(lines) + "\n")
+    code, stdout, err = tipseg_main("predict", path, folder, "--out", tmp_path / "p1")
+    assert code == 0, err
+    assert "wrote 3 frames" in stdout and "1 frame(s) skipped" in stdout and "zz_broken.png: unreadable" in err
+
+    video = tmp_path / "clip.mp4"
+    w = imageio_ffmpeg.write_frames(str(video), (320, 240), fps=1, macro_block_size=8, ffmpeg_log_level="error")
+    w.send(None)
+    for rec in proc.frames:
+        w.send(np.ascontiguousarray(cv2.imread(str(rec.left))[..., ::-1]).tobytes())
+    w.close()
+    (tmp_path / "ts.txt").write_text("\n".join(str(r.timestamp_s) for r in proc.frames) + "\n")
+    code, stdout, err = tipseg_main("predict", path, video, "--out", tmp_path / "p2", "--kinematics",
+                                    folder / "kinematics.csv", "--camera", folder / "camera.yaml",
+                                    "--timestamps", tmp_path / "ts.txt")
+    assert code == 0, err
+    assert "wrote 3 frames" in stdout and (tmp_path / "p2" / "overlay.mp4").is_file()
+    code, _, err = tipseg_main("predict", path, video, "--out", tmp_path / "p3")
+    assert code == 2 and "needs --kinematics" in err
+    # a frame of another size than camera.yaml: one line, exit 2, what was written stays
+    small = tmp_path / "small"
+    shutil.copytree(folder, small)
+    (small / "zz_broken.png").unlink()
+    first = max(small.glob("*.png"))
+    cv2.imwrite(str(first), cv2.resize(cv2.imread(str(first)), (160, 120)))
+    code, _, err = tipseg_main("predict", path, small, "--out", tmp_path / "p4")
+    assert code == 2 and "the frame is 160x120 but the camera is 320x240" in err
+    assert len(list((tmp_path / "p4" / "labels").glob("*.png"))) == 2

@@ -446,9 +446,15 @@ def cv_cmd(
 @app.command("predict")
 def predict_cmd(
     checkpoint: str = typer.Argument(..., help="A checkpoint (RUN/checkpoints/best.ckpt)."),
-    dataset: str = typer.Argument(..., help="Dataset folder holding the procedure."),
-    procedure: str = typer.Option(..., "--procedure", "-p", help="Procedure to segment."),
-    out: str = typer.Option(..., "--out", help="Folder for labels/, overlays/ and predictions.jsonl."),
+    source: str = typer.Argument(..., help="A dataset folder (with -p), a folder of images, or a video file."),
+    out: str = typer.Option(..., "--out", help="Folder for labels/, overlays/, overlay.mp4 and predictions.jsonl."),
+    procedure: str = typer.Option(None, "--procedure", "-p", help="Procedure, when SOURCE is a dataset."),
+    kinematics: str = typer.Option(None, "--kinematics", help="kinematics.csv of a video source."),
+    camera: str = typer.Option(None, "--camera", help="camera.yaml of a video source."),
+    timestamps: str = typer.Option(None, "--timestamps", help="Frame timestamps of a video (one per line or frame,t)."),
+    fps: float = typer.Option(None, "--fps", min=0.001, help="Frame rate, when there are no timestamps."),
+    start: float = typer.Option(0.0, "--start", help="Timestamp of the first frame with --fps (s)."),
+    instruments: str = typer.Option(None, "--instruments", help="A dataset folder whose instrument models to use."),
     fmt: str = typer.Option("ours", "--format", help="Label values: ours (0/1/2/3) or endovis (0/10/20/30)."),
     match: str = typer.Option("nearest", "--match", help="Frame-kinematics matching: nearest or interpolate (slerp)."),
     tolerance: float = typer.Option(0.15, "--tolerance", min=0.0, help="Max age of the kinematics for a frame (s)."),
@@ -456,19 +462,24 @@ def predict_cmd(
     backend: str = typer.Option("torch", "--backend", help="torch, or onnx (with --onnx FILE from tipseg export)."),
     onnx: str = typer.Option(None, "--onnx", help="The ONNX file exported from this checkpoint (--backend onnx)."),
 ):
-    """Segment every frame of a procedure: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
+    """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
     Example: tipseg predict runs/a/checkpoints/best.ckpt data/synthetic -p cadaver_tme --out pred/
     """
     from tipseg.errors import TipsegError
-    from tipseg.inference.predict import predict_procedure
+    from tipseg.inference.predict import open_source, predict_source
 
     if match not in ("nearest", "interpolate"):
         raise TipsegError(f"unknown --match {match!r}; choose nearest or interpolate")
     if backend not in ("torch", "onnx") or (backend == "onnx") != (onnx is not None):
         raise TipsegError("--backend onnx needs --onnx FILE (and --onnx needs --backend onnx); backends: torch, onnx")
-    res = predict_procedure(checkpoint, dataset, procedure, out, fmt, match, tolerance, device, onnx=onnx)
-    typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there)")
+    src = open_source(source, procedure, kinematics=kinematics, camera=camera, timestamps=timestamps, fps=fps,
+                      start=start, instruments=instruments, tolerance_s=tolerance)
+    res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx,
+                         warn=lambda m: typer.echo(f"warning: {m}", err=True))
+    n_problems = len(res["problems"])
+    extra = f", {n_problems} frame(s) skipped with a warning" if n_problems else ""
+    typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there{extra})")
 
 
 @app.command("export")

@@ -81,47 +81,96 @@ def _done_frames(jsonl: Path) -> set[str]:
     return done
 
 
-def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours", match: str = "nearest",
-                      tolerance_s: float = 0.15, device: str = "cpu", progress: bool | None = None,
-                      onnx=None) -> dict:
-    from tipseg.data import read_dataset
-    from tipseg.data.splits import check_procedures
+def open_source(source, procedure: str | None = None, *, kinematics=None, camera=None, timestamps=None,
+                fps: float | None = None, start: float = 0.0, instruments=None, tolerance_s: float = 0.15):
+    """The :class:`tipseg.inference.sources.Source` for SOURCE: a dataset (with ``procedure``), a folder of
+    images, or a video file."""
+    from tipseg.inference import sources
+
+    path = Path(source)
+    if not path.exists():
+        raise TipsegError("source not found (a dataset folder, a folder of images, or a video file)", path)
+    if path.is_dir() and (path / "dataset.yaml").is_file():
+        if not procedure:
+            raise TipsegError("is a dataset: pass --procedure P", path)
+        return sources.procedure_source(path, procedure, tolerance_s)
+    if procedure:
+        raise TipsegError("--procedure is for a dataset folder (with dataset.yaml)", path)
+    if path.is_dir():
+        return sources.folder_source(path, fps, start, instruments)
+    if kinematics is None or camera is None:
+        raise TipsegError("a video needs --kinematics kinematics.csv and --camera camera.yaml", path)
+    return sources.video_source(path, Path(kinematics), Path(camera), Path(timestamps) if timestamps else None, fps,
+                                start, instruments)
+
+
+def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = 0.15,
+                   device: str = "cpu", progress: bool | None = None, onnx=None, warn=None) -> dict:
+    """Segment every frame of ``src`` (see :func:`open_source`) into ``out``; resumable."""
     from tipseg.inference.segmenter import Segmenter, tip_per_arm
 
     if fmt not in ("ours", "endovis"):
         raise TipsegError(f"unknown --format {fmt!r}; choose ours or endovis")
-    ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
-    check_procedures(ds, [procedure])
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise TipsegError("exists and is a file; --out must be a folder", out)
-    seg = Segmenter.from_checkpoint(checkpoint, device, ds.root if ds.instruments else None, onnx=onnx)
-    proc = ds.procedures[procedure]
+    seg = Segmenter.from_checkpoint(checkpoint, device, onnx=onnx)
+    seg.instruments = src.instruments
+    if seg.uses_kinematics and src.kinematics is None:
+        raise TipsegError(f"{seg.config.label} needs kinematics; the source has none")
     (out / "labels").mkdir(parents=True, exist_ok=True)
     (out / "overlays").mkdir(exist_ok=True)
     jsonl = out / "predictions.jsonl"
     done = _done_frames(jsonl)
-    todo = [i for i, rec in enumerate(proc.frames)
-            if not (rec.frame_id in done and (out / "labels" / f"{rec.frame_id}.png").is_file())]
-    written = 0
+    written = skipped = 0
+    problems: list[str] = []
+    kept: list[tuple[Path, float]] = []
     with jsonl.open("a") as log:
-        for i in track(todo, f"predicting {procedure}", enabled=progress):
-            rec = proc.frames[i]
-            frame = proc.load_frame(i, tolerance_s, load_right=False, load_labels=False)
-            kin = proc.kinematics.match(rec.timestamp_s, tolerance_s, f"frame {rec.frame_id}", mode=match) \
-                if seg.uses_kinematics else None
-            pred = seg.predict(frame.left, kin, proc.camera_left)
+        for frame_id, t, image, problem in track(src.frames, f"predicting {src.name}", total=src.count, enabled=progress):
+            label_png = out / "labels" / f"{frame_id}.png"
+            overlay_jpg = out / "overlays" / f"{frame_id}.jpg"
+            if frame_id in done and label_png.is_file():
+                skipped += 1
+                kept.append((overlay_jpg, t))
+                continue
+            if image is None:
+                problems.append(problem)
+                if warn:
+                    warn(problem)
+                continue
+            from tipseg.errors import DataFormatError
+
+            try:
+                kin = src.kinematics.match(t, tolerance_s, f"frame {frame_id}", mode=match) if seg.uses_kinematics else None
+            except DataFormatError as err:
+                problems.append(f"frame {frame_id}: {err.problem}; not segmented")
+                if warn:
+                    warn(problems[-1])
+                log.write(json.dumps({"frame": frame_id, "timestamp_s": t, "skipped": err.problem}) + "\n")
+                log.flush()
+                continue
+            if seg.uses_kinematics:
+                missing = sorted(set(src.arms) - set(kin.arms))
+                if missing:
+                    raise TipsegError(f"frame {frame_id}: kinematics miss arm(s) {', '.join(missing)}")
+            pred = seg.predict(image, kin, src.camera)
             labels = ENDOVIS_VALUES[pred.labels] if fmt == "endovis" else pred.labels
-            _atomic_png(out / "labels" / f"{rec.frame_id}.png", labels)
-            _atomic_png(out / "overlays" / f"{rec.frame_id}.jpg",
-                        overlay(frame.left, pred.labels, pred.render)[..., ::-1], ".jpg")
-            arms = tip_per_arm(pred.labels, pred.render_arm_ids, proc.arms if seg.uses_kinematics else ())
-            log.write(json.dumps({"frame": rec.frame_id, "timestamp_s": rec.timestamp_s, "arms": arms,
-                                  "latency_ms": pred.timings_ms}) + "\n")
+            _atomic_png(label_png, labels)
+            _atomic_png(overlay_jpg, overlay(image, pred.labels, pred.render)[..., ::-1], ".jpg")
+            arms = tip_per_arm(pred.labels, pred.render_arm_ids, src.arms if seg.uses_kinematics else ())
+            log.write(json.dumps({"frame": frame_id, "timestamp_s": t, "arms": arms, "latency_ms": pred.timings_ms}) + "\n")
             log.flush()
             written += 1
-    overlays = [out / "overlays" / f"{rec.frame_id}.jpg" for rec in proc.frames]
-    kept = [(p, rec.timestamp_s) for p, rec in zip(overlays, proc.frames) if p.is_file()]
+            kept.append((overlay_jpg, t))
+    kept = [(p, t) for p, t in kept if p.is_file()]
     video = write_video([p for p, _ in kept], [t for _, t in kept], out / "overlay.mp4")
-    return {"out": str(out), "frames": len(proc.frames), "written": written, "skipped": len(proc.frames) - written,
+    return {"out": str(out), "frames": src.count, "written": written, "skipped": skipped, "problems": problems,
             "video": str(video) if video else None}
+
+
+def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours", match: str = "nearest",
+                      tolerance_s: float = 0.15, device: str = "cpu", progress: bool | None = None,
+                      onnx=None) -> dict:
+    """:func:`predict_source` on a dataset procedure."""
+    return predict_source(checkpoint, open_source(dataset, procedure, tolerance_s=tolerance_s), out, fmt, match,
+                          tolerance_s, device, progress, onnx)
