@@ -1,4 +1,11 @@
-"""Training and evaluation machinery: test-time BatchNorm adaptation (and, later, the trainer)."""
+"""Training and evaluation machinery, one module each.
+
+``module`` (the Lightning module: network, loss, optimiser, schedule), ``train`` (``tipseg train``),
+``evaluate`` (``tipseg evaluate``: per-image scores at the label's size, test-time adaptation),
+``cross_validation`` (``tipseg cv``: leave-one-procedure-out, resumable), ``metrics`` (Dice / IoU and the
+empty-mask convention), ``statistics`` (paired bootstrap, seed spread), ``report`` (tables and figures),
+``checkpoint`` (schema-checked, weights-only loading) and ``test_time`` (BN re-estimation, TENT).
+"""
 
 from __future__ import annotations
 
