@@ -53,6 +53,8 @@ def test_cv_trains_every_method_and_ablation_and_writes_the_tables(tiny_dataset,
     # finished folds are never rerun: the small files are enough
     code, stdout, _ = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", test_fold, "--methods", "unet", *FAST)
     assert code == 0 and "0 fold(s) trained, 1 already done" in stdout
+    code, stdout, _ = tipseg_main("cv", tiny_dataset, "--out", out, "--methods", "unet", "--report-only", *FAST)
+    assert code == 0 and "0 fold(s) trained, 1 already done, 1 not run yet" in stdout  # the other fold: not trained
 
     # evaluate a fold checkpoint on the procedure it never saw, with and without test-time BN
     ckpt = next((out / "runs").glob("colleoni-seed0-*/*/checkpoints/best.ckpt"))

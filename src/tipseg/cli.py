@@ -422,6 +422,7 @@ def cv_cmd(
     max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
     robustness: list[str] = typer.Option(None, "--robustness", help="SCALE=DATASET: score the fold models on the same "
                                          "images with kinematics errors x SCALE (repeatable)."),
+    report_only: bool = typer.Option(False, "--report-only", help="Train nothing: write the tables of finished folds."),
 ):
     """Leave-one-procedure-out cross-validation; resumable; writes Tables I-III, statistics and figures.
 
@@ -436,8 +437,9 @@ def cv_cmd(
     specs = list(methods) + [f"vkgl[{v}]" for v in (variants or [])]
     scales = _parse_scales(robustness or [])
     res = cross_validate(dataset, specs, out, base, preset_name if not config else config, seeds or [0], folds,
-                         cache_dir, limit_train_batches=max_batches, robustness=scales)
-    typer.echo(f"{res['folds_run']} fold(s) trained, {res['folds_skipped']} already done; results in {out}")
+                         cache_dir, limit_train_batches=max_batches, robustness=scales, report_only=report_only)
+    not_run = f", {res['folds_missing']} not run yet" if res["folds_missing"] else ""
+    typer.echo(f"{res['folds_run']} fold(s) trained, {res['folds_skipped']} already done{not_run}; results in {out}")
     for f in res["files"]:
         if f.endswith((".md", ".png")):
             typer.echo(f"  {f}")

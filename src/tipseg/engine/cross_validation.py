@@ -358,8 +358,11 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], 
 
 def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: str, seeds=(0,),
                    folds: list[str] | None = None, cache_dir=None, progress: bool | None = None,
-                   log=None, limit_train_batches=None, robustness: dict[float, str] | None = None) -> dict:
-    """Run every (method, seed, fold) not finished yet, then write the tables and figures."""
+                   log=None, limit_train_batches=None, robustness: dict[float, str] | None = None,
+                   report_only: bool = False) -> dict:
+    """Run every (method, seed, fold) not finished yet, then write the tables and figures.
+
+    ``report_only``: train nothing; write the tables and figures of the folds already finished."""
     from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures, lopo_folds
 
@@ -379,7 +382,7 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     runs = [Run(c, preset, fingerprint) for c in configs]
     key = comparison_key(base, preset, fingerprint)
     made_by = "tipseg " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "tipseg.engine.cross_validation"
-    done, ran, busy = 0, 0, 0
+    done, ran, busy, missing = 0, 0, 0, 0
     for run in runs:
         folder = out / "runs" / run.run_id
         folder.mkdir(parents=True, exist_ok=True)
@@ -388,6 +391,9 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
             fdir = folder / fold.test
             if (fdir / "metrics.json").is_file():
                 done += 1
+                continue
+            if report_only:
+                missing += 1
                 continue
             if not _claim(fdir):
                 log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: another process is running it, skipped")
@@ -407,5 +413,5 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     if robustness:
         rows, _, _ = collect(out, key)
         paths += run_robustness(out, runs, all_folds, robustness, rows, made_by, cache_dir, log)
-    return {"out": str(out), "folds_skipped": done, "folds_run": ran, "folds_busy": busy, "files": [str(p) for p in paths],
+    return {"out": str(out), "folds_skipped": done, "folds_run": ran, "folds_busy": busy, "folds_missing": missing, "files": [str(p) for p in paths],
             "comparison_key": key}
