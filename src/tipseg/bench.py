@@ -295,6 +295,24 @@ PIPELINE_FRAMES = {"paper": 4, "cpu": 60, "tiny": 20}
 """Frames streamed per preset (the paper preset costs seconds per frame on a CPU)."""
 
 
+def _scene_stream(width: int, height: int):
+    """``(camera, instruments, kinematics, log)`` of the two-arm scene for the stream benchmarks; ``log``
+    is a kinematics log that gives every frame the scene's kinematics."""
+    from tipseg.data.kinematics import ArmKinematics, FrameKinematics
+    from tipseg.instruments.scene import two_arm_scene
+
+    camera, camera_pose, arms = two_arm_scene(width, height)
+    instruments = {f"type{i}": m for i, (m, _, _) in enumerate(arms)}
+    kin = FrameKinematics(0.0, camera_pose, {f"psm{i + 1}": ArmKinematics(f"psm{i + 1}", f"type{i}", poses, jaw, 0.0)
+                                             for i, (_, poses, jaw) in enumerate(arms)})
+
+    class _Log:
+        def match(self, t, tol, where=None, mode="nearest"):
+            return kin
+
+    return camera, instruments, kin, _Log()
+
+
 def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 1280, height: int = 960,
                    frames: int | None = None, seed: int = 0, method: str = "vkgl") -> dict:
     """End-to-end fps of ``Segmenter.stream`` (pipelined: the next frame's render beside this frame's
@@ -311,22 +329,11 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
     import torch
 
     from tipseg.config import MODEL_PRESETS, TrainConfig, preset
-    from tipseg.data.kinematics import ArmKinematics, FrameKinematics
     from tipseg.inference.segmenter import Segmenter
-    from tipseg.instruments.scene import two_arm_scene
     from tipseg.models import build_network
     from tipseg.provenance import provenance
 
-    camera, camera_pose, arms = two_arm_scene(width, height)
-    instruments = {m.name if hasattr(m, "name") else f"type{i}": m for i, (m, _, _) in enumerate(arms)}
-    types = list(instruments)
-    kin = FrameKinematics(0.0, camera_pose, {f"psm{i + 1}": ArmKinematics(f"psm{i + 1}", types[i], poses, jaw, 0.0)
-                                             for i, (_, poses, jaw) in enumerate(arms)})
-
-    class _Log:  # a kinematics log that always has this frame's kinematics
-        def match(self, t, tol, where=None, mode="nearest"):
-            return kin
-
+    camera, instruments, kin, log = _scene_stream(width, height)
     results, load_start = {}, round(os.getloadavg()[0], 2)
     for name in presets:
         cfg = preset(MODEL_PRESETS, name, "model preset")
@@ -346,7 +353,7 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
                 net(prep.image, prep.render_input)
             network_only_fps = max(3, n // 2) / (time.perf_counter() - t0)
         out, stamps = [], []
-        it = seg.stream(stream_frames, _Log(), camera)
+        it = seg.stream(stream_frames, log, camera)
         next(it)  # warm-up frame
         t0 = time.perf_counter()
         for r in it:
@@ -389,28 +396,18 @@ def bench_memory(preset_name: str = "cpu", frames: int = 2000, width: int = 1280
     import torch
 
     from tipseg.config import MODEL_PRESETS, TrainConfig, preset
-    from tipseg.data.kinematics import ArmKinematics, FrameKinematics
     from tipseg.inference.segmenter import Segmenter
-    from tipseg.instruments.scene import two_arm_scene
     from tipseg.models import build_network
     from tipseg.provenance import provenance
 
     cfg = preset(MODEL_PRESETS, preset_name, "model preset")
-    camera, camera_pose, arms = two_arm_scene(width, height)
-    instruments = {f"type{i}": m for i, (m, _, _) in enumerate(arms)}
-    kin = FrameKinematics(0.0, camera_pose, {f"psm{i + 1}": ArmKinematics(f"psm{i + 1}", f"type{i}", poses, jaw, 0.0)
-                                             for i, (_, poses, jaw) in enumerate(arms)})
-
-    class _Log:
-        def match(self, t, tol, where=None, mode="nearest"):
-            return kin
-
+    camera, instruments, _, log = _scene_stream(width, height)
     torch.manual_seed(seed)
     seg = Segmenter(build_network("vkgl", cfg), TrainConfig(method="vkgl", model=cfg), instruments)
     rng = np.random.default_rng(seed)
     images = [rng.integers(0, 255, (height, width, 3), dtype=np.uint8) for _ in range(4)]
     samples, t0 = [], time.perf_counter()
-    for k, _ in enumerate(seg.stream(((0.1 * i, images[i % 4]) for i in range(frames)), _Log(), camera)):
+    for k, _ in enumerate(seg.stream(((0.1 * i, images[i % 4]) for i in range(frames)), log, camera)):
         if k + 1 == settle or (k + 1) % max(1, frames // 20) == 0 or k + 1 == frames:
             samples.append((k + 1, round(rss_mb(), 1)))
     at_settle = next(m for n, m in samples if n >= settle)

@@ -129,12 +129,23 @@ def bench_model_cmd(
     Example: tipseg bench model --json --out docs/results/bench_model.json
     """
     from tipseg.bench import bench_model
+
+    names = _model_presets(preset_names, ("paper", "cpu"))
+    _emit_per_preset(bench_model(names, seed=seed, fold=fold), out, as_json)
+
+
+def _model_presets(names, default: tuple[str, ...]) -> tuple[str, ...]:
+    """The model preset names asked for (or ``default``); unknown names fail before the slow part."""
     from tipseg.config import MODEL_PRESETS, preset
 
-    names = tuple(preset_names or ("paper", "cpu"))
+    names = tuple(names or default)
     for name in names:
-        preset(MODEL_PRESETS, name, "model preset")  # unknown names fail before the slow part
-    result = bench_model(names, seed=seed, fold=fold)
+        preset(MODEL_PRESETS, name, "model preset")
+    return names
+
+
+def _emit_per_preset(result: dict, out: str | None, as_json: bool) -> None:
+    """Save a per-preset bench result; print it as one JSON object or one line per preset."""
     _save_json(result, out)
     if as_json:
         emit_json(result)
@@ -157,19 +168,10 @@ def bench_pipeline_cmd(
     Example: tipseg bench pipeline --json --out docs/results/bench_pipeline.json
     """
     from tipseg.bench import bench_pipeline
-    from tipseg.config import MODEL_PRESETS, preset
 
-    names = tuple(preset_names or ("cpu", "paper"))
-    for name in names:
-        preset(MODEL_PRESETS, name, "model preset")
+    names = _model_presets(preset_names, ("cpu", "paper"))
     _check_method(method)
-    result = bench_pipeline(names, width, height, frames, method=method)
-    _save_json(result, out)
-    if as_json:
-        emit_json(result)
-    else:
-        for name, entry in result["presets"].items():
-            typer.echo(f"{name}: {json.dumps(entry)}")
+    _emit_per_preset(bench_pipeline(names, width, height, frames, method=method), out, as_json)
 
 
 @bench_app.command("memory")
