@@ -11,25 +11,14 @@ OUT=${OUT:-docs/results/cv-small}
 TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 export OMP_WAIT_POLICY=PASSIVE   # the machine is shared with other work (docs/performance.md)
 mkdir -p "$OUT"
-LOG="$OUT/benchmark.log"
+source benchmarks/lib.sh
 FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
-say() { echo "$(date -u +%FT%TZ) $*" | tee -a "$LOG"; }
-commit() {
-  for _ in 1 2 3; do
-    git add "$OUT" && git commit -q -m "$1" -- "$OUT" && return 0
-    sleep 5
-  done
-  return 0
-}
 [ -f "$DATA/dataset.yaml" ] || { say "synth $DATA"; "$TIPSEG" synth "$DATA" --preset small --seed 0; }
 fold_loop() {  # seed, methods...
   local seed=$1; shift
   for fold in $FOLDS; do
     for m in "$@"; do
-      say "start $m seed $seed fold $fold"
-      "$TIPSEG" cv "$DATA" --methods "$m" --seeds "$seed" --fold "$fold" --out "$OUT" --preset cpu 2>>"$OUT/.stderr.log" \
-        | tail -1 | tee -a "$LOG"
-      commit "cv-small: $m seed $seed, fold $fold"
+      cv_unit "$m" "$seed" "$fold" "$OUT/.stderr.log"
     done
   done
 }

@@ -10,22 +10,12 @@ TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 SEED=${SEED:-0}
 METHODS=${METHODS:-"colleoni unet vkgl"}
 export OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-LOG="$OUT/benchmark.log"
+WHO="worker 2"
+source benchmarks/lib.sh
 FOLDS="cadaver_tme cadaver_prostatectomy cadaver_fundoplication cadaver_distal_gastrectomy porcine_distal_gastrectomy"
-say() { echo "$(date -u +%FT%TZ) [worker 2] $*" | tee -a "$LOG"; }
-commit() {
-  for _ in 1 2 3; do
-    git add "$OUT" && git commit -q -m "$1" -- "$OUT" && return 0
-    sleep 7
-  done
-  return 0
-}
 for fold in $FOLDS; do
   for m in $METHODS; do
-    say "start $m seed $SEED fold $fold"
-    "$TIPSEG" cv "$DATA" --methods "$m" --seeds "$SEED" --fold "$fold" --out "$OUT" --preset cpu 2>>"$OUT/.stderr2.log" \
-      | tail -1 | tee -a "$LOG"
-    commit "cv-small: $m seed $SEED, fold $fold (worker 2)"
+    cv_unit "$m" "$SEED" "$fold" "$OUT/.stderr2.log"
   done
 done
 say "done"

@@ -1,0 +1,17 @@
+# Shared by the benchmark scripts: logging and committing each finished unit's small result files.
+# Source it after setting OUT (results folder) and, optionally, WHO (a tag for the log lines).
+LOG="$OUT/benchmark.log"
+say() { echo "$(date -u +%FT%TZ)${WHO:+ [$WHO]} $*" | tee -a "$LOG"; }
+commit() {  # message; retried because several workers commit into the same repository
+  for _ in 1 2 3; do
+    git add "$OUT" && git commit -q -m "$1" -- "$OUT" && return 0
+    sleep $((RANDOM % 7 + 3))
+  done
+  return 0
+}
+cv_unit() {  # method seed fold stderr-log: one resumable (method, seed, fold) unit of `tipseg cv`
+  say "start $1 seed $2 fold $3"
+  "$TIPSEG" cv "$DATA" --methods "$1" --seeds "$2" --fold "$3" --out "$OUT" --preset cpu 2>>"$4" \
+    | tail -1 | tee -a "$LOG"
+  commit "cv-small: $1 seed $2, fold $3${WHO:+ ($WHO)}"
+}
