@@ -7,6 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from tipseg.data import read_dataset
@@ -42,6 +43,20 @@ def test_segmenter_predicts_a_frame_at_its_own_size(ckpt, tiny_dataset):
         seg.predict(frame.left)
     with pytest.raises(TipsegError, match="no instrument model"):
         Segmenter.from_checkpoint(path).predict(frame.left, frame.kinematics, proc.camera_left)
+
+
+def test_rendering_only_the_networks_pixels_gives_the_same_input_and_labels_as_the_full_render(ckpt, tiny_dataset):
+    path, procs = ckpt
+    seg = Segmenter.from_checkpoint(path, instruments=tiny_dataset)
+    proc = read_dataset(tiny_dataset).procedures[procs[1]]
+    frame = proc.load_frame(0, load_right=False)
+    fast = seg.prepare(frame.left, frame.kinematics, proc.camera_left)
+    seg.full_render = True
+    full = seg.prepare(frame.left, frame.kinematics, proc.camera_left)
+    assert fast.render.shape == fast.letterbox.inner_hw and full.render.shape == frame.left.shape[:2]
+    assert fast.render_input.max() > 0
+    torch.testing.assert_close(fast.render_input, full.render_input, rtol=0, atol=0)
+    np.testing.assert_array_equal(seg.infer(fast).labels, seg.infer(full).labels)
 
 
 def test_tip_pixels_go_to_the_arm_whose_render_is_nearest():

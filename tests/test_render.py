@@ -85,3 +85,21 @@ def test_render_frame_orders_arms_by_name():
     direct = KinematicsRenderer().render(cam, pose, [ArmState(*a) for a in arms])
     np.testing.assert_array_equal(res.arm_ids, direct.arm_ids)  # psm1 -> 0, psm2 -> 1
     assert set(np.unique(res.arm_ids)) == {-1, 0, 1}
+
+
+@pytest.mark.parametrize("camera_wh,inner_hw,scale", [((1280, 960), (120, 160), 2), ((640, 480), (120, 160), 2),
+                                                       ((1280, 960), (720, 960), 2), ((640, 480), (96, 128), 1)])
+def test_rendering_only_the_network_inputs_pixels_equals_reading_them_from_the_full_render(camera_wh, inner_hw, scale):
+    from tipseg.geometry import nearest_index
+
+    cam, pose, arms = two_arm_scene(*camera_wh)
+    states = [ArmState(m, p, j) for m, p, j in arms]
+    renderer = KinematicsRenderer(RenderConfig(scale=scale))
+    rows, cols = nearest_index(cam.height, inner_hw[0]), nearest_index(cam.width, inner_hw[1])
+    full = renderer.render(cam, pose, states)
+    sampled = renderer.render_sampled(cam, pose, states, rows, cols)
+    assert sampled.labels.shape == inner_hw and (sampled.labels == 3).any()
+    np.testing.assert_array_equal(sampled.labels, full.labels[np.ix_(rows, cols)])
+    np.testing.assert_array_equal(sampled.arm_ids, full.arm_ids[np.ix_(rows, cols)])
+    if inner_hw == (120, 160) and camera_wh == (1280, 960):
+        assert sampled.rays_cast < full.rays_cast / 8  # only the sampled pixels were rendered

@@ -82,6 +82,15 @@ def test_table3_ladder_order_and_steps():
     assert t3[3]["rung"] == "full" and t3[0]["params_m"] == 10.0
 
 
+def test_table3_compares_every_row_on_the_folds_all_rows_have():
+    rows, info = _toy()
+    rows += [_row("vkgl[vis+kin]", 0, "B", f"b{i}", 0.45) for i in range(3)]  # fold A not run yet
+    t3 = {r["label"]: r for r in table3(rows, info)}
+    assert {r["folds"] for r in t3.values()} == {1}
+    assert t3["vkgl"]["tip_dice"] == pytest.approx(40.0)  # fold B only: seeds 0.5 and 0.3
+    assert t3["vkgl[vis+kin]"]["delta_tip_dice"] == pytest.approx(45.0 - 40.0)  # vs vkgl[vis] on fold B
+
+
 def test_empty_mask_share():
     rows, _ = _toy()
     shares = {e["label"]: e for e in empty_share(rows)}

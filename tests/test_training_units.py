@@ -161,3 +161,28 @@ def test_a_fold_is_claimed_by_one_process_and_a_dead_ones_lock_is_taken_over(tmp
         live.kill()
         live.wait()
     assert _claim(fdir)  # its process is gone: the stale lock is taken over
+
+
+def _logits(kind: str, hw: tuple[int, int]) -> torch.Tensor:
+    g = torch.Generator().manual_seed(0)
+    if kind == "noisy":  # boundaries everywhere: the whole-map path
+        return torch.nn.functional.avg_pool2d(torch.randn(1, 4, *hw, generator=g), 5, 1, 2)
+    h, w = hw  # an instrument-like label map: a few regions, boundaries only around them
+    lab = torch.zeros(hw, dtype=torch.int64)
+    lab[h // 3: 2 * h // 3, w // 5: w // 2] = 1
+    lab[h // 2: 2 * h // 3, w // 2: 3 * w // 4] = 2
+    lab[h // 2: h // 2 + h // 8, 3 * w // 4: 9 * w // 10] = 3
+    onehot = torch.nn.functional.one_hot(lab, 4).permute(2, 0, 1)[None].float() * 4
+    return torch.nn.functional.avg_pool2d(onehot, 3, 1, 1) + 0.3 * torch.randn(1, 4, *hw, generator=g)
+
+
+@pytest.mark.parametrize("kind", ["noisy", "instrument"])
+@pytest.mark.parametrize("src_hw,dst_hw", [((960, 1280), (128, 160)), ((480, 640), (96, 96)), ((1080, 1920), (960, 960)),
+                                            ((240, 320), (960, 960))])
+def test_fast_labels_back_equals_the_argmax_of_the_resized_logits(src_hw, dst_hw, kind):
+    lb = Letterbox.fit(src_hw, dst_hw)
+    logits = _logits(kind, dst_hw)
+    reference = lb.logits_back(logits).argmax(1)[0].numpy()
+    fast = lb.labels_back(logits)
+    assert fast.shape == src_hw and fast.dtype == np.uint8
+    assert (fast == reference).mean() > 0.9999  # only float rounding at exact ties may differ

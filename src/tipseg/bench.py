@@ -313,38 +313,84 @@ def _scene_stream(width: int, height: int):
     return camera, instruments, kin, _Log()
 
 
+def _procedure_stream(dataset: str, procedure: str, width: int, height: int, n: int):
+    """``(camera, instruments, frames, log)``: the first ``n`` frames of a dataset procedure, each resized to
+    ``width`` x ``height`` with the camera scaled to match, and a log giving each frame its own kinematics."""
+    import cv2
+
+    from tipseg.data import read_dataset
+    from tipseg.errors import TipsegError
+    from tipseg.geometry import PinholeCamera
+    from tipseg.instruments import load_instrument
+
+    ds = read_dataset(dataset)
+    if procedure not in ds.procedures:
+        raise TipsegError(f"no procedure {procedure!r} in {dataset} (it has {', '.join(ds.procedures)})")
+    proc = ds.procedures[procedure]
+    cam0 = proc.camera_left
+    camera = PinholeCamera(cam0.fx * width / cam0.width, cam0.fy * height / cam0.height,
+                           cam0.cx * width / cam0.width, cam0.cy * height / cam0.height, width, height)
+    frames, kin = [], {}
+    for i in range(min(n, len(proc.frames))):
+        f = proc.load_frame(i, load_right=False)
+        frames.append((0.1 * i, cv2.resize(f.left, (width, height), interpolation=cv2.INTER_LINEAR)))
+        kin[i] = f.kinematics
+
+    class _Log:
+        def match(self, t, tol, where=None, mode="nearest"):
+            return kin[round(t / 0.1)]
+
+    return camera, {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}, frames, _Log()
+
+
 def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 1280, height: int = 960,
-                   frames: int | None = None, seed: int = 0, method: str = "vkgl") -> dict:
+                   frames: int | None = None, seed: int = 0, method: str = "vkgl", checkpoint: str | None = None,
+                   dataset: str | None = None, procedure: str | None = None) -> dict:
     """End-to-end fps of ``Segmenter.stream`` (pipelined: the next frame's render beside this frame's
-    network) on the built-in two-arm scene at ``width`` x ``height``, against network-only fps in the
-    same run.
+    network) at ``width`` x ``height``, against network-only fps in the same run.
+
+    Frames: the built-in two-arm scene with random images and random weights (speed does not depend on the
+    weights, except the label mapping, which takes its slow whole-map path on an untrained network's
+    boundaries everywhere), or, with ``checkpoint`` + ``dataset`` + ``procedure``, a trained network on a
+    procedure's frames resized to ``width`` x ``height`` (camera scaled to match).
 
     ``fps`` = frames / wall time of the stream after one warm-up frame; ``latency_ms_p50/p95``: per frame,
     from the start of its preparation to its labels; ``split_ms``: median render, network and other
-    (letterbox, normalise, logits back to the camera's size, argmax) per frame; ``network_only_fps``: the
-    network alone on the same input tensors, batch 1, ``torch.inference_mode``. Random weights (speed does
-    not depend on them) and random images.
+    (letterbox, normalise, labels back at the camera's size) per frame; ``network_only_fps``: the network
+    alone on the same input tensors, batch 1, ``torch.inference_mode``.
     """
     import numpy as np
     import torch
 
     from tipseg.config import MODEL_PRESETS, TrainConfig, preset
+    from tipseg.errors import TipsegError
     from tipseg.inference.segmenter import Segmenter
     from tipseg.models import build_network
     from tipseg.provenance import provenance
 
-    camera, instruments, kin, log = _scene_stream(width, height)
-    results, load_start = {}, round(os.getloadavg()[0], 2)
+    if checkpoint is not None:
+        if not (dataset and procedure):
+            raise TipsegError("a checkpoint is benchmarked on real frames: give --dataset and --procedure too")
+        seg0 = Segmenter.from_checkpoint(checkpoint)
+        presets, method = (seg0.preset,), seg0.config.method
+    results, load_start, configs = {}, round(os.getloadavg()[0], 2), {}
     for name in presets:
-        cfg = preset(MODEL_PRESETS, name, "model preset")
         n = frames or PIPELINE_FRAMES.get(name, 20)
         torch.manual_seed(seed)
-        tcfg = TrainConfig(method=method, model=cfg)
-        seg = Segmenter(build_network(method, cfg), tcfg, instruments)
-        rng = np.random.default_rng(seed)
-        images = [rng.integers(0, 255, (height, width, 3), dtype=np.uint8) for _ in range(min(n, 8))]
-        stream_frames = [(0.1 * k, images[k % len(images)]) for k in range(n + 1)]
-        prep = seg.prepare(images[0], kin, camera)
+        if checkpoint is not None:
+            seg = seg0
+            camera, seg.instruments, clip, log = _procedure_stream(dataset, procedure, width, height, n + 1)
+            stream_frames, n = clip, len(clip) - 1
+        else:
+            cfg = preset(MODEL_PRESETS, name, "model preset")
+            camera, instruments, _, log = _scene_stream(width, height)
+            seg = Segmenter(build_network(method, cfg), TrainConfig(method=method, model=cfg), instruments)
+            rng = np.random.default_rng(seed)
+            images = [rng.integers(0, 255, (height, width, 3), dtype=np.uint8) for _ in range(min(n, 8))]
+            stream_frames = [(0.1 * k, images[k % len(images)]) for k in range(n + 1)]
+        configs[name] = seg.config.model.model_dump(mode="json")
+        t_first, image0 = stream_frames[0]
+        prep = seg.prepare(image0, log.match(t_first, None), camera)
         net = seg.net
         with torch.inference_mode():
             net(prep.image, prep.render_input)
@@ -352,26 +398,27 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
             for _ in range(max(3, n // 2)):
                 net(prep.image, prep.render_input)
             network_only_fps = max(3, n // 2) / (time.perf_counter() - t0)
-        out, stamps = [], []
+        out = []
         it = seg.stream(stream_frames, log, camera)
         next(it)  # warm-up frame
         t0 = time.perf_counter()
         for r in it:
-            stamps.append(time.perf_counter())
             out.append(r.prediction.timings_ms)
         wall = time.perf_counter() - t0
         lat = [sum(t.values()) for t in out]
         results[name] = {
-            "input_hw": list(cfg.input_hw), "frames": n, "fps": round(n / wall, 2),
+            "input_hw": list(seg.config.model.input_hw), "frames": n, "fps": round(n / wall, 2),
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 1),
             "latency_ms_p95": round(float(np.percentile(lat, 95)), 1),
             "split_ms": {k: round(float(np.median([t[k] for t in out])), 1) for k in ("render", "network", "other")},
             "network_only_fps": round(network_only_fps, 2),
             "end_to_end_over_network_only": round((n / wall) / network_only_fps, 3),
         }
+    source = ({"checkpoint": str(checkpoint), "dataset": str(dataset), "procedure": procedure}
+              if checkpoint is not None else {"scene": "two-arm scene, random images, random weights"})
     return {"benchmark": "pipeline", "camera": [width, height], "method": method, "load_avg_1m_start": load_start,
-            "presets": results,
-            "provenance": provenance({p: MODEL_PRESETS[p].model_dump(mode="json") for p in presets}, seed)}
+            "frames_from": source, "torch_threads": torch.get_num_threads(), "presets": results,
+            "provenance": provenance(configs, seed)}
 
 
 def rss_mb() -> float:

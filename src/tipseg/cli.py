@@ -162,16 +162,23 @@ def bench_pipeline_cmd(
     method: str = typer.Option("vkgl", "--method"),
     out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
     width: int = typer.Option(1280, min=32), height: int = typer.Option(960, min=32),
+    checkpoint: str = typer.Option(None, "--checkpoint", help="A trained checkpoint (its preset) instead of random weights."),
+    dataset: str = typer.Option(None, "--dataset", help="With --checkpoint: the dataset whose frames are streamed."),
+    procedure: str = typer.Option(None, "--procedure", help="With --checkpoint: the procedure streamed."),
 ):
     """End-to-end fps, p50/p95 latency and its split (render, network, other) against network-only fps.
 
     Example: tipseg bench pipeline --json --out docs/results/bench_pipeline.json
+
+    Example (a trained network on real frames): tipseg bench pipeline --checkpoint runs/a/checkpoints/best.ckpt
+    --dataset data/small --procedure cadaver_tme --json
     """
     from tipseg.bench import bench_pipeline
 
     names = _model_presets(preset_names, ("cpu", "paper"))
     _check_method(method)
-    _emit_per_preset(bench_pipeline(names, width, height, frames, method=method), out, as_json)
+    _emit_per_preset(bench_pipeline(names, width, height, frames, method=method, checkpoint=checkpoint,
+                                    dataset=dataset, procedure=procedure), out, as_json)
 
 
 @bench_app.command("memory")

@@ -8,6 +8,7 @@ Camera frames follow OpenCV: x right, y down, z forward. Rotations go through
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -136,6 +137,22 @@ class PinholeCamera:
         sx, sy = w / self.width, h / self.height
         return PinholeCamera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, w, h)
 
+    def sampled(self, rows: np.ndarray, cols: np.ndarray) -> PinholeCamera | None:
+        """The camera whose pixel (i, j) has the centre of this camera's pixel (rows[i], cols[j]), when rows
+        and cols are evenly spaced (else None): rendering it gives exactly ``render(self)[rows][:, cols]``."""
+        def axis(idx: np.ndarray, f: float, c: float):
+            idx = np.asarray(idx)
+            step = int(idx[1] - idx[0]) if len(idx) > 1 else 1
+            if step < 1 or np.any(idx != idx[0] + step * np.arange(len(idx))):
+                return None
+            # centre of pixel k = (step k + idx[0]) + 0.5 in this camera  <=>  u' = (u - idx[0] - 0.5) / step + 0.5
+            return f / step, (c - idx[0] - 0.5) / step + 0.5
+
+        ax, ay = axis(cols, self.fx, self.cx), axis(rows, self.fy, self.cy)
+        if ax is None or ay is None:
+            return None
+        return PinholeCamera(ax[0], ay[0], ax[1], ay[1], len(cols), len(rows))
+
     def project(self, points_cam) -> tuple[np.ndarray, np.ndarray]:
         """Project (N, 3) camera-frame points: returns ``(uv (N, 2), z (N,))``; uv is NaN where z <= 0."""
         p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
@@ -179,3 +196,15 @@ def default_endoscope_camera(width: int = 1280, height: int = 960, fov_deg: floa
     """A da Vinci-like endoscope: ``fov_deg`` horizontal field of view, square pixels, centred principal point."""
     fx = (width / 2) / np.tan(np.deg2rad(fov_deg) / 2)
     return PinholeCamera(fx, fx, width / 2, height / 2, width, height)
+
+
+@functools.lru_cache(maxsize=64)
+def nearest_index(n_src: int, n_dst: int) -> np.ndarray:
+    """For each of ``n_dst`` output pixels, the source pixel that OpenCV's ``INTER_NEAREST`` resize from
+    ``n_src`` pixels reads (``floor(x * n_src / n_dst)`` up to its rounding; asked of OpenCV itself)."""
+    import cv2
+
+    src = np.arange(n_src, dtype=np.float32)[None, :]
+    out = cv2.resize(src, (n_dst, 1), interpolation=cv2.INTER_NEAREST)[0].astype(np.intp)
+    out.flags.writeable = False
+    return out

@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 
 from tipseg.config import RenderConfig
-from tipseg.geometry import PinholeCamera, Pose
+from tipseg.geometry import PinholeCamera, Pose, nearest_index
 from tipseg.instruments.model import PART_LABELS, InstrumentModel
 
 #: distance (m) in front of the camera below which geometry is clipped for the culling hulls
@@ -122,6 +122,31 @@ class KinematicsRenderer:
         """
         cfg = self.config
         small = camera.scaled(1.0 / cfg.scale) if cfg.scale > 1 else camera
+        return self._cast(small, camera_pose, arms, (camera.width, camera.height))
+
+    def render_sampled(self, camera: PinholeCamera, camera_pose: Pose, arms: Sequence[ArmState],
+                       rows: np.ndarray, cols: np.ndarray) -> RenderResult:
+        """``render(camera, ...)`` read at the full-size pixel ``rows`` x ``cols`` (as a nearest-neighbour
+        resize of it would read them), e.g. only the pixels a network's input takes.
+
+        Exactly the same labels; when the pixels they come from in the 1/s render are evenly spaced, only
+        those are rendered (for a 160x120 input from 1280x960 frames: 1/16 of the rays and culling work).
+        """
+        cfg = self.config
+        small = camera.scaled(1.0 / cfg.scale) if cfg.scale > 1 else camera
+        r = nearest_index(small.height, camera.height)[np.asarray(rows)]
+        c = nearest_index(small.width, camera.width)[np.asarray(cols)]
+        grid = small.sampled(r, c)
+        if grid is not None:
+            return self._cast(grid, camera_pose, arms, (grid.width, grid.height))
+        full = self._cast(small, camera_pose, arms, (small.width, small.height))
+        ix = np.ix_(r, c)
+        return RenderResult(full.labels[ix], full.arm_ids[ix], lambda: full.depth[ix], full.rays_cast, None)
+
+    def _cast(self, small: PinholeCamera, camera_pose: Pose, arms: Sequence[ArmState], size: tuple[int, int]
+              ) -> RenderResult:
+        """Render at ``small``'s pixels; the result is read at ``size`` (width, height), nearest-neighbour."""
+        cfg = self.config
         world_to_cam = camera_pose.inverse().matrix
         key_of, pieces = [], []  # key = 4 * arm + part label (>= 1), per piece
         for arm_index, arm in enumerate(arms):
@@ -170,8 +195,7 @@ class KinematicsRenderer:
         else:
             labels = (keys % 4).astype(np.uint8)
             arm_ids = np.where(keys > 0, keys // 4, -1).astype(np.int16)
-        size = None if (w, h) == (camera.width, camera.height) else (camera.width, camera.height)
-        return RenderResult(labels, arm_ids, depth, len(u_idx), size)
+        return RenderResult(labels, arm_ids, depth, len(u_idx), None if (w, h) == tuple(size) else size)
 
     def render_frame(self, camera: PinholeCamera, kinematics, instruments: dict[str, InstrumentModel]
                      ) -> RenderResult:

@@ -67,8 +67,7 @@ def predict_procedure(net, frames: FrameSet, batch_size: int = 4, device="cpu", 
             if getattr(out, "nodes_img", None) is not None:
                 nodes.append(out.nodes_img.cpu())
             for k, i in enumerate(idx):
-                logits = frames.letterbox(i).logits_back(out.logits[k : k + 1])
-                pred = logits.argmax(1)[0].to(torch.uint8).cpu().numpy()
+                pred = frames.letterbox(i).labels_back(out.logits[k])
                 if predictions_dir is not None:
                     _write_prediction(predictions_dir, frames, i, pred)
                 yield i, pred

@@ -175,15 +175,18 @@ def table3(rows: Sequence[Row], info: Info | None = None) -> list[dict[str, Any]
 
     Pooled tip Dice / IoU x100 per label of method ``vkgl``, and the step ``delta_* = value - value of
     the row named in vs``: the previous ladder row for the ladder, the full model ``vkgl`` (if run) for
-    the extra rows (e.g. ``vkgl[full+batchneg]``), which are variants of it. Keys: ``label``, ``rung``,
-    ``seeds``, ``tip_dice``, ``tip_dice_std``, ``tip_iou``, ``tip_iou_std``, ``vs``,
+    the extra rows (e.g. ``vkgl[full+batchneg]``), which are variants of it. Every row is pooled over the
+    folds that all rows have (``folds``), so a partly run ablation never meets a finished one on different
+    test images. Keys: ``label``, ``rung``, ``seeds``, ``folds``, ``tip_dice``, ``tip_dice_std``, ``tip_iou``, ``tip_iou_std``, ``vs``,
     ``delta_tip_dice``, ``delta_tip_iou``, ``params_m``, ``fps``. Labels not run are left out.
     """
     methods = _methods(rows, info)
     present = [lab for lab, m in methods.items() if m == "vkgl"]
     ladder = [lab for lab in ABLATION_LADDER if lab in present]
     extras = sorted(lab for lab in present if lab not in ABLATION_LADDER)
-    by_label = _group(rows, "label")
+    folds = [{r["fold"] for r in rows if r["label"] == lab} for lab in ladder + extras]
+    common = set.intersection(*folds) if folds else set()
+    by_label = _group([r for r in rows if r["fold"] in common], "label")  # every row on the same folds
     out: list[dict[str, Any]] = []
     values: dict[str, dict[str, Any]] = {}
     for label in ladder + extras:
@@ -193,7 +196,7 @@ def table3(rows: Sequence[Row], info: Info | None = None) -> list[dict[str, Any]
             vs = out[-1]["label"] if out else None
         else:
             vs = OURS if OURS in values else (out[-1]["label"] if out else None)
-        row = {"label": label, "rung": _rung(label), "seeds": n_seeds,
+        row = {"label": label, "rung": _rung(label), "seeds": n_seeds, "folds": len(common),
                "tip_dice": _pct(dice), "tip_dice_std": _pct(dice_std),
                "tip_iou": _pct(iou), "tip_iou_std": _pct(iou_std), "vs": vs,
                "delta_tip_dice": None if vs is None else _pct(dice) - values[vs]["tip_dice"],
@@ -337,7 +340,8 @@ def table3_md(t3: Sequence[Mapping[str, Any]], made_by: str) -> str:
         if not t3:
             return "\n".join(lines)
     lines += [
-        ("Scores x100, pooled over all test images and averaged over seeds (as in table 1). Step = this "
+        (f"Scores x100, pooled over the test images of the {t3[0]['folds']} held-out procedures that every row "
+        "has, and averaged over seeds. Step = this "
         "row - the row in *vs*: the previous rung of the ladder vis -> vis+gcn -> vis+kin -> vis+kin+gcn "
         "-> full, and the full model for the extra variants."),
         "",

@@ -116,6 +116,7 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
         raise TipsegError("exists and is a file; --out must be a folder", out)
     seg = Segmenter.from_checkpoint(checkpoint, device, onnx=onnx)
     seg.instruments = src.instruments
+    seg.full_render = True  # the overlays draw R's outline at the frame's size
     if seg.uses_kinematics and src.kinematics is None:
         raise TipsegError(f"{seg.config.label} needs kinematics; the source has none")
     (out / "labels").mkdir(parents=True, exist_ok=True)

@@ -3,17 +3,20 @@
     seg = Segmenter.from_checkpoint("run/checkpoints/best.ckpt", instruments="data/synthetic")
     pred = seg.predict(image_rgb, frame_kinematics, camera)      # pred.labels (H, W) uint8 0..3
 
-Per frame: render R from the kinematics (``tipseg.render``, the checkpoint's render settings), letterbox
-image and R into the network's input, run the network (``torch.inference_mode``), crop and resize the
-logits back to the image's size, argmax. The same steps as ``tipseg evaluate``, one frame at a time.
+Per frame: render R from the kinematics (``tipseg.render``, the checkpoint's render settings) at the pixels
+the network's input takes, letterbox image and R into that input, run the network
+(``torch.inference_mode``), and map the logits back to the image's size (``Letterbox.labels_back``: the
+argmax of the bilinearly resized logits, computed only near label boundaries). The same steps and the same
+numbers as ``tipseg evaluate``, one frame at a time.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -23,13 +26,38 @@ from tipseg.data.torch_dataset import normalise
 from tipseg.errors import TipsegError
 
 
-@dataclass
 class Prediction:
-    labels: np.ndarray  #: (H, W) uint8 0 background, 1 base, 2 wrist, 3 tip
-    render: np.ndarray | None  #: (H, W) uint8 R rendered from the kinematics (None for image-only methods)
-    render_arm_ids: np.ndarray | None  #: (H, W) int16 arm index of R's pixels (-1 none), arms sorted by name
-    probabilities: np.ndarray | None = None  #: (4, H, W) float32 softmax, on request
-    timings_ms: dict = field(default_factory=dict)  #: render, network, other
+    """One segmented frame.
+
+    ``labels``: (H, W) uint8, 0 background, 1 base, 2 wrist, 3 tip. ``render`` / ``render_arm_ids``: R
+    rendered from the kinematics at the frame's size (uint8 labels; int16 arm index, arms sorted by name,
+    -1 none), or None for image-only methods. Unless the segmenter renders at full size
+    (``Segmenter.full_render``), R was rendered only at the pixels the network takes and these two are its
+    nearest-neighbour enlargement, made on first read. ``probabilities``: (4, H, W) float32 softmax, on
+    request. ``timings_ms``: render, network, other.
+    """
+
+    def __init__(self, labels: np.ndarray, render: np.ndarray | None, render_arm_ids: np.ndarray | None,
+                 probabilities: np.ndarray | None = None, timings_ms: dict | None = None):
+        self.labels = labels
+        self._render, self._arm_ids = render, render_arm_ids
+        self.probabilities = probabilities
+        self.timings_ms = timings_ms or {}
+
+    def _full(self, a: np.ndarray | None) -> np.ndarray | None:
+        if a is None or a.shape == self.labels.shape:
+            return a
+        return cv2.resize(a, self.labels.shape[::-1], interpolation=cv2.INTER_NEAREST)
+
+    @property
+    def render(self) -> np.ndarray | None:
+        self._render = self._full(self._render)
+        return self._render
+
+    @property
+    def render_arm_ids(self) -> np.ndarray | None:
+        self._arm_ids = self._full(self._arm_ids)
+        return self._arm_ids
 
 
 class Segmenter:
@@ -43,6 +71,7 @@ class Segmenter:
         self.device = torch.device(device)
         self.instruments = instruments or {}
         self.uses_kinematics = uses_kinematics(config.method, config.model)
+        self.full_render = False  #: render R at the frame's size, not only at the network's input pixels
         self._renderer = None
 
     @classmethod
@@ -66,9 +95,10 @@ class Segmenter:
         """Segment a stream of ``(timestamp_s, image)`` frames; see :func:`stream`."""
         return stream(self, frames, kinematics_log, camera, **kw)
 
-    def render(self, kinematics, camera):
-        """R of one frame (a :class:`tipseg.render.RenderResult`)."""
-        from tipseg.render import KinematicsRenderer
+    def render(self, kinematics, camera, pixels: tuple[np.ndarray, np.ndarray] | None = None):
+        """R of one frame (a :class:`tipseg.render.RenderResult`), at the frame's size, or read only at the
+        full-size ``pixels`` = (rows, cols) (the same labels there; see ``KinematicsRenderer.render_sampled``)."""
+        from tipseg.render import ArmState, KinematicsRenderer
 
         missing = sorted({a.instrument_type for a in kinematics.arms.values()} - set(self.instruments))
         if missing:
@@ -76,14 +106,21 @@ class Segmenter:
                               f"(known: {', '.join(sorted(self.instruments)) or 'none'})")
         if self._renderer is None:
             self._renderer = KinematicsRenderer(self.config.render)
-        return self._renderer.render_frame(camera, kinematics, self.instruments)
+        if pixels is None:
+            return self._renderer.render_frame(camera, kinematics, self.instruments)
+        arms = [ArmState(self.instruments[a.instrument_type], a.parts, a.jaw) for _, a in sorted(kinematics.arms.items())]
+        return self._renderer.render_sampled(camera, kinematics.camera, arms, *pixels)
 
     def prepare(self, image: np.ndarray, kinematics=None, camera=None) -> Prepared:
-        """The CPU side of a frame: check, render R, letterbox, normalise (runs beside the network in streams)."""
+        """The CPU side of a frame: check, render R, letterbox, normalise (runs beside the network in streams).
+
+        R is rendered only at the pixels the letterbox reads into the network's input (unless
+        ``full_render``): the same input as rendering the whole frame and resizing it, as in training."""
         t0 = time.perf_counter()
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise TipsegError(f"expected an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}")
         h, w = image.shape[:2]
+        lb = Letterbox.fit((h, w), self.config.model.input_hw)
         render = arm_ids = None
         t_render = 0.0
         if self.uses_kinematics:
@@ -92,12 +129,15 @@ class Segmenter:
             if (camera.width, camera.height) != (w, h):
                 raise TipsegError(f"the frame is {w}x{h} but the camera is {camera.width}x{camera.height}")
             tr = time.perf_counter()
-            res = self.render(kinematics, camera)
+            res = self.render(kinematics, camera, None if self.full_render else lb.sampled_pixels())
             render, arm_ids = res.labels, res.arm_ids
             t_render = time.perf_counter() - tr
-        lb = Letterbox.fit((h, w), self.config.model.input_hw)
         x = normalise(torch.from_numpy(lb.image(image)).permute(2, 0, 1))[None]
-        r = torch.from_numpy(lb.labels(render if render is not None else np.zeros((h, w), np.uint8)).astype(np.int64))[None]
+        if render is None:
+            r = np.zeros(lb.dst_hw, np.uint8)
+        else:
+            r = lb.labels(render) if self.full_render else lb.pad_labels(render)
+        r = torch.from_numpy(r.astype(np.int64))[None]
         return Prepared(x, r, lb, render, arm_ids, 1000 * t_render, 1000 * (time.perf_counter() - t0 - t_render))
 
     def infer(self, prep: Prepared, probabilities: bool = False) -> Prediction:
@@ -106,9 +146,8 @@ class Segmenter:
         with torch.inference_mode():
             logits = self.net(prep.image.to(self.device), prep.render_input.to(self.device)).logits
             t_net = time.perf_counter() - tn
-            logits = prep.letterbox.logits_back(logits)
-            labels = logits.argmax(1)[0].to(torch.uint8).cpu().numpy()
-            probs = torch.softmax(logits, 1)[0].cpu().numpy() if probabilities else None
+            labels = prep.letterbox.labels_back(logits)
+            probs = torch.softmax(prep.letterbox.logits_back(logits), 1)[0].cpu().numpy() if probabilities else None
         other = prep.prepare_ms + 1000 * (time.perf_counter() - tn - t_net)
         timings = {"render": prep.render_ms, "network": 1000 * t_net, "other": other}
         return Prediction(labels, prep.render, prep.arm_ids, probs, {k: round(v, 2) for k, v in timings.items()})
@@ -123,7 +162,7 @@ class Prepared:
     image: torch.Tensor  #: (1, 3, H, W) network input
     render_input: torch.Tensor  #: (1, H, W) int64 letterboxed R (zeros for image-only methods)
     letterbox: Letterbox
-    render: np.ndarray | None
+    render: np.ndarray | None  #: R at the frame's size, or at the network's input pixels (inner region)
     arm_ids: np.ndarray | None
     render_ms: float
     prepare_ms: float
