@@ -12,7 +12,7 @@ commit() {  # message; retried because several workers commit into the same repo
 cv_unit() {  # method seed fold stderr-log: one resumable (method, seed, fold) unit of `tipseg cv`;
             # CV_ARGS: extra options (e.g. --epochs 40)
   say "start $1 seed $2 fold $3"
-  "$TIPSEG" cv "$DATA" --methods "$1" --seeds "$2" --fold "$3" --out "$OUT" --preset cpu ${CV_ARGS:-} 2>>"$4" \
+  "$TIPSEG" cv "$DATA" --methods "$1" --seeds "$2" --fold "$3" --out "$OUT" --preset "${PRESET:-cpu}" ${CV_ARGS:-} 2>>"$4" \
     | tail -1 | tee -a "$LOG"
   commit "cv-small: $1 seed $2, fold $3${WHO:+ ($WHO)}"
 }

@@ -45,6 +45,22 @@ def test_segmenter_predicts_a_frame_at_its_own_size(ckpt, tiny_dataset):
         Segmenter.from_checkpoint(path).predict(frame.left, frame.kinematics, proc.camera_left)
 
 
+def test_bf16_autocast_gives_nearly_the_same_labels_and_bad_precisions_are_refused(ckpt, tiny_dataset, tmp_path, tipseg_main):
+    path, procs = ckpt
+    proc = read_dataset(tiny_dataset).procedures[procs[1]]
+    frame = proc.load_frame(0, load_right=False)
+    fp32 = Segmenter.from_checkpoint(path, instruments=tiny_dataset).predict(frame.left, frame.kinematics, proc.camera_left)
+    bf16 = Segmenter.from_checkpoint(path, instruments=tiny_dataset, precision="bf16")
+    assert bf16.precision == "bf16"
+    labels = bf16.predict(frame.left, frame.kinematics, proc.camera_left).labels
+    assert (labels == fp32.labels).mean() > 0.95  # bf16 keeps 8 bits of mantissa: boundary pixels may move
+    with pytest.raises(TipsegError, match="precision must be fp32 or bf16"):
+        Segmenter.from_checkpoint(path, precision="fp16")
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", tmp_path / "p",
+                               "--precision", "int8")
+    assert code == 2 and "precision must be fp32 or bf16" in err
+
+
 def test_rendering_only_the_networks_pixels_gives_the_same_input_and_labels_as_the_full_render(ckpt, tiny_dataset):
     path, procs = ckpt
     seg = Segmenter.from_checkpoint(path, instruments=tiny_dataset)
@@ -102,6 +118,9 @@ def test_stream_matches_kinematics_reports_stale_frames_and_adapts_bn(ckpt, tiny
     out = list(seg.stream(frames, proc.kinematics, proc.camera_left, match="interpolate"))
     assert [r.prediction is None for r in out] == [False, False, False, True]
     assert "no camera kinematics within 0.15 s" in out[-1].problem
+    piped = list(seg.stream(frames, proc.kinematics, proc.camera_left, match="interpolate", pipelined=True))
+    assert [r.problem for r in piped] == [r.problem for r in out]  # the worker-thread form: the same frames
+    assert all(np.array_equal(a.prediction.labels, b.prediction.labels) for a, b in zip(piped[:3], out[:3]))
     before = {k: v.clone() for k, v in seg.net.state_dict().items() if "running_mean" in k}
     adapted = list(seg.stream(frames[:3], proc.kinematics, proc.camera_left, adapt_bn=True, warmup=1))
     assert [r.adapted for r in adapted] == [False, True, True]

@@ -32,7 +32,7 @@ def _median_ms(fn: Callable[[], object], warmup: int, runs: int) -> float:
 # ---------------------------------------------------------------------------------------------------
 # Model (issue 4): parameters, inference latency, training-step time
 # ---------------------------------------------------------------------------------------------------
-MODEL_BENCH_RUNS = {"paper": (1, 3), "cpu": (2, 10), "tiny": (2, 10)}
+MODEL_BENCH_RUNS = {"paper": (1, 3), "cpu": (2, 10), "realtime": (2, 10), "tiny": (2, 10)}
 """(warm-up, timed runs) per preset: the paper preset at 960x960 costs seconds per forward on a CPU."""
 
 FOLD_TRAIN_FRAMES = 160
@@ -291,7 +291,7 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
 # ---------------------------------------------------------------------------------------------------
 # Pipeline (issue 8): kinematics -> R -> network -> labels at the camera's size, per frame
 # ---------------------------------------------------------------------------------------------------
-PIPELINE_FRAMES = {"paper": 4, "cpu": 60, "tiny": 20}
+PIPELINE_FRAMES = {"paper": 4, "cpu": 60, "realtime": 60, "tiny": 20}
 """Frames streamed per preset (the paper preset costs seconds per frame on a CPU)."""
 
 

@@ -337,7 +337,7 @@ def train_cmd(
     out: str = typer.Option(..., "--out", help="Run folder (checkpoints, logs, curves)."),
     method: str = typer.Option("vkgl", "--method", help=_METHOD_HELP),
     variant: str = typer.Option(None, "--variant", help=_VARIANT_HELP),
-    preset_name: str = typer.Option("cpu", "--preset", help="paper (960x960, 100 epochs), cpu (160x128, 20), tiny."),
+    preset_name: str = typer.Option("cpu", "--preset", help="paper (960x960, 100 epochs), cpu (160x128, 20), realtime (128x96, 20), tiny."),
     config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
     epochs: int = typer.Option(None, "--epochs", min=1, help="Override the preset's epochs."),
     batch_size: int = typer.Option(None, "--batch-size", min=1),
@@ -423,7 +423,7 @@ def cv_cmd(
     variants: list[str] = typer.Option(None, "--variants", help="Also run these VKGL ablations (Table III)."),
     seeds: list[int] = typer.Option(None, "--seeds", help="Training seeds (repeatable; default 0)."),
     folds: list[str] = typer.Option(None, "--fold", help="Only these held-out procedures (default: all)."),
-    preset_name: str = typer.Option("cpu", "--preset", help="paper, cpu or tiny."),
+    preset_name: str = typer.Option("cpu", "--preset", help="paper, cpu, realtime or tiny."),
     config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
     epochs: int = typer.Option(None, "--epochs", min=1),
     test_time: str = typer.Option("bn", "--test-time", help="Test-time adaptation for the tables: bn, none, tent."),
@@ -472,6 +472,8 @@ def predict_cmd(
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     backend: str = typer.Option("torch", "--backend", help="torch, or onnx (with --onnx FILE from tipseg export)."),
     onnx: str = typer.Option(None, "--onnx", help="The ONNX file exported from this checkpoint (--backend onnx)."),
+    precision: str = typer.Option(None, "--precision", help="fp32 or bf16 autocast (default: bf16 on cuda, fp32 on cpu)."),
+    compile_net: bool = typer.Option(False, "--compile", help="torch.compile the network (PyTorch backend)."),
 ):
     """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
@@ -486,8 +488,8 @@ def predict_cmd(
         raise TipsegError("--backend onnx needs --onnx FILE (and --onnx needs --backend onnx); backends: torch, onnx")
     src = open_source(source, procedure, kinematics=kinematics, camera=camera, timestamps=timestamps, fps=fps,
                       start=start, instruments=instruments, tolerance_s=tolerance)
-    res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx,
-                         warn=lambda m: typer.echo(f"warning: {m}", err=True))
+    res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx, precision=precision,
+                         compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True))
     n_problems = len(res["problems"])
     extra = f", {n_problems} frame(s) skipped with a warning" if n_problems else ""
     typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there{extra})")

@@ -179,6 +179,10 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     # 3 GCN layers, 5 decoder stages.
     "paper": ModelConfig(),
     "cpu": _CPU_MODEL,
+    # The cpu network at 96x128 (1280x960 or 640x480 frames letterbox to exactly 128x96): 40 fps network-only
+    # against the cpu preset's 28-31 on this 2-core machine, for live use with headroom over 20 fps end to
+    # end (docs/performance.md). Trained and scored like cpu (docs/results/cv-small-realtime).
+    "realtime": ModelConfig.model_validate(_CPU_MODEL.model_dump() | {"input_size": 128, "input_height": 96}),
     # For tests: the cpu preset narrower and at 64 px; still every module.
     "tiny": ModelConfig.model_validate(
         _CPU_MODEL.model_dump()
@@ -357,7 +361,7 @@ class TrainConfig(StrictModel):
 
 
 def train_config(preset_name: str = "cpu", **overrides) -> TrainConfig:
-    """The training config of a model preset (paper, cpu, tiny) with top-level field overrides."""
+    """The training config of a model preset (paper, cpu, realtime, tiny) with top-level field overrides."""
     model = preset(MODEL_PRESETS, preset_name, "preset")
     model_fields = set(ModelConfig.model_fields)
     m_over = {k: v for k, v in overrides.items() if k in model_fields and v is not None}

@@ -105,7 +105,8 @@ def open_source(source, procedure: str | None = None, *, kinematics=None, camera
 
 
 def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = 0.15,
-                   device: str = "cpu", progress: bool | None = None, onnx=None, warn=None) -> dict:
+                   device: str = "cpu", progress: bool | None = None, onnx=None, warn=None,
+                   precision: str | None = None, compile: bool = False) -> dict:
     """Segment every frame of ``src`` (see :func:`open_source`) into ``out``; resumable."""
     from tipseg.inference.segmenter import Segmenter, tip_per_arm
 
@@ -114,7 +115,7 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise TipsegError("exists and is a file; --out must be a folder", out)
-    seg = Segmenter.from_checkpoint(checkpoint, device, onnx=onnx)
+    seg = Segmenter.from_checkpoint(checkpoint, device, onnx=onnx, precision=precision, compile=compile)
     seg.instruments = src.instruments
     seg.full_render = True  # the overlays draw R's outline at the frame's size
     if seg.uses_kinematics and src.kinematics is None:

@@ -62,21 +62,34 @@ class Prediction:
 
 class Segmenter:
     def __init__(self, net: torch.nn.Module, config: TrainConfig, instruments: dict | None = None,
-                 device: str = "cpu", preset: str = "custom"):
+                 device: str = "cpu", preset: str = "custom", precision: str | None = None, compile: bool = False):
+        """``precision``: ``fp32``, or ``bf16`` autocast (default on CUDA, where the network also runs
+        channels-last); ``compile``: ``torch.compile`` the network (PyTorch backend; the first frames
+        pay the compilation)."""
         from tipseg.models import uses_kinematics
 
+        self.device = torch.device(device)
+        self.precision = precision or ("bf16" if self.device.type == "cuda" else "fp32")
+        if self.precision not in ("fp32", "bf16"):
+            raise TipsegError(f"precision must be fp32 or bf16, not {self.precision!r}")
         self.net = net.eval().to(device)
+        if isinstance(net, torch.nn.Module):
+            if self.device.type == "cuda":
+                self.net = self.net.to(memory_format=torch.channels_last)
+            if compile:
+                self.net = torch.compile(self.net)
+        elif self.precision != "fp32" or compile:
+            raise TipsegError("bf16 and compile apply to the PyTorch backend, not to an ONNX network")
         self.config = config
         self.preset = preset
-        self.device = torch.device(device)
         self.instruments = instruments or {}
         self.uses_kinematics = uses_kinematics(config.method, config.model)
         self.full_render = False  #: render R at the frame's size, not only at the network's input pixels
         self._renderer = None
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None, onnx: str | Path | None = None
-                        ) -> Segmenter:
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None, onnx: str | Path | None = None,
+                        precision: str | None = None, compile: bool = False) -> Segmenter:
         """Load a checkpoint; ``instruments``: a dataset folder (its dataset.yaml's models), or a
         ``{type: InstrumentModel or spec}`` mapping, needed only for methods that use the kinematics.
         ``onnx``: run the network exported from this checkpoint with onnxruntime instead of PyTorch."""
@@ -89,7 +102,7 @@ class Segmenter:
             net = OnnxNetwork(onnx, ckpt.config, ckpt.preset)
         else:
             net = build_from_checkpoint(ckpt)
-        return cls(net, ckpt.config, _instruments(instruments), device, ckpt.preset)
+        return cls(net, ckpt.config, _instruments(instruments), device, ckpt.preset, precision, compile)
 
     def stream(self, frames, kinematics_log, camera, **kw):
         """Segment a stream of ``(timestamp_s, image)`` frames; see :func:`stream`."""
@@ -143,8 +156,10 @@ class Segmenter:
     def infer(self, prep: Prepared, probabilities: bool = False) -> Prediction:
         """The network side of a frame: forward, crop and resize the logits back, argmax."""
         tn = time.perf_counter()
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast(self.device.type, torch.bfloat16, enabled=self.precision == "bf16"):
             logits = self.net(prep.image.to(self.device), prep.render_input.to(self.device)).logits
+            if self.device.type == "cuda":
+                torch.cuda.synchronize()
             t_net = time.perf_counter() - tn
             labels = prep.letterbox.labels_back(logits)
             probs = torch.softmax(prep.letterbox.logits_back(logits), 1)[0].cpu().numpy() if probabilities else None
@@ -178,7 +193,7 @@ class StreamResult:
 
 
 def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "nearest", tolerance_s: float = 0.15,
-           adapt_bn: bool = False, warmup: int = 20, momentum: float = 0.05, pipelined: bool = True):
+           adapt_bn: bool = False, warmup: int = 20, momentum: float = 0.05, pipelined: bool | None = None):
     """Segment ``frames`` (an iterable of ``(timestamp_s, RGB image)``) against ``kinematics_log`` (a
     :class:`tipseg.data.KinematicsTable`, e.g. 5 Hz while frames come at any rate).
 
@@ -192,9 +207,12 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
     still noisy); from then on the adapted ones (``adapted=True``).
 
     ``pipelined`` (without ``adapt_bn``): the next frame is matched, rendered and letterboxed in a worker
-    thread while the network runs on this one (Open3D and torch release the GIL), so the render hides
-    beside the network.
+    thread while the network runs on this one (Open3D and torch release the GIL). Default: on for a GPU
+    network, off on a CPU, where the worker steals cores from torch's threads: on 2 cores the pipelined
+    stream ran 12.4 fps against 21.8 fps one frame after the other (docs/performance.md).
     """
+    if pipelined is None:
+        pipelined = segmenter.device.type != "cpu"
     from tipseg.errors import DataFormatError
 
     bn_layers = []

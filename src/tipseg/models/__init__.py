@@ -44,7 +44,7 @@ def _check_method(method: str) -> None:
 
 
 def build_model(cfg: ModelConfig | str = "cpu") -> VKGL:
-    """The VKGL network for ``cfg`` (a :class:`ModelConfig` or a preset name: paper, cpu, tiny)."""
+    """The VKGL network for ``cfg`` (a :class:`ModelConfig` or a preset name: paper, cpu, realtime, tiny)."""
     if isinstance(cfg, str):
         cfg = preset(MODEL_PRESETS, cfg, "model preset")
     return VKGL(cfg)
