@@ -11,6 +11,7 @@ from PIL import Image
 
 from tipseg.engine.report import (
     boxplot,
+    learning_curves,
     empty_share,
     qualitative_grid,
     robustness_plot,
@@ -174,6 +175,15 @@ def test_boxplot_writes_a_png(tmp_path):
     assert 140 < info["dpi"][0] < 160
     _png(boxplot(rows, tmp_path / "box_all.png", labels=["vkgl", "unet", "vkgl[vis]"], metric="tip_iou"), 800, 500)
     _png(boxplot([], tmp_path / "empty.png"), 500, 300)
+
+
+def test_learning_curves_write_a_png_from_runs_of_different_lengths(tmp_path):
+    def run(n, top):
+        return [{"epoch": e, "train_loss": 1.0 / (e + 1), "val_tip_dice": top * e / max(n - 1, 1)} for e in range(n)]
+
+    curves = {"vkgl": [run(20, 0.6), run(40, 0.7)], "unet": [run(20, 0.5)]}
+    _, info = _png(learning_curves(curves, tmp_path / "curves.png", made_by=MADE_BY), 1000, 350)
+    assert info["Description"] == MADE_BY
 
 
 def _points():

@@ -8,7 +8,8 @@ Layout of ``out``::
         per_image_tt-bn.csv, per_image_tt-none.csv   per test image scores, with / without test-time BN
         curves.csv, train.json                       learning curve, training record
         checkpoints/, logs/, predictions/            local only (.gitignore): weights, logs, label PNGs
-    table1.md/.csv/.json ... statistics.*, boxplot_tip_dice.png, qualitative.png, [robustness.*]
+    table1.md/.csv/.json ... statistics.*, boxplot_tip_dice.png, learning_curves.png, qualitative.png,
+    [robustness.*]
 
 ``<hash>`` covers the whole training config (method, variant, preset, schedule, augmentation, render
 settings, seed) and the dataset's fingerprint, so results of different configs or data never mix. A
@@ -216,6 +217,23 @@ def collect(out: Path, key: str, test_time: str | None = None) -> tuple[list[dic
     return rows, info, ids
 
 
+def collect_curves(out: Path, key: str) -> dict[str, list[list[dict]]]:
+    """Per label: the learning curve (``curves.csv`` rows) of each finished fold and seed with comparison ``key``."""
+    import csv
+
+    curves: dict[str, list[list[dict]]] = {}
+    for run_json in sorted((out / "runs").glob("*/run.json")):
+        rec = json.loads(run_json.read_text())
+        if rec.get("comparison_key") != key:
+            continue
+        for mj in sorted(run_json.parent.glob("*/metrics.json")):
+            path = mj.parent / "curves.csv"
+            if path.is_file():
+                with path.open(newline="") as f:
+                    curves.setdefault(json.loads(mj.read_text())["label"], []).append(list(csv.DictReader(f)))
+    return curves
+
+
 def hardest_frames(rows: list[dict], n: int = 4) -> list[tuple[str, str]]:
     """(fold, frame_id) of the ``n`` frames with the lowest mean tip Dice over methods, that have a tip."""
     from collections import defaultdict
@@ -271,7 +289,7 @@ def qualitative(out: Path, ds: Dataset, rows: list[dict], key: str, render_cfg, 
 
 
 def write_report(out: Path, ds: Dataset, key: str, base: TrainConfig, made_by: str, cache_dir=None) -> list[Path]:
-    from tipseg.engine.report import boxplot, write_tables
+    from tipseg.engine.report import boxplot, learning_curves, write_tables
 
     rows, info, ids = collect(out, key)
     if not rows:
@@ -279,6 +297,9 @@ def write_report(out: Path, ds: Dataset, key: str, base: TrainConfig, made_by: s
     note = f"{made_by}; runs: {', '.join(ids)}"
     paths = list(write_tables(rows, info, out, note))
     paths.append(boxplot(rows, out / "boxplot_tip_dice.png", made_by=note))
+    curves = collect_curves(out, key)
+    if curves:
+        paths.append(learning_curves(curves, out / "learning_curves.png", made_by=note))
     q = qualitative(out, ds, rows, key, base.render, cache_dir, note)
     if q is not None:
         paths.append(q)

@@ -535,6 +535,33 @@ def _save(fig, path: str | Path, made_by: str | None, tight: bool = True) -> Pat
     return path
 
 
+def learning_curves(curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], path: str | Path,
+                    made_by: str | None = None) -> Path:
+    """Validation tip Dice x100 (left) and training loss (right) per epoch: a thin line per fold and seed,
+    a thick line for their mean over the runs that reached that epoch, one colour per label. Shows
+    whether training reached a plateau (the validation frames are the training procedures' last ones)."""
+    from matplotlib import rc_context
+
+    colours = label_colours(curves)
+    with rc_context(_STYLE):
+        fig = _figure(10.0, 3.8)
+        axes = fig.subplots(1, 2)
+        for label, runs in curves.items():
+            for ax, key, scale in ((axes[0], "val_tip_dice", 100.0), (axes[1], "train_loss", 1.0)):
+                series = [np.array([float(r[key]) * scale for r in run if r.get(key) not in (None, "")]) for run in runs]
+                series = [v for v in series if len(v)]
+                for v in series:
+                    ax.plot(np.arange(len(v)), v, color=colours[label], alpha=0.25, linewidth=0.8)
+                if series:
+                    n = max(len(v) for v in series)
+                    mean = [np.mean([v[e] for v in series if len(v) > e]) for e in range(n)]
+                    ax.plot(np.arange(n), mean, color=colours[label], linewidth=2.0, label=f"{label} ({len(series)} runs)")
+        axes[0].set(xlabel="epoch", ylabel="validation tip Dice x100", title="validation (training procedures' last frames)")
+        axes[1].set(xlabel="epoch", ylabel="training loss", title="training loss (its terms differ by method)")
+        axes[0].legend(fontsize=8, loc="lower right")
+        return _save(fig, path, made_by)
+
+
 def boxplot(rows: Sequence[Row], path: str | Path, metric: str = "tip_dice", made_by: str | None = None,
             labels: Sequence[str] | None = None, pooled: bool = True) -> Path:
     """Box plots of ``metric`` x100 per held-out procedure (x groups) and label (colours, legend).
