@@ -346,8 +346,8 @@ def _procedure_stream(dataset: str, procedure: str, width: int, height: int, n: 
 def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 1280, height: int = 960,
                    frames: int | None = None, seed: int = 0, method: str = "vkgl", checkpoint: str | None = None,
                    dataset: str | None = None, procedure: str | None = None) -> dict:
-    """End-to-end fps of ``Segmenter.stream`` (pipelined: the next frame's render beside this frame's
-    network) at ``width`` x ``height``, against network-only fps in the same run.
+    """End-to-end fps of ``Segmenter.stream`` (its default: pipelined on a GPU, one frame after the other
+    on a CPU) at ``width`` x ``height``, against network-only fps in the same run.
 
     Frames: the built-in two-arm scene with random images and random weights (speed does not depend on the
     weights, except the label mapping, which takes its slow whole-map path on an untrained network's
