@@ -11,8 +11,8 @@ from PIL import Image
 
 from tipseg.engine.report import (
     boxplot,
-    learning_curves,
     empty_share,
+    learning_curves,
     qualitative_grid,
     robustness_plot,
     robustness_table,

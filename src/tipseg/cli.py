@@ -22,6 +22,9 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Benchmarks; each prints one JSON object with --json.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+import_app = typer.Typer(help="Import real data into our dataset format (one sub-command per source).",
+                         no_args_is_help=True)
+app.add_typer(import_app, name="import")
 
 _state = {"debug": False}
 
@@ -52,6 +55,38 @@ def main() -> None:
 # ---------------------------------------------------------------------------------------------------
 # Verbs. Each is thin: parse, call the library, print. Heavy imports happen inside the verb.
 # ---------------------------------------------------------------------------------------------------
+
+
+@import_app.command("endovis")
+def import_endovis_cmd(
+    src: str = typer.Argument(..., help="An EndoVis 2017-style release (instrument_dataset_N/ folders) or one of them."),
+    out: str = typer.Option(..., "--out", help="The dataset folder to write."),
+    fps: float = typer.Option(1.0, "--fps", help="Frame rate for the timestamps (the release has none)."),
+    crop: bool = typer.Option(True, "--crop/--no-crop", help="Crop 1920x1080 frames to their 1280x1024 content."),
+    camera: str = typer.Option(None, "--camera", help="A camera.yaml with the real intrinsics (default: nominal)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out."),
+):
+    """EndoVis part masks (shaft 10, wrist 20, claspers 30) -> an image-only dataset (labels base/wrist/tip).
+
+    Example: tipseg import endovis ~/endovis2017/train --out data/endovis17
+    """
+    from pathlib import Path
+
+    from tipseg.data.format import read_camera_yaml
+    from tipseg.data.importers import import_endovis
+    from tipseg.data.problems import strict
+
+    cam = None
+    if camera is not None:
+        if not Path(camera).is_file():
+            raise TipsegError("no such camera.yaml file", camera)
+        cam = read_camera_yaml(Path(camera), strict())[0]
+    res = import_endovis(src, out, fps=fps, crop=crop, camera=cam, overwrite=overwrite)
+    for note in res.notes:
+        typer.echo(f"note: {note}", err=True)
+    frames = sum(res.procedures.values())
+    typer.echo(f"wrote {out}: {len(res.procedures)} image-only procedure(s), {frames} frames "
+               f"({', '.join(f'{k}: {v}' for k, v in res.procedures.items())}); check it with: tipseg validate {out}")
 
 
 @app.command("validate")

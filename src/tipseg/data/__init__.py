@@ -14,6 +14,7 @@ from tipseg.data.format import (
     read_dataset,
     read_image,
     read_procedure,
+    require_kinematics,
 )
 from tipseg.data.kinematics import (
     CAMERA_ARM,
@@ -47,5 +48,5 @@ __all__ = [
     "Dataset", "DatasetWriter", "Frame", "FrameKinematics", "FrameRecord", "KinematicsRow", "KinematicsTable",
     "Problem", "ProblemLog", "Procedure", "ProcedureSummary", "ProcedureWriter", "ValidationReport", "iou",
     "label_map_to_labelme", "labelme_to_label_map", "read_dataset", "read_image", "read_kinematics",
-    "read_labelme", "read_procedure", "validate_dataset", "write_kinematics", "write_labelme",
+    "read_labelme", "read_procedure", "require_kinematics", "validate_dataset", "write_kinematics", "write_labelme",
 ]

@@ -145,9 +145,17 @@ class Procedure:
     def __repr__(self) -> str:
         return f"Procedure({self.name!r}, {len(self.frames)} frames)"
 
+    @property
+    def has_kinematics(self) -> bool:
+        """False for an image-only procedure (no kinematics.csv, e.g. imported from EndoVis masks)."""
+        return (self.folder / KINEMATICS_CSV).is_file()
+
     @cached_property
     def kinematics(self) -> KinematicsTable:
         """The parsed kinematics.csv (parsed on first use, then cached)."""
+        if not self.has_kinematics:
+            raise DataFormatError(f"procedure {self.name} has no {KINEMATICS_CSV}: it is image-only (fine for "
+                                  f"image-only methods and scoring)", self.folder / KINEMATICS_CSV)
         return read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
 
     @property
@@ -178,7 +186,7 @@ class Procedure:
                    load_labels: bool = True) -> Frame:
         """Images, LabelMe labels and matched kinematics of one frame (by index or frame id)."""
         rec = self.record(frame)
-        kin = self.frame_kinematics(rec.timestamp_s, tolerance_s, self._where(rec))
+        kin = self.frame_kinematics(rec.timestamp_s, tolerance_s, self._where(rec)) if self.has_kinematics else None
         cam = self.camera_left
         left = read_image(rec.left, (cam.width, cam.height))
         right = None
@@ -356,15 +364,17 @@ def read_procedure(name: str, folder: Path, dataset_root: Path, instrument_types
         return Procedure(name, folder, dataset_root, None, None, None, [], instrument_types)
     left, right, T = read_camera_yaml(folder / CAMERA_YAML, log)
     frames = read_frames_csv(folder / FRAMES_CSV, folder, dataset_root, log)
-    if not (folder / KINEMATICS_CSV).is_file():
-        log.report("file not found", folder / KINEMATICS_CSV)
+    if not (folder / KINEMATICS_CSV).is_file() and (instrument_types is None or len(instrument_types)):
+        log.report("file not found (a dataset with instruments has one per procedure; an image-only dataset "
+                   "has instruments: {} in dataset.yaml)", folder / KINEMATICS_CSV)
     types = None if instrument_types is None else tuple(instrument_types)
     return Procedure(name, folder, dataset_root, left, right, T, frames, types)
 
 
 def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:
-    if not isinstance(data, dict) or not data:
-        log.report("instruments: expected a non-empty mapping {type: 'builtin:<model>' | 'instruments/<type>'}", path)
+    if not isinstance(data, dict):  # {} is an image-only dataset's (no kinematics, nothing to render)
+        log.report("instruments: expected a mapping {type: 'builtin:<model>' | 'instruments/<type>'} "
+                   "({} for an image-only dataset)", path)
         return {}
     out = {}
     for k, v in data.items():
@@ -409,7 +419,8 @@ def read_dataset(root: str | Path, log: ProblemLog | None = None) -> Dataset:
     if not isinstance(procs, list) or not procs:
         log.report("procedures: expected a non-empty list of procedure folder names", path)
         return ds
-    known = tuple(instruments) if instruments else None  # no type check when the list itself is broken
+    # no type check when the list itself is broken; () for an image-only dataset (instruments: {})
+    known = tuple(instruments) if instruments or data.get("instruments") == {} else None
     for p in procs:
         bad = check_name(p, "procedure") if p != INSTRUMENTS_DIR else f"procedure may not be named {INSTRUMENTS_DIR!r}"
         if bad or p in ds.procedures:
@@ -442,8 +453,9 @@ class ProcedureWriter:
     """
 
     def __init__(self, folder: str | Path, camera_left: PinholeCamera, camera_right: PinholeCamera | None = None,
-                 T_left_right: Pose | np.ndarray | None = None, *, instrument_types=None):
+                 T_left_right: Pose | np.ndarray | None = None, *, instrument_types=None, image_only: bool = False):
         self.folder = Path(folder)
+        self.image_only = image_only  #: no kinematics.csv (images and labels only)
         if self.folder.exists() and any(self.folder.iterdir()):
             raise TipsegError("procedure folder already exists and is not empty", self.folder)
         if not isinstance(camera_left, PinholeCamera) or (camera_right is not None and
@@ -475,6 +487,8 @@ class ProcedureWriter:
                        jaw: float | None = None) -> None:
         self._check_open()
         where = f"{self.folder / KINEMATICS_CSV} (t={timestamp_s}, arm {arm}, part {part})"
+        if self.image_only:
+            raise DataFormatError("an image-only procedure has no kinematics", where)
         bad = check_row_fields(arm, instrument_type, part, None if jaw is None else float(jaw), self.instrument_types)
         if not isinstance(pose, Pose):
             bad.append(f"pose must be a tipseg.geometry.Pose, got {type(pose).__name__}")
@@ -563,9 +577,10 @@ class ProcedureWriter:
             w.writerow(list(FRAME_COLUMNS) + (["mask"] if with_mask else []))
             for fid, t, *paths in self._frames:
                 w.writerow([fid, repr(t), *(paths if with_mask else paths[:4])])
-        write_kinematics(self.folder / KINEMATICS_CSV, self._rows)
-        # the written files must read back (catches e.g. an incomplete row set) before marking complete
-        read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
+        if not self.image_only:
+            write_kinematics(self.folder / KINEMATICS_CSV, self._rows)
+            # the written files must read back (catches e.g. an incomplete row set) before marking complete
+            read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
         (self.folder / COMPLETE_MARKER).write_text("")
         self.closed = True
 
@@ -621,11 +636,12 @@ class DatasetWriter:
         return self.path / name
 
     def procedure(self, name: str, camera_left: PinholeCamera, camera_right: PinholeCamera | None = None,
-                  T_left_right: Pose | np.ndarray | None = None) -> ProcedureWriter:
+                  T_left_right: Pose | np.ndarray | None = None, image_only: bool = False) -> ProcedureWriter:
         folder = self.procedure_folder(name)
         if name in self._writers:
             raise TipsegError(f"procedure {name!r} is written twice", self.root)
-        pw = ProcedureWriter(folder, camera_left, camera_right, T_left_right, instrument_types=self.instruments)
+        pw = ProcedureWriter(folder, camera_left, camera_right, T_left_right, instrument_types=self.instruments,
+                             image_only=image_only)
         self._writers[name] = pw
         return pw
 
@@ -655,7 +671,9 @@ class DatasetWriter:
         if not names:
             raise TipsegError("no procedures were written", self.root)
         for n in names:  # every procedure must read back
-            read_procedure(n, self.path / n, self.path, tuple(self.instruments)).kinematics  # noqa: B018
+            proc = read_procedure(n, self.path / n, self.path, tuple(self.instruments))
+            if proc.has_kinematics:
+                proc.kinematics  # noqa: B018
             (self.path / n / COMPLETE_MARKER).unlink()
         doc = {"procedures": names, "instruments": self.instruments}
         if self.meta:
@@ -685,3 +703,12 @@ class DatasetWriter:
                 shutil.rmtree(self.path, ignore_errors=True)
             self.path = None
         return False
+
+
+def require_kinematics(dataset: Dataset, procedures, label: str) -> None:
+    """Refuse, in one line, a method that needs kinematics on procedures that have none."""
+    missing = [p for p in procedures if p in dataset.procedures and not dataset.procedures[p].has_kinematics]
+    if missing:
+        raise TipsegError(f"{label} needs kinematics, but {', '.join(missing)} {'has' if len(missing) == 1 else 'have'} "
+                          f"no {KINEMATICS_CSV} (an image-only dataset); image-only methods: unet, deeplabv3, swin, "
+                          "vkgl[vis], vkgl[vis+gcn]", dataset.root / missing[0] / KINEMATICS_CSV)

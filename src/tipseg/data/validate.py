@@ -95,8 +95,9 @@ def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -
 
 
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> ProcedureSummary:
+    # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
     kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log) \
-        if (proc.folder / "kinematics.csv").is_file() else KinematicsTable(proc.folder / "kinematics.csv")
+        if proc.has_kinematics else KinematicsTable(proc.folder / "kinematics.csv")
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
     cam, rcam = proc.camera_left, proc.camera_right or proc.camera_left
     size = None if cam is None else (cam.width, cam.height)
@@ -117,7 +118,7 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> Pr
                 n_before = len(log)
                 _, inst = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log)
                 top = int(inst.max()) if inst.size else -1
-                if len(log) == n_before and top >= n_arms:
+                if len(log) == n_before and top >= n_arms and proc.has_kinematics:
                     log.report(f"group_id {top} but the procedure's kinematics have {n_arms} arm(s) "
                               f"({', '.join(kin.arm_names) or 'none'}; group_id = index in this name order)", rec.label)
         if rec.mask is not None:
@@ -149,6 +150,10 @@ def validate_dataset(root: str | Path, tolerance_s: float = DEFAULT_TOLERANCE_S,
     for proc in ds.procedures.values():
         if proc.folder.is_dir():
             report.procedures.append(_check_procedure(proc, tolerance_s, log))
+    image_only = [p.name for p in ds.procedures.values() if p.folder.is_dir() and not p.has_kinematics]
+    if image_only:
+        report.notes.append(f"{len(image_only)} procedure(s) without kinematics.csv ({', '.join(image_only)}): "
+                            "image-only, for image-only methods and scoring; kinematics methods refuse them")
     # one problem per distinct (where, message), in the order found
     report.problems = list(dict.fromkeys(log.problems))
     return report

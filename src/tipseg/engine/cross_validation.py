@@ -271,13 +271,14 @@ def qualitative(out: Path, ds: Dataset, rows: list[dict], key: str, render_cfg, 
         if rec.get("comparison_key") == key:
             for lab_fold in run_json.parent.glob("*/predictions"):
                 pred_dirs.setdefault((rec["label"], lab_fold.parent.name), lab_fold)
-    renders = RenderCache(ds, render_cfg, cache_dir)
+    image_only = not all(p.has_kinematics for p in ds.procedures.values())
+    renders = None if image_only else RenderCache(ds, render_cfg, cache_dir)
     grid, titles = [], []
     for fold, frame_id in frames:
         proc = ds.procedures[fold]
         i = next(k for k, rec in enumerate(proc.frames) if rec.frame_id == frame_id)
         frame = proc.load_frame(i, load_right=False)
-        cells = [frame.left, frame.labels, renders.labels(fold, i)]
+        cells = [frame.left, frame.labels, None if renders is None else renders.labels(fold, i)]
         for lab in labels:
             p = pred_dirs.get((lab, fold))
             img = cv2.imread(str(p / f"{frame_id}.png"), cv2.IMREAD_UNCHANGED) if p else None
@@ -399,6 +400,12 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     if not methods:
         raise TipsegError("no methods given (e.g. --methods vkgl unet colleoni)")
     configs = [parse_method(m, base.model_copy(update={"seed": s})) for s in seeds for m in methods]
+    from tipseg.data import require_kinematics
+    from tipseg.models import uses_kinematics
+
+    for c in configs:  # before anything trains: an image-only dataset refuses kinematics methods at once
+        if uses_kinematics(c.method, c.model):
+            require_kinematics(ds, list(ds.procedures), c.label)
     fingerprint = dataset_fingerprint(ds)
     runs = [Run(c, preset, fingerprint) for c in configs]
     key = comparison_key(base, preset, fingerprint)

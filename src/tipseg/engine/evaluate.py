@@ -175,6 +175,10 @@ def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str]
     ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
     check_procedures(ds, [procedure])
     needs_r = uses_kinematics(ckpt.config.method, ckpt.config.model)
+    if needs_r:
+        from tipseg.data import require_kinematics
+
+        require_kinematics(ds, [procedure], ckpt.config.label)
     if needs_r and not ds.instruments:
         raise TipsegError(f"{ckpt.config.label} needs kinematics; the dataset has no instruments", f"{ds.root}/dataset.yaml")
     out = Path(out) if out is not None else None

@@ -68,10 +68,13 @@ def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress
     from tipseg.data.render_cache import RenderCache
     from tipseg.data.splits import train_val_split
     from tipseg.data.torch_dataset import FrameSet
+    from tipseg.models import uses_kinematics
 
     train_refs, val_refs = train_val_split(dataset, procedures, cfg.val_fraction)
-    renders = RenderCache(dataset, cfg.render, cache_dir)
-    renders.fill(train_refs + val_refs, progress)
+    renders = None
+    if uses_kinematics(cfg.method, cfg.model):  # image-only methods never read R
+        renders = RenderCache(dataset, cfg.render, cache_dir)
+        renders.fill(train_refs + val_refs, progress)
     hw = cfg.model.input_hw
     bs = cfg.model.batch_size
     train_set = FrameSet(dataset, train_refs, hw, renders, JointAugment(cfg.augment))
@@ -143,9 +146,13 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
         _keep_csv_log(out / "logs" / "csv")
     from tipseg.models import uses_kinematics
 
-    if uses_kinematics(cfg.method, cfg.model) and not ds.instruments:
-        raise TipsegError(f"method {cfg.label} needs kinematics and instrument models; the dataset has none",
-                          f"{ds.root}/dataset.yaml")
+    if uses_kinematics(cfg.method, cfg.model):
+        from tipseg.data import require_kinematics
+
+        require_kinematics(ds, procedures, f"method {cfg.label}")
+        if not ds.instruments:
+            raise TipsegError(f"method {cfg.label} needs kinematics and instrument models; the dataset has none",
+                              f"{ds.root}/dataset.yaml")
     out.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
 

@@ -125,8 +125,9 @@ def procedure_source(dataset, procedure: str, tolerance_s: float) -> Source:
             img, problem = _read(rec.left)
             yield rec.frame_id, rec.timestamp_s, img, problem
 
-    return Source(procedure, proc.camera_left, proc.kinematics, _instruments(ds.root) if ds.instruments else {},
-                  len(proc.frames), frames(), proc.arms)
+    kin = proc.kinematics if proc.has_kinematics else None  # None: image-only (image-only methods only)
+    return Source(procedure, proc.camera_left, kin, _instruments(ds.root) if ds.instruments else {},
+                  len(proc.frames), frames(), proc.arms if kin is not None else ())
 
 
 def folder_source(folder: Path, fps: float | None, start: float, instruments) -> Source:
