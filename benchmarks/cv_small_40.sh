@@ -14,8 +14,6 @@ export OMP_WAIT_POLICY=PASSIVE CV_ARGS="--epochs 40"
 WHO="40 epochs $WORKER"
 mkdir -p "$OUT"
 source benchmarks/lib.sh
-FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
-[ "$WORKER" = 2 ] && FOLDS=$(echo "$FOLDS" | tr ' ' '\n' | tac | tr '\n' ' ')
 for fold in $FOLDS; do
   for m in vkgl unet colleoni; do
     cv_unit "$m" 0 "$fold" "$OUT/.stderr$WORKER.log"

@@ -15,8 +15,6 @@ WORKER=${WORKER:-1}
 export OMP_WAIT_POLICY=PASSIVE   # two trainings share two cores (docs/performance.md)
 WHO="ablation $WORKER"
 source benchmarks/lib.sh
-FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
-[ "$WORKER" = 2 ] && FOLDS=$(echo "$FOLDS" | tr ' ' '\n' | tac | tr '\n' ' ')
 for fold in $FOLDS; do
   for v in ${VARIANTS:-vis vis+gcn vis+kin vis+kin+gcn full+batchneg}; do
     cv_unit "vkgl[$v]" 0 "$fold" "$OUT/.stderr-ablation$WORKER.log"

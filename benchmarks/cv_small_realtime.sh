@@ -14,8 +14,6 @@ export OMP_WAIT_POLICY=PASSIVE PRESET=realtime
 WHO="realtime $WORKER"
 mkdir -p "$OUT"
 source benchmarks/lib.sh
-FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
-[ "$WORKER" = 2 ] && FOLDS=$(echo "$FOLDS" | tr ' ' '\n' | tac | tr '\n' ' ')
 for fold in $FOLDS; do
   cv_unit vkgl 0 "$fold" "$OUT/.stderr$WORKER.log"
 done

@@ -16,3 +16,7 @@ cv_unit() {  # method seed fold stderr-log: one resumable (method, seed, fold) u
     | tail -1 | tee -a "$LOG"
   commit "cv-small: $1 seed $2, fold $3${WHO:+ ($WHO)}"
 }
+# The five held-out procedures, walked backwards by the second of two workers (WORKER=2), so that two
+# workers sharing one --out meet in the middle (a unit is claimed by one process through its .lock).
+FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
+[ "${WORKER:-1}" = 2 ] && FOLDS=$(echo "$FOLDS" | tr ' ' '\n' | tac | tr '\n' ' ')
