@@ -126,7 +126,14 @@ def render_cmd(
     from tipseg.render import render_dataset
 
     cfg = load_config(RenderConfig, {"decimation": decimation, "scale": scale})
-    n = render_dataset(dataset, out, procedure or None, cfg)
+    pixels: dict[str, int] = {}
+    n = render_dataset(dataset, out, procedure or None, cfg, instrument_pixels=pixels)
+    empty = [p for p, v in pixels.items() if v == 0]
+    if pixels and len(empty) == len(pixels):
+        raise TipsegError(f"rendered {n} frames into {out}, but no frame shows any instrument pixel: the instruments "
+                          "are outside the view (a wrong camera pose or units? tipseg validate checks both)", out)
+    for p in empty:
+        typer.echo(f"warning: procedure {p}: no frame shows any instrument pixel (see tipseg validate)", err=True)
     typer.echo(f"rendered {n} frames into {out}")
 
 

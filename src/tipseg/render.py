@@ -290,11 +290,13 @@ def projected_hull(camera: PinholeCamera, v_cam: np.ndarray, f: np.ndarray) -> n
 # A whole dataset: `tipseg render`
 # ---------------------------------------------------------------------------------------------------
 def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config: RenderConfig | None = None,
-                   tolerance_s: float | None = None, progress: bool | None = None) -> int:
+                   tolerance_s: float | None = None, progress: bool | None = None,
+                   instrument_pixels: dict[str, int] | None = None) -> int:
     """Write R for every frame: ``<out>/<procedure>/<frame>.png`` (labels 0-3) and ``<frame>_preview.png``.
 
     The preview is the rendered mask blended over the left image. Each file is written to a temporary
-    name and renamed, so an interrupted run leaves only whole files. Returns the number of frames.
+    name and renamed, so an interrupted run leaves only whole files. Returns the number of frames;
+    ``instrument_pixels``, if given, receives each procedure's total of rendered instrument pixels.
     """
     from pathlib import Path
 
@@ -315,6 +317,8 @@ def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config
     for proc, i in track(jobs, "rendering kinematics", enabled=progress):
         frame = proc.load_frame(i, tol, load_right=False, load_labels=False)
         res = renderer.render_frame(proc.camera_left, frame.kinematics, instruments)
+        if instrument_pixels is not None:
+            instrument_pixels[proc.name] = instrument_pixels.get(proc.name, 0) + int(np.count_nonzero(res.labels))
         folder = Path(out) / proc.name
         folder.mkdir(parents=True, exist_ok=True)
         _write_png_atomic(folder / f"{frame.frame_id}.png", res.labels)

@@ -23,6 +23,10 @@ EXAMPLE_INSTRUMENTS = {"large_needle_driver": "builtin:large_needle_driver",
 _ARMS = (("psm1", "large_needle_driver", -1.0), ("psm2", "maryland_bipolar_forceps", 1.0))
 
 
+_WRIST_IN_BASE = Rotation.from_matrix([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+_TIP_IN_BASE = Rotation.from_matrix(np.diag([-1.0, -1.0, 1.0]))
+
+
 def _arm_parts(side: float, t: float) -> tuple[dict[str, Pose], float]:
     """Part poses of one arm at time t (camera at the origin looking along +z)."""
     tip_target = np.array([0.012 * side + 0.004 * np.sin(t), 0.006 * np.cos(0.7 * t), 0.10 + 0.01 * np.sin(0.5 * t)])
@@ -34,9 +38,11 @@ def _arm_parts(side: float, t: float) -> tuple[dict[str, Pose], float]:
     R = Rotation.from_matrix(np.stack([x, np.cross(z, x), z], axis=1))
     base_pos = tip_target - 0.0091 * z
     roll = Rotation.from_rotvec(z * 0.3 * np.sin(t))
+    # wrist and tip frames of the dVRK chain at zero wrist angles (tipseg.instruments.kinematics): the
+    # wrist frame's z is the pitch axis, across the shaft; the tip frame is the base's rolled by 180 degrees
     parts = {"base": Pose.from_rotation(roll * R, base_pos),
-             "wrist": Pose.from_rotation(roll * R, base_pos),
-             "tip": Pose.from_rotation(roll * R, tip_target)}
+             "wrist": Pose.from_rotation(roll * R * _WRIST_IN_BASE, base_pos),
+             "tip": Pose.from_rotation(roll * R * _TIP_IN_BASE, tip_target)}
     return parts, float(0.4 + 0.3 * np.sin(t))
 
 

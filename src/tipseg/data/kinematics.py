@@ -115,6 +115,7 @@ class _Track:
     positions: dict[str, np.ndarray]  # part -> (N, 3)
     quaternions: dict[str, np.ndarray]  # part -> (N, 4), unit
     jaw: np.ndarray  # (N,), NaN = none
+    lines: np.ndarray | None = None  # (N,) the kinematics.csv line of each row set's first row
 
     def pose(self, part: str, i: int) -> Pose:
         return Pose(self.positions[part][i], self.quaternions[part][i])
@@ -347,19 +348,19 @@ def _build_tracks(table: KinematicsTable, sets: dict[str, list], tainted: set, l
             if len(types) > 1:
                 log.report(f"arm {arm} at t={t:g} s mixes instrument types {', '.join(types)}", where)
                 continue
-            good.append((t, rs))
+            good.append((t, rs, line))
         if not good:
             continue
         n = len(good)
         jaw = np.full(n, np.nan)
         if "tip" in parts:
-            jaw[:] = [np.nan if rs["tip"][2] is None else rs["tip"][2] for _, rs in good]
+            jaw[:] = [np.nan if rs["tip"][2] is None else rs["tip"][2] for _, rs, _ in good]
         track = _Track(
-            timestamps=np.array([t for t, _ in good], dtype=np.float64),
-            instrument_types=[rs[parts[0]][3] for _, rs in good],
-            positions={p: np.array([rs[p][0] for _, rs in good], dtype=np.float64) for p in parts},
-            quaternions={p: np.array([rs[p][1] for _, rs in good], dtype=np.float64) for p in parts},
-            jaw=jaw)
+            timestamps=np.array([t for t, _, _ in good], dtype=np.float64),
+            instrument_types=[rs[parts[0]][3] for _, rs, _ in good],
+            positions={p: np.array([rs[p][0] for _, rs, _ in good], dtype=np.float64) for p in parts},
+            quaternions={p: np.array([rs[p][1] for _, rs, _ in good], dtype=np.float64) for p in parts},
+            jaw=jaw, lines=np.array([line for _, _, line in good], dtype=np.int64))
         if arm == CAMERA_ARM:
             table.camera = track
         else:

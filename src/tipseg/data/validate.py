@@ -94,11 +94,27 @@ def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -
             log.report(f"instruments.{itype} ({spec}): {err.problem}", err.where or ds.root / "dataset.yaml")
 
 
+def _spec_of(proc: Procedure, instrument_type: str) -> str:
+    """The dataset.yaml spec of an instrument type ('builtin:<model>' or 'instruments/<type>')."""
+    import yaml
+
+    doc = yaml.safe_load((proc.dataset_root / "dataset.yaml").read_text()) or {}
+    return str((doc.get("instruments") or {}).get(instrument_type, ""))
+
+
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> ProcedureSummary:
     # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
     kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log) \
         if proc.has_kinematics else KinematicsTable(proc.folder / "kinematics.csv")
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
+    if proc.has_kinematics:
+        from tipseg.data.kinematics_checks import check_kinematics
+        from tipseg.instruments import BUILTIN_MODELS
+
+        ds_types = proc.instrument_types or ()
+        builtin = {t for t in ds_types if _spec_of(proc, t).startswith("builtin:")
+                   and _spec_of(proc, t).split(":", 1)[1] in BUILTIN_MODELS}
+        check_kinematics(kin, proc.camera_left, log, builtin)
     cam, rcam = proc.camera_left, proc.camera_right or proc.camera_left
     size = None if cam is None else (cam.width, cam.height)
     rsize = None if rcam is None else (rcam.width, rcam.height)

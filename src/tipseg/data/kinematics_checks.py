@@ -1,0 +1,122 @@
+"""Checks that catch real mistakes in a kinematics.csv, each naming the file, the line and the likely cause.
+
+Run by ``tipseg validate`` on every procedure with kinematics:
+
+* **units**: positions are metres. A tip a median of more than ``MAX_CAMERA_DISTANCE_M`` from the camera is
+  a log in millimetres (a laparoscope works 3-30 cm from the tissue).
+* **jaw**: radians. Above pi it is degrees; for a built-in instrument, outside its range (JAW_RANGE +- 2
+  degrees) is an error too.
+* **chain** (built-in instruments, whose part frames follow the dVRK chain of tipseg.instruments.kinematics):
+  the wrist frame shares the base frame's origin, the tip frame's origin lies WRIST_LINK_A (9.1 mm) from
+  it, and the wrist's z axis (the pitch axis) is perpendicular to the shaft (base z). Tolerances: 1 mm
+  and 3 degrees, ten times what a log written with 4 decimals in metres and quaternions can lose, and far
+  below what a wrong column order, unit or frame gives (centimetres, tens of degrees). When the axes
+  fail but pass with each quaternion read as (w, x, y, z), the cause named is w-first quaternions.
+* **view**: an arm whose tip origin is behind the camera or outside the image in every row set never
+  renders; no arm in view at all is a wrong camera pose (or kinematics in another frame than the camera's).
+
+Written by hand: these are facts of our format and chain, not of any library.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from tipseg.data.kinematics import KinematicsTable
+from tipseg.data.problems import ProblemLog, at_line
+from tipseg.geometry import PinholeCamera
+
+MAX_CAMERA_DISTANCE_M = 3.0
+CHAIN_TOL_M = 1e-3
+CHAIN_TOL_DEG = 3.0
+JAW_TOL_DEG = 2.0
+
+
+def _nearest(times: np.ndarray, t: np.ndarray) -> np.ndarray:
+    i = np.clip(np.searchsorted(times, t), 1, max(len(times) - 1, 1))
+    if len(times) == 1:
+        return np.zeros(len(t), int)
+    return np.where(np.abs(times[i - 1] - t) <= np.abs(times[i] - t), i - 1, i)
+
+
+def _z_axes(q: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat(q).apply(np.array([0.0, 0.0, 1.0]))
+
+
+def _axes_fail(track) -> np.ndarray:
+    """Per row set: the wrist's pitch axis is not perpendicular to the shaft (within CHAIN_TOL_DEG)."""
+    dot = np.abs(np.sum(_z_axes(track.quaternions["base"]) * _z_axes(track.quaternions["wrist"]), axis=1))
+    return dot > np.sin(np.deg2rad(CHAIN_TOL_DEG))
+
+
+def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: ProblemLog,
+                     builtin_types: set[str] | frozenset[str] = frozenset()) -> None:
+    """Report the mistakes of the module docstring in ``table`` (seen by ``camera``) to ``log``."""
+    from tipseg.instruments.kinematics import JAW_RANGE, WRIST_LINK_A
+
+    if table.camera is None or not table.arms:
+        return
+    cam = table.camera
+    in_view = {}
+    for arm, tr in table.arms.items():
+        lines = tr.lines if tr.lines is not None else np.full(len(tr.timestamps), 2)
+        itype = tr.instrument_types[0]
+
+        def where(k: int, lines=lines) -> str:
+            return at_line(table.path, int(lines[k]))
+
+        c = _nearest(cam.timestamps, tr.timestamps)
+        world_to_cam = Rotation.from_quat(cam.quaternions["camera"][c]).inv()
+        tip_cam = world_to_cam.apply(tr.positions["tip"] - cam.positions["camera"][c])
+        dist = np.linalg.norm(tip_cam, axis=1)
+        if np.median(dist) > MAX_CAMERA_DISTANCE_M:
+            log.report(f"arm {arm}: its tip is a median {np.median(dist):.4g} m from the camera; kinematics.csv "
+                       "is in metres: positions in millimetres? (divide x, y, z by 1000)", where(0))
+            continue
+        jaw = tr.jaw
+        deg = np.flatnonzero(np.abs(np.nan_to_num(jaw)) > np.pi)
+        if len(deg):
+            log.report(f"arm {arm}: jaw {jaw[deg[0]]:g} is more than pi: degrees? (jaw is in radians)", where(deg[0]))
+        elif itype in builtin_types:
+            lo, hi = (np.rad2deg(v) for v in JAW_RANGE)
+            out = np.flatnonzero((np.rad2deg(np.nan_to_num(jaw, nan=0.0)) < lo - JAW_TOL_DEG)
+                                 | (np.rad2deg(np.nan_to_num(jaw, nan=0.0)) > hi + JAW_TOL_DEG))
+            if len(out):
+                log.report(f"arm {arm}: jaw {np.rad2deg(jaw[out[0]]):.1f} degrees is outside the {itype}'s range "
+                           f"[{lo:.0f}, {hi:.0f}] degrees", where(out[0]))
+        if itype in builtin_types:
+            d_bw = np.linalg.norm(tr.positions["wrist"] - tr.positions["base"], axis=1)
+            d_wt = np.linalg.norm(tr.positions["tip"] - tr.positions["wrist"], axis=1)
+            far = np.flatnonzero((d_bw > CHAIN_TOL_M) | (np.abs(d_wt - WRIST_LINK_A) > CHAIN_TOL_M))
+            if len(far):
+                k = far[0]
+                log.report(f"arm {arm}: base, wrist and tip positions do not follow the {itype}'s chain: base to "
+                           f"wrist {1000 * d_bw[k]:.1f} mm (should be 0: both at the pitch axis), wrist to tip "
+                           f"{1000 * d_wt[k]:.1f} mm (should be {1000 * WRIST_LINK_A:.1f}); parts swapped or in "
+                           "another frame convention? (docs/instruments.md)", where(k))
+            else:
+                bad = np.flatnonzero(_axes_fail(tr))
+                if len(bad):
+                    w_first = type(tr)(tr.timestamps, tr.instrument_types, tr.positions,
+                                       {p: q[:, [1, 2, 3, 0]] for p, q in tr.quaternions.items()}, tr.jaw, tr.lines)
+                    cause = ("quaternions in w-first order? (the columns are qx, qy, qz, qw, scipy's order)"
+                             if not _axes_fail(w_first).any() else
+                             "the wrist frame's z (pitch axis) must be perpendicular to the shaft (base z)")
+                    log.report(f"arm {arm}: the wrist and base rotations do not follow the {itype}'s chain: {cause}",
+                               where(bad[0]))
+        if camera is not None:
+            z = tip_cam[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = camera.fx * tip_cam[:, 0] / z + camera.cx
+                v = camera.fy * tip_cam[:, 1] / z + camera.cy
+            in_view[arm] = bool(np.any((z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)))
+    if camera is not None and in_view:
+        if not any(in_view.values()):
+            log.report("the camera sees none of the instruments in any row set (every tip is behind it or outside "
+                       "the image): a wrong camera pose? Camera rows are the camera's pose in the world frame; "
+                       "kinematics already in the camera frame need identity camera rows", table.path)
+        else:
+            for arm in (a for a, seen in in_view.items() if not seen):
+                log.report(f"arm {arm} is never in view (its tip is behind the camera or outside the image in "
+                           "every row set): a wrong base frame for this arm?", table.path)
