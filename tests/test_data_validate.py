@@ -100,3 +100,23 @@ def test_validate_missing_dataset_through_the_entry_point(tmp_path):
     assert res.returncode == 2
     assert res.stdout.strip() == f"{tmp_path / 'nope'}: dataset folder does not exist"
     assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("broken", [False, True])
+def test_validate_into_a_closed_pipe_keeps_its_exit_status(tiny_dataset, tmp_path, broken):
+    """`tipseg validate DATASET | head` must exit as validate does (0 valid, 2 problems), not 1."""
+    import shutil
+    import subprocess
+    import sys
+
+    root = tiny_dataset
+    if broken:
+        root = tmp_path / "bad"
+        shutil.copytree(tiny_dataset, root)
+        next(root.glob("*/labels/*.json")).write_text("{not json")
+    proc = subprocess.Popen([sys.executable, "-c", "from tipseg.cli import main; main()", "validate", str(root)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before anything is written
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == (2 if broken else 0), err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err

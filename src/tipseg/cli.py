@@ -40,9 +40,43 @@ def emit_json(obj: dict) -> None:
     sys.stdout.flush()
 
 
+class _PipeSafe:
+    """stdout that stops writing, silently, once its reader has gone (``tipseg validate ... | head``), so a
+    verb still finishes and exits with its own status (click would exit 1 on the broken pipe)."""
+
+    def __init__(self, stream):
+        self._stream, self._broken = stream, False
+
+    def _guard(self, fn, *args):
+        if self._broken:
+            return len(args[0]) if args else None
+        try:
+            return fn(*args)
+        except BrokenPipeError:
+            self._broken = True
+            import os
+
+            try:  # later writes, and the interpreter's final flush, go nowhere
+                os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+            except (OSError, ValueError):
+                pass
+            return len(args[0]) if args else None
+
+    def write(self, text):
+        return self._guard(self._stream.write, text)
+
+    def flush(self):
+        return self._guard(self._stream.flush)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main() -> None:
     """Entry point of the ``tipseg`` script."""
     debug = "--debug" in sys.argv
+    if not isinstance(sys.stdout, _PipeSafe) and hasattr(sys.stdout, "fileno"):
+        sys.stdout = _PipeSafe(sys.stdout)
     try:
         app()
     except TipsegError as err:
