@@ -97,3 +97,25 @@ def test_cad_round_trip_and_bad_input(tmp_path):
         load_instrument("../elsewhere", tmp_path)
     with pytest.raises(TipsegError, match="unknown built-in"):
         load_instrument("builtin:laser_sword")
+
+
+def test_cad_units_as_a_number_and_the_size_check(tmp_path):
+    folder = write_cad_instrument(builtin_model("cadiere_forceps"), tmp_path / "cad", units="mm")
+    spec = yaml.safe_load((folder / "instrument.yaml").read_text())
+    ref = load_cad_instrument(folder)
+    spec["units"] = 0.001  # metres per mesh unit: the same as mm
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    same = load_cad_instrument(folder)
+    np.testing.assert_allclose(np.asarray(same.pieces[0].mesh.vertices), np.asarray(ref.pieces[0].mesh.vertices))
+    for units, needle in ((1.0, "spans 413 m"), (1e-6, "spans 0.000413 m"), (-2.0, "positive number")):
+        spec["units"] = units  # mm meshes read as metres (metres long) or as microns
+        (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+        with pytest.raises(TipsegError, match="units") as err:
+            load_cad_instrument(folder)
+        assert needle in str(err.value) and "instrument.yaml" in str(err.value)
+    spec["units"] = "mm"
+    spec["parts"]["base"] = "base.dae"
+    (folder / "base.dae").write_text("<COLLADA/>")
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    with pytest.raises(TipsegError, match=r"unsupported mesh format '.dae'; supported: .stl, .obj, .ply"):
+        load_cad_instrument(folder)

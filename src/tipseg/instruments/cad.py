@@ -2,7 +2,7 @@
 
 ```yaml
 name: my_needle_driver
-units: mm                 # m | cm | mm: the meshes' units; converted to metres on load
+units: mm                 # m | cm | mm | a number of metres per mesh unit (0.0254: inches)
 parts:
   base: base.stl          # each mesh in its part frame (see tipseg.instruments.kinematics)
   wrist: wrist.ply
@@ -10,7 +10,8 @@ parts:
   # tip: {upper: jaw_upper.stl, lower: jaw_lower.stl, hub: hinge.stl}   (hub optional)
 materials: {base: shaft}  # optional, for the synthetic renderer: shaft | metal | dark
 ```
-Meshes are read with Open3D (STL, OBJ, PLY, OFF, GLTF).
+Meshes are read with Open3D (MESH_FORMATS). The instrument, all parts together, must span between
+MIN_EXTENT_M and MAX_EXTENT_M once scaled to metres: a few microns or several metres is a units mistake.
 """
 
 from __future__ import annotations
@@ -29,6 +30,11 @@ from tipseg.instruments.builtin import BUILTIN_MODELS, builtin_model
 from tipseg.instruments.model import PARTS, InstrumentModel, MeshPiece
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+#: What Open3D reads. COLLADA (.dae, the dVRK's meshes) is not among them: convert it (e.g. Blender or
+#: meshlab: File > Export as .stl/.ply) until a maintained reader is a dependency.
+MESH_FORMATS = (".stl", ".obj", ".ply", ".off", ".gltf", ".glb")
+#: A surgical instrument's parts span millimetres (jaws) to about half a metre (a shaft).
+MIN_EXTENT_M, MAX_EXTENT_M = 0.002, 2.0
 
 
 class JawPair(StrictModel):
@@ -49,7 +55,16 @@ class InstrumentSpec(StrictModel):
     """The contents of ``instrument.yaml``."""
 
     name: str
-    units: Literal["m", "cm", "mm"] = "m"
+    units: Literal["m", "cm", "mm"] | float = "m"
+
+    @property
+    def scale(self) -> float:
+        """Metres per mesh unit."""
+        if isinstance(self.units, str):
+            return UNITS[self.units]
+        if not self.units > 0:
+            raise TipsegError(f"units: {self.units} must be m, cm, mm or a positive number of metres per mesh unit")
+        return float(self.units)
     parts: PartFiles
     materials: dict[Literal["base", "wrist", "tip"], Literal["shaft", "metal", "dark"]] = Field(default_factory=dict)
 
@@ -58,6 +73,9 @@ def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
     """Read a triangle mesh, scaled to metres; a missing, unreadable or empty file raises TipsegError."""
     if not path.is_file():
         raise TipsegError("mesh file not found", path)
+    if path.suffix.lower() not in MESH_FORMATS:
+        raise TipsegError(f"unsupported mesh format {path.suffix!r}; supported: {', '.join(MESH_FORMATS)}"
+                          + (" (convert COLLADA with Blender or meshlab)" if path.suffix.lower() == ".dae" else ""), path)
     mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.triangles) == 0:
         raise TipsegError("mesh has no triangles (unreadable or empty file)", path)
@@ -70,7 +88,10 @@ def load_cad_instrument(folder: str | Path) -> InstrumentModel:
     """Load an instrument folder (``instrument.yaml`` + meshes)."""
     folder = Path(folder)
     spec = load_yaml_config(InstrumentSpec, folder / "instrument.yaml")
-    scale = UNITS[spec.units]
+    try:
+        scale = spec.scale
+    except TipsegError as err:
+        raise TipsegError(err.problem, folder / "instrument.yaml") from None
     default_material = {"base": "shaft", "wrist": "metal", "tip": "metal"}
     pieces = []
     for part in PARTS:
@@ -83,6 +104,12 @@ def load_cad_instrument(folder: str | Path) -> InstrumentModel:
                 pieces.append(MeshPiece(part, read_mesh(folder / files.hub, scale), material=material))
         else:
             pieces.append(MeshPiece(part, read_mesh(folder / files, scale), material=material))
+    points = np.concatenate([np.asarray(pc.mesh.vertices) for pc in pieces])
+    extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    if not MIN_EXTENT_M <= extent <= MAX_EXTENT_M:
+        raise TipsegError(f"the instrument spans {extent:.3g} m with units {spec.units!r}; an instrument spans "
+                          f"{MIN_EXTENT_M * 1000:g} mm to {MAX_EXTENT_M:g} m: are the units right? (units: m, cm, mm, or a "
+                          "number of metres per mesh unit)", folder / "instrument.yaml")
     return InstrumentModel(spec.name, pieces, f"CAD model from {folder}")
 
 
