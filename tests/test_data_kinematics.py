@@ -186,3 +186,33 @@ def test_interpolated_matching_against_hand_computed_poses(tmp_path):
         table.match(0.1, 0.04, mode="interpolate")  # 0.1 s from either sample: too stale for 0.04 s
     with pytest.raises(ValueError, match="mode"):
         table.match(0.1, mode="cubic")
+
+
+@pytest.mark.parametrize("static", [{"kinematics_frame": "camera"},
+                                    {"pose": {"x": 0.0, "y": 0.0, "z": 0.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "qw": 1.0}}])
+def test_a_static_camera_is_given_once_in_camera_yaml(static, tmp_path, tipseg_main):
+    import yaml
+
+    from tipseg.data import read_dataset, validate_dataset
+    from tipseg.data.example import write_example_dataset
+
+    root = tmp_path / "ex"
+    write_example_dataset(root)  # its camera rows are all the identity
+    before = read_dataset(root).procedures["cadaver_tme"].load_frame(1)
+    folder = root / "cadaver_tme"
+    csv_path = folder / "kinematics.csv"
+    rows = csv_path.read_text().splitlines()
+    csv_path.write_text("\n".join(r for r in rows if ",camera,endoscope,camera," not in r) + "\n")
+    code, out, err = tipseg_main("validate", root)
+    assert code == 2 and "no camera rows" in out + err and "camera.yaml (pose: or kinematics_frame: camera)" in out + err
+    cam = yaml.safe_load((folder / "camera.yaml").read_text())
+    (folder / "camera.yaml").write_text(yaml.safe_dump(cam | static))
+    assert validate_dataset(root).ok, validate_dataset(root).problems
+    after = read_dataset(root).procedures["cadaver_tme"].load_frame(1)
+    np.testing.assert_allclose(after.kinematics.camera.matrix, before.kinematics.camera.matrix)
+    for arm in before.kinematics.arms:
+        np.testing.assert_allclose(after.kinematics.arms[arm].parts["tip"].matrix,
+                                   before.kinematics.arms[arm].parts["tip"].matrix)
+    csv_path.write_text("\n".join(rows) + "\n")  # camera rows back as well: ambiguous
+    code, out, err = tipseg_main("validate", root)
+    assert code == 2 and "keep one of the two" in out + err

@@ -156,7 +156,8 @@ class Procedure:
         if not self.has_kinematics:
             raise DataFormatError(f"procedure {self.name} has no {KINEMATICS_CSV}: it is image-only (fine for "
                                   f"image-only methods and scoring)", self.folder / KINEMATICS_CSV)
-        return read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
+        return read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types,
+                               static_camera=read_static_camera(self.folder / CAMERA_YAML, strict()))
 
     @property
     def arms(self) -> tuple[str, ...]:
@@ -280,9 +281,10 @@ def read_camera_yaml(path: Path, log: ProblemLog):
     data = _load_yaml(path, log)
     if data is None:
         return None, None, None
-    extra = sorted(set(data) - {"left", "right", "T_left_right"})
+    extra = sorted(set(data) - {"left", "right", "T_left_right", "pose", "kinematics_frame"})
     if extra:
-        log.report(f"unknown key(s) {', '.join(map(str, extra))} (expected left, right, T_left_right)", path)
+        log.report(f"unknown key(s) {', '.join(map(str, extra))} (expected left, right, T_left_right, and for a "
+                   "static camera pose or kinematics_frame)", path)
     if "left" not in data:
         log.report("missing 'left' camera", path)
         left = None
@@ -291,6 +293,38 @@ def read_camera_yaml(path: Path, log: ProblemLog):
     right = _camera(data["right"], "right", path, log) if data.get("right") is not None else None
     T = check_rigid(data["T_left_right"], path, log) if data.get("T_left_right") is not None else None
     return left, right, T
+
+
+def read_static_camera(path: Path, log: ProblemLog) -> Pose | None:
+    """The static camera of camera.yaml, if it gives one, instead of camera rows in kinematics.csv.
+
+    ``pose: {x, y, z, qx, qy, qz, qw}`` (the left camera's pose in the world frame, kinematics.csv's
+    column names), or ``kinematics_frame: camera`` (the kinematics are already in the camera frame: the
+    identity pose). Either means kinematics.csv has no camera rows."""
+    data = _load_yaml(path, log) if path.is_file() else None
+    if not data:
+        return None
+    frame, pose = data.get("kinematics_frame"), data.get("pose")
+    if frame is not None and frame not in ("camera", "world"):
+        log.report(f"kinematics_frame: {frame!r}; expected camera (kinematics already in the camera frame) or world",
+                   path)
+        return None
+    if frame == "camera":
+        if pose is not None:
+            log.report("kinematics_frame: camera and a pose: give one (the camera frame's pose is the identity)", path)
+        return Pose.identity()
+    if pose is None:
+        return None
+    keys = ("x", "y", "z", "qx", "qy", "qz", "qw")
+    if not isinstance(pose, dict) or sorted(pose) != sorted(keys):
+        log.report(f"pose: expected a mapping with exactly {', '.join(keys)} (metres, unit quaternion x, y, z, w)", path)
+        return None
+    try:
+        vals = [float(pose[k]) for k in keys]
+        return Pose(vals[:3], vals[3:])
+    except (TypeError, ValueError, TipsegError) as err:
+        log.report(f"pose: {err}", path)
+        return None
 
 
 def _frame_path(folder: Path, dataset_root: Path, rel: str, column: str, where: str, log: ProblemLog) -> Path | None:

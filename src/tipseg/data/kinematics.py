@@ -129,6 +129,7 @@ class KinematicsTable:
     arms: dict[str, _Track] = field(default_factory=dict)  # sorted by name
     camera: _Track | None = None
     n_rows: int = 0
+    static_camera: Pose | None = None  # camera.yaml's static pose (then there are no camera rows)
 
     @property
     def arm_names(self) -> tuple[str, ...]:
@@ -196,9 +197,11 @@ class KinematicsTable:
             raise ValueError(f"mode must be 'nearest' or 'interpolate', not {mode!r}")
         where = where or f"{self.path} (t={timestamp_s:g} s)"
         t = float(timestamp_s)
-        if self.camera is None or not len(self.camera.timestamps):
+        if self.static_camera is not None:
+            camera = self.static_camera
+        elif self.camera is None or not len(self.camera.timestamps):
             raise DataFormatError(f"{self.path} has no camera rows (arm={CAMERA_ARM})", where)
-        if mode == "nearest":
+        elif mode == "nearest":
             c = self._nearest(self.camera, t, tolerance_s, "camera", where)
             camera = self.camera.pose(CAMERA_PART, c)
         else:
@@ -228,7 +231,7 @@ def _parse_float(text: str) -> float | None:
 
 
 def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = None,
-                    log: ProblemLog | None = None) -> KinematicsTable:
+                    log: ProblemLog | None = None, static_camera: Pose | None = None) -> KinematicsTable:
     """Parse and check a kinematics.csv.
 
     ``instrument_types``: the dataset's instrument keys (rows naming another type are problems).
@@ -237,7 +240,7 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
     """
     path = Path(path)
     log = strict() if log is None else log
-    table = KinematicsTable(path=path)
+    table = KinematicsTable(path=path, static_camera=static_camera)
     known = None if instrument_types is None else set(instrument_types)
     try:
         fh = path.open(newline="")
@@ -365,9 +368,12 @@ def _build_tracks(table: KinematicsTable, sets: dict[str, list], tainted: set, l
             table.camera = track
         else:
             table.arms[arm] = track
-    if table.camera is None:
-        log.report(f"no camera rows (arm={CAMERA_ARM}, part={CAMERA_PART}, instrument_type={CAMERA_INSTRUMENT})",
-                  table.path)
+    if table.camera is None and table.static_camera is None:
+        log.report(f"no camera rows (arm={CAMERA_ARM}, part={CAMERA_PART}, instrument_type={CAMERA_INSTRUMENT}); "
+                   "for a static camera give its pose once in camera.yaml (pose: or kinematics_frame: camera)",
+                   table.path)
+    elif table.camera is not None and table.static_camera is not None:
+        log.report("camera rows here and a static camera pose in camera.yaml: keep one of the two", table.path)
 
 
 def _fmt(v: float) -> str:

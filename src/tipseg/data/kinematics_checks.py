@@ -55,7 +55,7 @@ def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: 
     """Report the mistakes of the module docstring in ``table`` (seen by ``camera``) to ``log``."""
     from tipseg.instruments.kinematics import JAW_RANGE, WRIST_LINK_A
 
-    if table.camera is None or not table.arms:
+    if (table.camera is None and table.static_camera is None) or not table.arms:
         return
     cam = table.camera
     in_view = {}
@@ -66,9 +66,13 @@ def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: 
         def where(k: int, lines=lines) -> str:
             return at_line(table.path, int(lines[k]))
 
-        c = _nearest(cam.timestamps, tr.timestamps)
-        world_to_cam = Rotation.from_quat(cam.quaternions["camera"][c]).inv()
-        tip_cam = world_to_cam.apply(tr.positions["tip"] - cam.positions["camera"][c])
+        if cam is not None:
+            c = _nearest(cam.timestamps, tr.timestamps)
+            cam_q, cam_p = cam.quaternions["camera"][c], cam.positions["camera"][c]
+        else:  # a static camera (camera.yaml)
+            cam_q, cam_p = table.static_camera.quaternion[None], table.static_camera.position[None]
+        world_to_cam = Rotation.from_quat(cam_q).inv()
+        tip_cam = world_to_cam.apply(tr.positions["tip"] - cam_p)
         dist = np.linalg.norm(tip_cam, axis=1)
         if np.median(dist) > MAX_CAMERA_DISTANCE_M:
             log.report(f"arm {arm}: its tip is a median {np.median(dist):.4g} m from the camera; kinematics.csv "

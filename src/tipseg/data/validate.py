@@ -104,7 +104,10 @@ def _spec_of(proc: Procedure, instrument_type: str) -> str:
 
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> ProcedureSummary:
     # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
-    kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log) \
+    from tipseg.data.format import read_static_camera
+
+    kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log,
+                                           read_static_camera(proc.folder / "camera.yaml", log)) \
         if proc.has_kinematics else KinematicsTable(proc.folder / "kinematics.csv")
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
     if proc.has_kinematics:
@@ -119,7 +122,7 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> Pr
     size = None if cam is None else (cam.width, cam.height)
     rsize = None if rcam is None else (rcam.width, rcam.height)
     n_arms = len(kin.arm_names)
-    can_match = kin.camera is not None
+    can_match = kin.camera is not None or kin.static_camera is not None
     labelled = 0
     for rec in track(proc.frames, f"validate {proc.name}"):
         where = f"{proc.folder / 'frames.csv'}:{rec.line} (frame {rec.frame_id})"
