@@ -85,6 +85,17 @@ def test_tip_pixels_go_to_the_arm_whose_render_is_nearest():
     out = tip_per_arm(labels, arm_ids, ("psm1", "psm2"))
     assert out["psm1"] == {"tip_pixels": 4, "tip_centroid": [1.5, 2.5], "tip_bbox": [1, 2, 2, 3]}
     assert out["psm2"]["tip_pixels"] == 8 and out["psm2"]["tip_bbox"] == [15, 5, 18, 6]
+    assert "unassigned" not in out
+    far = np.zeros((100, 200), np.uint8)
+    far[90:95, 190:195] = 3  # 25 px of tip far (> 0.1 x diagonal = 22 px) from the only rendered arm
+    far[2:4, 5:7] = 3
+    ids = np.full((100, 200), -1, np.int16)
+    ids[0:2, 0:10] = 0
+    out = tip_per_arm(far, ids, ("psm1",))
+    assert out["psm1"]["tip_pixels"] == 4 and out["unassigned"]["tip_pixels"] == 25
+    assert out["unassigned"]["tip_bbox"] == [190, 90, 194, 94]
+    nothing_rendered = tip_per_arm(far, np.full((100, 200), -1, np.int16), ("psm1",))
+    assert nothing_rendered["unassigned"]["tip_pixels"] == 29 and nothing_rendered["psm1"]["tip_pixels"] == 0
 
 
 def test_predict_writes_labels_overlays_and_json_lines_and_resumes(ckpt, tiny_dataset, tmp_path, tipseg_main):

@@ -568,6 +568,9 @@ def predict_cmd(
                          compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True))
     n_problems = len(res["problems"])
     extra = f", {n_problems} frame(s) skipped with a warning" if n_problems else ""
+    if res["unassigned_frames"]:
+        typer.echo(f"warning: {len(res['unassigned_frames'])} frame(s) show predicted tip pixels far from every arm "
+                   "in the kinematics (an instrument in view that the kinematics miss?)", err=True)
     typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there{extra})")
 
 

@@ -24,6 +24,8 @@ from tipseg.errors import TipsegError
 from tipseg.progress import track
 
 ENDOVIS_VALUES = np.array([0, 10, 20, 30], np.uint8)
+#: Warn about a frame whose unassigned tip pixels cover this share of it (150 px at 640x480).
+UNASSIGNED_MIN_SHARE = 0.0005
 
 
 def _atomic_png(path: Path, img: np.ndarray, ext: str = ".png") -> None:
@@ -126,6 +128,7 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     done = _done_frames(jsonl)
     written = skipped = 0
     problems: list[str] = []
+    unassigned: list[str] = []  # frames with a predicted tip far from every arm in the kinematics
     kept: list[tuple[Path, float]] = []
     with jsonl.open("a") as log:
         for frame_id, t, image, problem in track(src.frames, f"predicting {src.name}", total=src.count, enabled=progress):
@@ -160,6 +163,12 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
             _atomic_png(label_png, labels)
             _atomic_png(overlay_jpg, overlay(image, pred.labels, pred.render)[..., ::-1], ".jpg")
             arms = tip_per_arm(pred.labels, pred.render_arm_ids, src.arms if seg.uses_kinematics else ())
+            stray = arms.get("unassigned", {}).get("tip_pixels", 0)
+            if stray >= UNASSIGNED_MIN_SHARE * image.shape[0] * image.shape[1]:
+                unassigned.append(frame_id)
+                if warn and len(unassigned) == 1:
+                    warn(f"frame {frame_id}: {stray} predicted tip pixels far from every arm in the kinematics: an "
+                         "instrument in view that the kinematics miss? ('unassigned' in predictions.jsonl)")
             log.write(json.dumps({"frame": frame_id, "timestamp_s": t, "arms": arms, "latency_ms": pred.timings_ms}) + "\n")
             log.flush()
             written += 1
@@ -167,7 +176,7 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     kept = [(p, t) for p, t in kept if p.is_file()]
     video = write_video([p for p, _ in kept], [t for _, t in kept], out / "overlay.mp4")
     return {"out": str(out), "frames": src.count, "written": written, "skipped": skipped, "problems": problems,
-            "video": str(video) if video else None}
+            "video": str(video) if video else None, "unassigned_frames": unassigned}
 
 
 def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours", match: str = "nearest",

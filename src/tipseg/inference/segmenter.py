@@ -300,26 +300,38 @@ def _instruments(spec) -> dict:
     return {t: (load_instrument(m) if isinstance(m, str) else m) for t, m in dict(spec).items()}
 
 
+#: A predicted tip farther than this share of the image diagonal from every rendered arm is nobody's: 0.1 is
+#: 80 px at 640x480, over 3x the median tip offset that the synthetic kinematics errors cause (25 px).
+UNASSIGNED_DISTANCE = 0.1
+
+
 def tip_per_arm(labels: np.ndarray, arm_ids: np.ndarray | None, arms: tuple[str, ...]) -> dict:
     """Per arm: tip pixel count, centroid (x, y) and bounding box (x0, y0, x1, y1) of the predicted tip.
 
     A predicted tip pixel belongs to the arm whose rendered instrument pixel is nearest (the prediction has
-    no instances; R's arm ids do). Without R all tip pixels go to ``"all"``."""
+    no instances; R's arm ids do). Tip pixels farther than UNASSIGNED_DISTANCE x the image diagonal (at least
+    10 px) from
+    every rendered arm (or any tip pixel when nothing rendered) go to ``"unassigned"``: an instrument in
+    view that the kinematics miss. Without kinematics (``arms`` empty) all tip pixels go to ``"all"``."""
     from scipy import ndimage
 
     tip = labels == 3
-    if arm_ids is None or not (arm_ids >= 0).any():
+    if not arms:
         owner = np.where(tip, 0, -1)
-        names = ("all",)
+        names: tuple[str, ...] = ("all",)
     else:
-        _, (iy, ix) = ndimage.distance_transform_edt(arm_ids < 0, return_indices=True)
-        owner = np.where(tip, arm_ids[iy, ix], -1)
-        names = arms
+        names = (*arms, "unassigned")
+        owner = np.where(tip, len(arms), -1)
+        if arm_ids is not None and (arm_ids >= 0).any():
+            dist, (iy, ix) = ndimage.distance_transform_edt(arm_ids < 0, return_indices=True)
+            near = tip & (dist <= max(UNASSIGNED_DISTANCE * float(np.hypot(*labels.shape)), 10.0))
+            owner[near] = arm_ids[iy, ix][near]
     out = {}
     for k, name in enumerate(names):
         ys, xs = np.nonzero(owner == k)
         if len(xs) == 0:
-            out[name] = {"tip_pixels": 0, "tip_centroid": None, "tip_bbox": None}
+            if name != "unassigned":
+                out[name] = {"tip_pixels": 0, "tip_centroid": None, "tip_bbox": None}
             continue
         out[name] = {"tip_pixels": len(xs), "tip_centroid": [round(float(xs.mean()), 1), round(float(ys.mean()), 1)],
                      "tip_bbox": [int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())]}
