@@ -91,6 +91,23 @@ def main() -> None:
 # ---------------------------------------------------------------------------------------------------
 
 
+@import_app.command("dvrk")
+def import_dvrk_cmd(
+    session: str = typer.Argument(..., help="A session YAML: frames, camera, and per arm its joint log and RCM."),
+    out: str = typer.Option(..., "--out", help="The dataset folder to write."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out."),
+):
+    """dVRK joint logs (rostopic echo -p of measured_js, or plain CSV) -> part poses by our forward kinematics.
+
+    Example: tipseg import dvrk session.yaml --out data/knot_tying
+    """
+    from tipseg.data.importers import import_dvrk
+
+    res = import_dvrk(session, out, overwrite=overwrite)
+    typer.echo(f"wrote {out}: procedure {res['procedure']}, {res['frames']} frames, arms {', '.join(res['arms'])}, "
+               f"{res['row_sets']} joint samples; check it with: tipseg validate {out}")
+
+
 @import_app.command("endovis")
 def import_endovis_cmd(
     src: str = typer.Argument(..., help="An EndoVis 2017-style release (instrument_dataset_N/ folders) or one of them."),

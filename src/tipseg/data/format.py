@@ -487,9 +487,12 @@ class ProcedureWriter:
     """
 
     def __init__(self, folder: str | Path, camera_left: PinholeCamera, camera_right: PinholeCamera | None = None,
-                 T_left_right: Pose | np.ndarray | None = None, *, instrument_types=None, image_only: bool = False):
+                 T_left_right: Pose | np.ndarray | None = None, *, instrument_types=None, image_only: bool = False,
+                 kinematics_in_camera_frame: bool = False):
         self.folder = Path(folder)
         self.image_only = image_only  #: no kinematics.csv (images and labels only)
+        #: the kinematics rows are in the camera frame: camera.yaml says so and there are no camera rows
+        self.kinematics_in_camera_frame = kinematics_in_camera_frame
         if self.folder.exists() and any(self.folder.iterdir()):
             raise TipsegError("procedure folder already exists and is not empty", self.folder)
         if not isinstance(camera_left, PinholeCamera) or (camera_right is not None and
@@ -604,17 +607,20 @@ class ProcedureWriter:
             cam["right"] = self.camera_right.to_dict()
         if self.T_left_right is not None:
             cam["T_left_right"] = [[float(v) for v in r] for r in self.T_left_right]
+        if self.kinematics_in_camera_frame:
+            cam["kinematics_frame"] = "camera"
         (self.folder / CAMERA_YAML).write_text(yaml.safe_dump(cam, sort_keys=False, default_flow_style=None))
         with_mask = any(f[5] for f in self._frames)
         with (self.folder / FRAMES_CSV).open("w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")
             w.writerow(list(FRAME_COLUMNS) + (["mask"] if with_mask else []))
             for fid, t, *paths in self._frames:
-                w.writerow([fid, repr(t), *(paths if with_mask else paths[:4])])
+                w.writerow([fid, repr(t), *(paths if with_mask else paths[:3])])
         if not self.image_only:
             write_kinematics(self.folder / KINEMATICS_CSV, self._rows)
             # the written files must read back (catches e.g. an incomplete row set) before marking complete
-            read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types)
+            read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types,
+                            static_camera=Pose.identity() if self.kinematics_in_camera_frame else None)
         (self.folder / COMPLETE_MARKER).write_text("")
         self.closed = True
 
@@ -670,12 +676,13 @@ class DatasetWriter:
         return self.path / name
 
     def procedure(self, name: str, camera_left: PinholeCamera, camera_right: PinholeCamera | None = None,
-                  T_left_right: Pose | np.ndarray | None = None, image_only: bool = False) -> ProcedureWriter:
+                  T_left_right: Pose | np.ndarray | None = None, image_only: bool = False,
+                  kinematics_in_camera_frame: bool = False) -> ProcedureWriter:
         folder = self.procedure_folder(name)
         if name in self._writers:
             raise TipsegError(f"procedure {name!r} is written twice", self.root)
         pw = ProcedureWriter(folder, camera_left, camera_right, T_left_right, instrument_types=self.instruments,
-                             image_only=image_only)
+                             image_only=image_only, kinematics_in_camera_frame=kinematics_in_camera_frame)
         self._writers[name] = pw
         return pw
 
@@ -706,7 +713,7 @@ class DatasetWriter:
             raise TipsegError("no procedures were written", self.root)
         for n in names:  # every procedure must read back
             proc = read_procedure(n, self.path / n, self.path, tuple(self.instruments))
-            if proc.has_kinematics:
+            if proc.has_kinematics:  # (its camera.yaml's static camera included)
                 proc.kinematics  # noqa: B018
             (self.path / n / COMPLETE_MARKER).unlink()
         doc = {"procedures": names, "instruments": self.instruments}
