@@ -104,3 +104,35 @@ def test_dvrk_bad_session_is_one_line(tmp_path, tipseg_main):
     code, _, err = tipseg_main("import", "dvrk", tmp_path / "bad.yaml", "--out", tmp_path / "ds")
     lines = [x for x in err.strip().splitlines() if x.startswith("error:")]
     assert code == 2 and len(lines) == 1 and "missing field(s) camera" in lines[0], err
+
+
+def test_jigsaws_tool_tip_log_is_inverted_to_the_chain(tmp_path, tipseg_main):
+    """A JIGSAWS-layout log (76 numbers per row, slave left = columns 39-57) of known joints comes back as
+    those joints, with the 10.2 mm tool-tip-to-hinge offset handled."""
+    rcm = _session(tmp_path)
+    rows = []
+    for k in range(12):
+        tip = forward_kinematics(PSMJoints(*_joints(k)), rcm)["tip"]
+        R = tip.rotation.as_matrix()
+        p = tip.position + 0.0102 * R[:, 2]  # the tool tip, beyond the hinge along the jaws
+        block = [*p, *R.reshape(-1), 0, 0, 0, 0, 0, 0, 0.4 + 0.1 * np.sin(k)]
+        rows.append(" ".join(f"{v:.9f}" for v in [0.0] * 38 + block + [0.0] * 19))
+    (tmp_path / "kt.txt").write_text("\n".join(rows) + "\n")
+    doc = yaml.safe_load((tmp_path / "session.yaml").read_text())
+    arm = doc["arms"]["psm1"]
+    for key in ("joints", "jaw"):
+        del arm[key]
+    arm |= {"cartesian": "kt.txt", "block": "slave_left", "rate_hz": 10.0, "start": T0}
+    (tmp_path / "jig.yaml").write_text(yaml.safe_dump(doc))
+    code, _, err = tipseg_main("import", "jigsaws", tmp_path / "jig.yaml", "--out", tmp_path / "ds")
+    assert code == 0, err
+    assert "inverse kinematics residual at most" in err
+    assert validate_dataset(tmp_path / "ds").ok
+    got = read_dataset(tmp_path / "ds").procedures["knot_tying_1"].load_frame(1).kinematics.arms["psm1"]
+    want = forward_kinematics(PSMJoints(*_joints(2)), rcm)
+    for part in ("base", "wrist", "tip"):
+        np.testing.assert_allclose(got.parts[part].position, want[part].position, atol=2e-6)
+    assert got.jaw == pytest.approx(0.4 + 0.1 * np.sin(2), abs=1e-6)
+    (tmp_path / "kt.txt").write_text(rows[0][: len(rows[0]) // 2] + "\n")
+    code, _, err = tipseg_main("import", "jigsaws", tmp_path / "jig.yaml", "--out", tmp_path / "ds2")
+    assert code == 2 and "a JIGSAWS kinematics row has 76" in err and "kt.txt:1" in err

@@ -104,8 +104,23 @@ def import_dvrk_cmd(
     from tipseg.data.importers import import_dvrk
 
     res = import_dvrk(session, out, overwrite=overwrite)
+    for arm, r in res["ik_residual"].items():
+        typer.echo(f"{arm}: inverse kinematics residual at most {r['mm_max']} mm, {r['deg_max']} degrees", err=True)
     typer.echo(f"wrote {out}: procedure {res['procedure']}, {res['frames']} frames, arms {', '.join(res['arms'])}, "
                f"{res['row_sets']} joint samples; check it with: tipseg validate {out}")
+
+
+@import_app.command("jigsaws")
+def import_jigsaws_cmd(
+    session: str = typer.Argument(..., help="A session YAML whose arms give cartesian: <JIGSAWS kinematics .txt>."),
+    out: str = typer.Option(..., "--out", help="The dataset folder to write."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out."),
+):
+    """JIGSAWS-style Cartesian tool-tip logs -> joints by inverse kinematics from the RCM -> part poses.
+
+    Example: tipseg import jigsaws knot_tying_B001.yaml --out data/jigsaws_kt
+    """
+    import_dvrk_cmd(session, out, overwrite)
 
 
 @import_app.command("endovis")

@@ -11,6 +11,8 @@ remote centre of motion (RCM) is in the camera frame (the hand-eye calibration):
       psm1:
         instrument: large_needle_driver           # a built-in, or instruments/<type> beside the session
         joints: PSM1_measured_js.csv              # rostopic echo -p /PSM1/measured_js > PSM1_measured_js.csv
+        # or a Cartesian tool-tip log (JIGSAWS, tipseg.data.importers.cartesian) instead of joints:
+        # cartesian: Knot_Tying_B001.txt, block: slave_left, rotation_order: row, tooltip_offset_m: 0.0102
         jaw: PSM1_jaw_measured_js.csv             # optional: rostopic echo -p /PSM1/jaw/measured_js
         rcm: {x: 0.0, y: 0.0, z: 0.0, qx: 0.0, qy: 0.0, qz: 0.0, qw: 1.0}   # z = the shaft at zero yaw/pitch
 
@@ -164,10 +166,22 @@ def import_dvrk(session_file: str | Path, out: str | Path, overwrite: bool = Fal
     if not images:
         raise TipsegError("no .png/.jpg frames here", folder)
     frame_t = _frame_times(s, images, base)
-    specs, logs = {}, {}
+    specs, logs, residuals = {}, {}, {}
     for arm, a in (s["arms"] or {}).items():
         inst = str(a.get("instrument", ""))
         specs[inst] = f"builtin:{inst}" if inst in BUILTIN_MODELS else f"instruments/{inst}"
+        if "cartesian" in a:  # a JIGSAWS-style tool-tip log: joints by inverse kinematics
+            from tipseg.data.importers.cartesian import TOOLTIP_OFFSET_M, joints_from_tool_tip, read_jigsaws
+
+            path = base / a["cartesian"]
+            pos, rot, grip = read_jigsaws(path, a.get("block", "slave_left"), a.get("rotation_order", "row"))
+            rcm = _pose(a.get("rcm"), f"{session_file} (arms.{arm}.rcm)")
+            q, res = joints_from_tool_tip(pos, rot, rcm, float(a.get("tooltip_offset_m", TOOLTIP_OFFSET_M)), str(path))
+            rate = float(a.get("rate_hz", 30.0))
+            log = JointLog(float(a.get("start", 0.0)) + np.arange(len(q)) / rate, q, None, path)
+            residuals[arm] = {"mm_max": round(float(res[:, 0].max()), 4), "deg_max": round(float(res[:, 1].max()), 4)}
+            logs[arm] = (inst, log, grip, rcm)
+            continue
         log = read_joint_log(base / a["joints"])
         jaw = log.jaw
         if a.get("jaw"):
@@ -201,4 +215,4 @@ def import_dvrk(session_file: str | Path, out: str | Path, overwrite: bool = Fal
                 raise DataFormatError("cannot read this image", path)
             pw.add_frame(k, float(frame_t[k]), cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     return {"procedure": s["procedure"], "frames": len(images), "arms": list(logs), "row_sets": n_rows,
-            "clock_offset_s": float(shift)}
+            "clock_offset_s": float(shift), "ik_residual": residuals}
