@@ -1,4 +1,5 @@
 import numpy as np
+import open3d as o3d
 import pytest
 import yaml
 
@@ -119,3 +120,25 @@ def test_cad_units_as_a_number_and_the_size_check(tmp_path):
     (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
     with pytest.raises(TipsegError, match=r"unsupported mesh format '.dae'; supported: .stl, .obj, .ply"):
         load_cad_instrument(folder)
+
+
+def test_a_piece_labelled_wrist_but_posed_by_the_base_frame(tmp_path):
+    """The dVRK roll link carries the proximal clevis (posed by base) that EndoVis labels wrist."""
+    from tipseg.instruments.model import MeshPiece
+
+    folder = write_cad_instrument(builtin_model("cadiere_forceps"), tmp_path / "cad", units="mm")
+    clevis = o3d.geometry.TriangleMesh.create_box(0.004, 0.004, 0.004).translate((-0.002, -0.002, -0.006))
+    o3d.io.write_triangle_mesh(str(folder / "clevis.ply"), clevis.scale(1000.0, center=np.zeros(3)))
+    spec = yaml.safe_load((folder / "instrument.yaml").read_text())
+    spec["parts"]["wrist"] = [spec["parts"]["wrist"], {"file": "clevis.ply", "frame": "base"}]
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    model = load_cad_instrument(folder)
+    piece = next(pc for pc in model.pieces if pc.frame == "base")
+    assert piece.part == "wrist"
+    poses = forward_kinematics(PSMJoints(wrist_pitch=0.8))
+    T = next(T for pc, _, _, T in model.piece_transforms(poses, 0.3) if pc is piece)
+    np.testing.assert_allclose(T, poses["base"].matrix)  # moves with the base, not with the wrist's pitch
+    again = load_cad_instrument(write_cad_instrument(model, tmp_path / "again"))
+    assert [(pc.part, pc.frame) for pc in again.pieces].count(("wrist", "base")) == 1
+    with pytest.raises(ValueError, match="unknown frame"):
+        MeshPiece("wrist", clevis, frame="elbow")

@@ -5,7 +5,7 @@ name: my_needle_driver
 units: mm                 # m | cm | mm | a number of metres per mesh unit (0.0254: inches)
 parts:
   base: base.stl          # each mesh in its part frame (see tipseg.instruments.kinematics)
-  wrist: wrist.ply
+  wrist: wrist.ply        # or a list; {file: clevis.stl, frame: base} = labelled wrist, posed by base
   tip: tip.obj            # a rigid tip, or a hinged jaw pair:
   # tip: {upper: jaw_upper.stl, lower: jaw_lower.stl, hub: hinge.stl}   (hub optional)
 materials: {base: shaft}  # optional, for the synthetic renderer: shaft | metal | dark
@@ -45,9 +45,16 @@ class JawPair(StrictModel):
     hub: str | None = None
 
 
+class PosedFile(StrictModel):
+    """A mesh labelled as one part but posed by another part's frame (``frame``)."""
+
+    file: str
+    frame: Literal["base", "wrist", "tip"]
+
+
 class PartFiles(StrictModel):
-    base: str
-    wrist: str
+    base: str | list[str | PosedFile]
+    wrist: str | list[str | PosedFile]
     tip: str | JawPair
 
 
@@ -103,7 +110,12 @@ def load_cad_instrument(folder: str | Path) -> InstrumentModel:
             if files.hub:
                 pieces.append(MeshPiece(part, read_mesh(folder / files.hub, scale), material=material))
         else:
-            pieces.append(MeshPiece(part, read_mesh(folder / files, scale), material=material))
+            for item in files if isinstance(files, list) else [files]:
+                if isinstance(item, PosedFile):  # e.g. the clevis on the roll link: labelled wrist, posed by base
+                    pieces.append(MeshPiece(part, read_mesh(folder / item.file, scale), material=material,
+                                            frame=item.frame))
+                else:
+                    pieces.append(MeshPiece(part, read_mesh(folder / item, scale), material=material))
     points = np.concatenate([np.asarray(pc.mesh.vertices) for pc in pieces])
     extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     if not MIN_EXTENT_M <= extent <= MAX_EXTENT_M:
@@ -120,14 +132,19 @@ def write_cad_instrument(model: InstrumentModel, folder: str | Path, units: str 
     scale = 1.0 / UNITS[units]
     parts: dict = {}
     for part in PARTS:
-        groups = {key: [pc.mesh for pc in model.pieces if pc.part == part and pc.hinge == h]
-                  for key, h in (("", 0), ("_upper", 1), ("_lower", -1))}
+        own = [pc for pc in model.pieces if pc.part == part and pc.frame in (None, part)]
+        groups = {key: [pc.mesh for pc in own if pc.hinge == h] for key, h in (("", 0), ("_upper", 1), ("_lower", -1))}
         names = {key: _write_merged(folder / f"{part}{key}.ply", meshes, scale)
                  for key, meshes in groups.items() if meshes}
         if "_upper" in names:
             parts[part] = {"upper": names["_upper"], "lower": names["_lower"]} | ({"hub": names[""]} if "" in names else {})
         else:
             parts[part] = names[""]
+        posed = [pc for pc in model.pieces if pc.part == part and pc.frame not in (None, part)]
+        if posed and part != "tip":
+            parts[part] = [parts[part]] + [
+                {"file": _write_merged(folder / f"{part}_on_{pc.frame}_{i}.ply", [pc.mesh], scale), "frame": pc.frame}
+                for i, pc in enumerate(posed)]
     materials = {pc.part: pc.material for pc in model.pieces}
     doc = {"name": model.name, "units": units, "parts": parts, "materials": materials}
     (folder / "instrument.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))

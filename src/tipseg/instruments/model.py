@@ -31,10 +31,17 @@ class MeshPiece:
     mesh: o3d.geometry.TriangleMesh
     hinge: int = 0  # +1 upper jaw, -1 lower jaw, 0 rigid with the part frame
     material: str = "metal"
+    #: the part frame that poses this piece, when it is not its label's: the dVRK roll link carries the
+    #: proximal clevis (posed by base) that EndoVis labels wrist
+    frame: str | None = None
 
     def __post_init__(self):
         if self.part not in PARTS:
             raise ValueError(f"unknown part {self.part!r}")
+        if self.frame is not None and self.frame not in PARTS:
+            raise ValueError(f"unknown frame {self.frame!r}; choose one of {PARTS}")
+        if self.hinge and self.frame not in (None, "tip"):
+            raise ValueError("a hinged jaw is posed by the tip frame")
         if self.hinge and self.part != "tip":
             raise ValueError("only tip pieces can be hinged")
         if self.material not in MATERIALS:
@@ -83,7 +90,8 @@ class InstrumentModel:
                          ) -> list[tuple[MeshPiece, np.ndarray, np.ndarray, np.ndarray]]:
         """``(piece, local vertices, triangles, T_world,piece (4x4))`` for every piece."""
         part_matrix = {part: pose.matrix for part, pose in part_poses.items()}
-        return [(pc, v, f, part_matrix[pc.part] @ pc.local_transform(jaw) if pc.hinge else part_matrix[pc.part])
+        return [(pc, v, f, part_matrix[pc.frame or pc.part] @ pc.local_transform(jaw) if pc.hinge
+                 else part_matrix[pc.frame or pc.part])
                 for pc, v, f in self.piece_arrays(decimation)]
 
     def convex_pieces(self, decimation: float = 1.0) -> list[bool]:
