@@ -142,3 +142,30 @@ def test_a_piece_labelled_wrist_but_posed_by_the_base_frame(tmp_path):
     assert [(pc.part, pc.frame) for pc in again.pieces].count(("wrist", "base")) == 1
     with pytest.raises(ValueError, match="unknown frame"):
         MeshPiece("wrist", clevis, frame="elbow")
+
+
+def test_unfaithful_decimation_of_user_cad_is_lowered_and_said(tmp_path):
+    """A triangle soup (every triangle's corners apart, as STL stores them) falls apart under quadric
+    decimation; the check lowers the rate for that piece and says so. Read through load_cad_instrument the
+    same mesh is merged first and keeps its rate."""
+    from tipseg.instruments.model import DECIMATION_TOLERANCE, InstrumentModel, MeshPiece, decimation_fidelity
+
+    torus = o3d.geometry.TriangleMesh.create_torus(0.01, 0.003, 40, 20)
+    v, f = np.asarray(torus.vertices), np.asarray(torus.triangles)
+    soup = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[f].reshape(-1, 3)),
+                                     o3d.utility.Vector3iVector(np.arange(3 * len(f)).reshape(-1, 3)))
+    assert decimation_fidelity(soup, 10) < 0.5 < decimation_fidelity(torus, 10)
+    box = o3d.geometry.TriangleMesh.create_box(0.004, 0.004, 0.004)
+    model = InstrumentModel("soup", [MeshPiece("base", soup), MeshPiece("wrist", box), MeshPiece("tip", box)],
+                            check_decimation=True)
+    with pytest.warns(UserWarning, match="decimation 10 is not faithful"):
+        arrays = model.piece_arrays(10.0)
+    assert len(model.decimation_notes) == 1 and "piece 0 (base)" in model.decimation_notes[0]
+    used = float(model.decimation_notes[0].rsplit("using ", 1)[1])
+    assert used < 10 and (used == 1.0 or decimation_fidelity(soup, used) >= DECIMATION_TOLERANCE)
+    assert len(arrays[0][2]) > len(f) / 10  # more triangles kept than rate 10 would keep
+    o3d.io.write_triangle_mesh(str(tmp_path / "soup.stl"), soup.compute_triangle_normals())
+    from tipseg.instruments.cad import read_mesh
+
+    merged = read_mesh(tmp_path / "soup.stl", 1.0)
+    assert len(merged.vertices) < len(soup.vertices) and decimation_fidelity(merged, 10) > 0.5

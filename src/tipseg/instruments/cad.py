@@ -86,6 +86,7 @@ def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
     mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.triangles) == 0:
         raise TipsegError("mesh has no triangles (unreadable or empty file)", path)
+    mesh.remove_duplicated_vertices()  # STL stores each triangle's corners apart: decimation needs them joined
     mesh.scale(scale, center=np.zeros(3))
     mesh.compute_vertex_normals()
     return mesh
@@ -122,7 +123,7 @@ def load_cad_instrument(folder: str | Path) -> InstrumentModel:
         raise TipsegError(f"the instrument spans {extent:.3g} m with units {spec.units!r}; an instrument spans "
                           f"{MIN_EXTENT_M * 1000:g} mm to {MAX_EXTENT_M:g} m: are the units right? (units: m, cm, mm, or a "
                           "number of metres per mesh unit)", folder / "instrument.yaml")
-    return InstrumentModel(spec.name, pieces, f"CAD model from {folder}")
+    return InstrumentModel(spec.name, pieces, f"CAD model from {folder}", check_decimation=True)
 
 
 def write_cad_instrument(model: InstrumentModel, folder: str | Path, units: str = "mm") -> Path:

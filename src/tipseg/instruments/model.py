@@ -62,6 +62,11 @@ class InstrumentModel:
     name: str
     pieces: list[MeshPiece]
     description: str = ""
+    #: check each piece's decimation against the full mesh and lower it where it is not faithful (user CAD;
+    #: the built-in pieces are convex, and exact under decimation by construction)
+    check_decimation: bool = False
+    #: what the check decided, one line per lowered piece (also sent to ``warnings``)
+    decimation_notes: list[str] = field(default_factory=list)
     _arrays: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
@@ -70,6 +75,26 @@ class InstrumentModel:
             raise ValueError(f"instrument {self.name!r} has no mesh for part(s) {missing}")
 
     # meshes ------------------------------------------------------------------------------------------
+    def _faithful_rate(self, k: int, pc: MeshPiece, rate: float) -> float:
+        """The largest of rate, rate/2, ..., 1 whose decimated silhouettes keep DECIMATION_TOLERANCE IoU."""
+        tried = []
+        r = rate
+        while r > 1.0:
+            iou = decimation_fidelity(pc.mesh, r)
+            tried.append(f"{r:g}: {iou:.3f}")
+            if iou >= DECIMATION_TOLERANCE:
+                break
+            r = max(1.0, r / 2) if r / 2 >= 1.5 else 1.0
+        if r != rate:
+            import warnings
+
+            note = (f"instrument {self.name}, piece {k} ({pc.part}): decimation {rate:g} is not faithful (worst-view "
+                    f"silhouette IoU {', '.join(tried)} against the full mesh, tolerance {DECIMATION_TOLERANCE}); "
+                    f"using {r:g}")
+            self.decimation_notes.append(note)
+            warnings.warn(note, stacklevel=2)
+        return r
+
     def piece_arrays(self, decimation: float = 1.0) -> list[tuple[MeshPiece, np.ndarray, np.ndarray]]:
         """``(piece, vertices (N,3) float64, triangles (M,3) int32)`` per piece, decimated ``1/decimation``.
 
@@ -78,8 +103,9 @@ class InstrumentModel:
         key = round(float(decimation), 6)
         if key not in self._arrays:
             out = []
-            for pc in self.pieces:
-                mesh = decimate(pc.mesh, key)
+            for k, pc in enumerate(self.pieces):
+                rate = self._faithful_rate(k, pc, key) if self.check_decimation else key
+                mesh = decimate(pc.mesh, rate)
                 if mesh is not pc.mesh and is_convex(np.asarray(pc.mesh.vertices), np.asarray(pc.mesh.triangles)):
                     mesh = mesh.compute_convex_hull()[0]  # keep convex pieces convex (the renderer relies on it)
                 out.append((pc, np.asarray(mesh.vertices).copy(), np.asarray(mesh.triangles).copy()))
@@ -175,3 +201,39 @@ def decimate(mesh: o3d.geometry.TriangleMesh, rate: float, min_triangles: int = 
     out = mesh.simplify_quadric_decimation(target_number_of_triangles=target)
     out.remove_unreferenced_vertices()
     return out
+
+
+#: The worst-view silhouette IoU a decimated piece must keep against its full mesh (user CAD). 0.9: the
+#: jaws are a few pixels wide in a frame, so a piece that loses more than a tenth of its silhouette visibly
+#: changes R; the built-in pieces keep 1.0.
+DECIMATION_TOLERANCE = 0.9
+
+
+def decimation_fidelity(mesh: o3d.geometry.TriangleMesh, rate: float, size: int = 160) -> float:
+    """Worst IoU over six orthographic views between the silhouettes of ``mesh`` and of ``decimate(mesh, rate)``."""
+    def silhouettes(m):
+        v = np.asarray(m.vertices)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(np.asarray(m.triangles).astype(np.uint32)))
+        out = []
+        for d in _VIEWS:
+            up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            x = np.cross(up, d)
+            x /= np.linalg.norm(x)
+            y = np.cross(d, x)
+            g = np.linspace(-1.1 * radius, 1.1 * radius, size)
+            X, Y = np.meshgrid(g, g)
+            o = centre - 3 * radius * d + X.reshape(-1, 1) * x + Y.reshape(-1, 1) * y
+            rays = np.concatenate([o, np.repeat(d[None], len(o), 0)], axis=1).astype(np.float32)
+            out.append(np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()))
+        return out
+
+    v = np.asarray(mesh.vertices)
+    centre = v.mean(axis=0)
+    radius = float(np.linalg.norm(v - centre, axis=1).max()) or 1.0
+    full, fast = silhouettes(mesh), silhouettes(decimate(mesh, rate))
+    return float(min((a & b).sum() / max((a | b).sum(), 1) for a, b in zip(full, fast)))
+
+
+_VIEWS = [np.asarray(d, float) / np.linalg.norm(d) for d in
+          ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 1), (-1, 1, 0.5), (0.3, -1, 1))]
