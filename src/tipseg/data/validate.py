@@ -94,15 +94,8 @@ def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -
             log.report(f"instruments.{itype} ({spec}): {err.problem}", err.where or ds.root / "dataset.yaml")
 
 
-def _spec_of(proc: Procedure, instrument_type: str) -> str:
-    """The dataset.yaml spec of an instrument type ('builtin:<model>' or 'instruments/<type>')."""
-    import yaml
-
-    doc = yaml.safe_load((proc.dataset_root / "dataset.yaml").read_text()) or {}
-    return str((doc.get("instruments") or {}).get(instrument_type, ""))
-
-
-def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> ProcedureSummary:
+def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
+                     builtin_types: frozenset[str] = frozenset()) -> ProcedureSummary:
     # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
     from tipseg.data.format import read_static_camera
 
@@ -112,12 +105,8 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog) -> Pr
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
     if proc.has_kinematics:
         from tipseg.data.kinematics_checks import check_kinematics
-        from tipseg.instruments import BUILTIN_MODELS
 
-        ds_types = proc.instrument_types or ()
-        builtin = {t for t in ds_types if _spec_of(proc, t).startswith("builtin:")
-                   and _spec_of(proc, t).split(":", 1)[1] in BUILTIN_MODELS}
-        check_kinematics(kin, proc.camera_left, log, builtin)
+        check_kinematics(kin, proc.camera_left, log, builtin_types)
     cam, rcam = proc.camera_left, proc.camera_right or proc.camera_left
     size = None if cam is None else (cam.width, cam.height)
     rsize = None if rcam is None else (rcam.width, rcam.height)
@@ -166,9 +155,13 @@ def validate_dataset(root: str | Path, tolerance_s: float = DEFAULT_TOLERANCE_S,
     report.dataset = ds
     if check_instruments and ds.instruments:
         _check_instruments(ds, report, log)
+    from tipseg.instruments import BUILTIN_MODELS
+
+    builtin = frozenset(t for t, spec in ds.instruments.items()  # types whose part frames follow the dVRK chain
+                        if spec.startswith("builtin:") and spec.split(":", 1)[1] in BUILTIN_MODELS)
     for proc in ds.procedures.values():
         if proc.folder.is_dir():
-            report.procedures.append(_check_procedure(proc, tolerance_s, log))
+            report.procedures.append(_check_procedure(proc, tolerance_s, log, builtin))
     image_only = [p.name for p in ds.procedures.values() if p.folder.is_dir() and not p.has_kinematics]
     if image_only:
         report.notes.append(f"{len(image_only)} procedure(s) without kinematics.csv ({', '.join(image_only)}): "
