@@ -131,8 +131,9 @@ class Procedure:
 
     def __init__(self, name: str, folder: Path, dataset_root: Path, camera_left: PinholeCamera | None,
                  camera_right: PinholeCamera | None, T_left_right: np.ndarray | None, frames: list[FrameRecord],
-                 instrument_types: tuple[str, ...] | None):
+                 instrument_types: tuple[str, ...] | None, static_camera: Pose | None = None):
         self.name = name
+        self.static_camera = static_camera  #: camera.yaml's static camera pose, if it gives one
         self.folder = folder
         self.dataset_root = dataset_root
         self.camera_left = camera_left
@@ -156,8 +157,7 @@ class Procedure:
         if not self.has_kinematics:
             raise DataFormatError(f"procedure {self.name} has no {KINEMATICS_CSV}: it is image-only (fine for "
                                   f"image-only methods and scoring)", self.folder / KINEMATICS_CSV)
-        return read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types,
-                               static_camera=read_static_camera(self.folder / CAMERA_YAML, strict()))
+        return read_kinematics(self.folder / KINEMATICS_CSV, self.instrument_types, static_camera=self.static_camera)
 
     @property
     def arms(self) -> tuple[str, ...]:
@@ -402,7 +402,8 @@ def read_procedure(name: str, folder: Path, dataset_root: Path, instrument_types
         log.report("file not found (a dataset with instruments has one per procedure; an image-only dataset "
                    "has instruments: {} in dataset.yaml)", folder / KINEMATICS_CSV)
     types = None if instrument_types is None else tuple(instrument_types)
-    return Procedure(name, folder, dataset_root, left, right, T, frames, types)
+    return Procedure(name, folder, dataset_root, left, right, T, frames, types,
+                     read_static_camera(folder / CAMERA_YAML, log))
 
 
 def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:

@@ -97,10 +97,8 @@ def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
                      builtin_types: frozenset[str] = frozenset()) -> ProcedureSummary:
     # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
-    from tipseg.data.format import read_static_camera
-
     kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log,
-                                           read_static_camera(proc.folder / "camera.yaml", log)) \
+                                           proc.static_camera) \
         if proc.has_kinematics else KinematicsTable(proc.folder / "kinematics.csv")
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
     if proc.has_kinematics:
