@@ -106,3 +106,30 @@ def test_deviation_shifts_rendered_masks_and_scale_zero_removes_it(tiny, tmp_pat
         assert deviated[name]["tip_offset_px_median"] > 2 * (perfect[name]["tip_offset_px_median"] or 0.0) + 2
     # scale 0 changes only the kinematics, not the images
     assert filecmp.cmp(root / "cadaver_tme/left/000001.png", exact / "cadaver_tme/left/000001.png", shallow=False)
+
+
+#: sha256 (first 16 hex digits) over every file of the `tiny` dataset but dataset.yaml (provenance), with
+#: constraints.txt's package versions. It changes when the generator changes, and also when numpy, scipy,
+#: pillow, opencv or open3d change version: on 2026-12-16 a fresh machine's unpinned install gave
+#: `small` another dataset fingerprint than the one the committed benchmark runs were made on, so their
+#: results could no longer be extended. Update it deliberately, and say in the commit that committed
+#: benchmark runs on regenerated data start over.
+TINY_BYTES = "363fe39e559a44e3"
+
+
+def _tree_hash(root) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != "dataset.yaml":
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def test_tiny_bytes_are_the_recorded_ones(tiny):
+    root, _ = tiny
+    assert _tree_hash(root) == TINY_BYTES, (
+        "the synthetic data are not the recorded bytes: the generator or a numeric library changed "
+        "(install with `make setup`, which applies constraints.txt)")
