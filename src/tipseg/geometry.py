@@ -114,6 +114,15 @@ class PinholeCamera:
 
     A camera-frame point ``X = (x, y, z)`` projects to ``u = fx x / z + cx``, ``v = fy y / z + cy``;
     pixel centres are at integer + 0.5 coordinates (pixel (0, 0) covers [0, 1) x [0, 1)).
+
+    ``distortion``: OpenCV's lens model ``(k1, k2, p1, p2[, k3])`` on the normalised coordinates
+    ``(x', y') = (x / z, y / z)``, ``r^2 = x'^2 + y'^2``::
+
+        x'' = x' (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x' y' + p2 (r^2 + 2 x'^2)
+        y'' = y' (1 + k1 r^2 + k2 r^4 + k3 r^6) + p1 (r^2 + 2 y'^2) + 2 p2 x' y'
+
+    and then ``u = fx x'' + cx``, ``v = fy y'' + cy``: the images stay as the camera took them (and the
+    labels as drawn on them); :meth:`project`, :meth:`pixel_rays` and the renderer distort instead.
     """
 
     fx: float
@@ -122,10 +131,25 @@ class PinholeCamera:
     cy: float
     width: int
     height: int
+    distortion: tuple[float, ...] = ()
 
     def __post_init__(self):
         if not (self.fx > 0 and self.fy > 0 and self.width > 0 and self.height > 0):
             raise ValueError(f"invalid camera: fx, fy, width, height must be positive ({self})")
+        d = tuple(float(c) for c in self.distortion)
+        if len(d) not in (0, 4, 5) or not all(np.isfinite(d)):
+            raise ValueError(f"distortion {list(self.distortion)}: expected OpenCV's [k1, k2, p1, p2] or "
+                             "[k1, k2, p1, p2, k3], finite numbers")
+        object.__setattr__(self, "distortion", d if any(d) else ())  # all zeros = none
+
+    @property
+    def distorted(self) -> bool:
+        return bool(self.distortion)
+
+    @property
+    def undistorted(self) -> PinholeCamera:
+        """The same intrinsics without the lens distortion."""
+        return PinholeCamera(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 
     @property
     def K(self) -> np.ndarray:
@@ -134,12 +158,15 @@ class PinholeCamera:
     def scaled(self, factor: float) -> PinholeCamera:
         """The same camera for an image resized by ``factor`` (0.5 = half size)."""
         w, h = max(1, round(self.width * factor)), max(1, round(self.height * factor))
-        sx, sy = w / self.width, h / self.height
-        return PinholeCamera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, w, h)
+        sx, sy = w / self.width, h / self.height  # the distortion acts on normalised coordinates: unchanged
+        return PinholeCamera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, w, h, self.distortion)
 
     def sampled(self, rows: np.ndarray, cols: np.ndarray) -> PinholeCamera | None:
         """The camera whose pixel (i, j) has the centre of this camera's pixel (rows[i], cols[j]), when rows
-        and cols are evenly spaced (else None): rendering it gives exactly ``render(self)[rows][:, cols]``."""
+        and cols are evenly spaced (else None, and None for a distorted camera): rendering it gives exactly
+        ``render(self)[rows][:, cols]``."""
+        if self.distorted:
+            return None
         def axis(idx: np.ndarray, f: float, c: float):
             idx = np.asarray(idx)
             step = int(idx[1] - idx[0]) if len(idx) > 1 else 1
@@ -158,9 +185,36 @@ class PinholeCamera:
         p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
         z = p[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=1)
+            if self.distorted:
+                import cv2
+
+                front = p.copy()
+                front[z <= 0] = (0.0, 0.0, 1.0)  # projected and then discarded
+                uv = cv2.projectPoints(front, np.zeros(3), np.zeros(3), self.K, np.asarray(self.distortion))[0]
+                uv = uv.reshape(-1, 2)
+            else:
+                uv = np.stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy], axis=1)
         uv[z <= 0] = np.nan
         return uv, z
+
+    def normalised(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) pixel coordinates -> (N, 2) normalised ray coordinates ``(x / z, y / z)``, undoing the
+        distortion (OpenCV's iterative ``undistortPoints``, run to convergence rather than its default 5 steps)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted:
+            return (uv - (self.cx, self.cy)) / (self.fx, self.fy)
+        import cv2
+
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-6)  # EPS: pixels of reprojection
+        return cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, np.asarray(self.distortion), None, None, None,
+                                   criteria).reshape(-1, 2)
+
+    def pinhole_canvas(self) -> tuple[PinholeCamera, np.ndarray, np.ndarray]:
+        """For a distorted camera: ``(canvas, rows, cols)``, an undistorted camera with the same focal lengths
+        whose image covers every pixel's ray, and for each of this camera's pixels the canvas pixel its
+        centre's ray passes through, so that ``image = canvas_image[rows, cols]`` (nearest, exact to half a
+        canvas pixel). Cached per camera."""
+        return _pinhole_canvas(self)
 
     def pixel_rays(self, pose: Pose | None = None, pixels: np.ndarray | None = None) -> np.ndarray:
         """Rays ``(ox, oy, oz, dx, dy, dz)`` through pixel centres, in the world frame if ``pose`` is given.
@@ -175,8 +229,12 @@ class PinholeCamera:
         else:
             u, v = pixels[:, 0], pixels[:, 1]
             shape = (len(pixels), 6)
-        d = np.stack([(u + 0.5 - self.cx) / self.fx, (v + 0.5 - self.cy) / self.fy, np.ones(u.shape)], axis=-1)
-        d = d.reshape(-1, 3)
+        if self.distorted:
+            xy = self.normalised(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1))
+            d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        else:
+            d = np.stack([(u + 0.5 - self.cx) / self.fx, (v + 0.5 - self.cy) / self.fy, np.ones(u.shape)], axis=-1)
+            d = d.reshape(-1, 3)
         o = np.zeros_like(d)
         if pose is not None:
             d = pose.rotation.apply(d)
@@ -184,12 +242,43 @@ class PinholeCamera:
         return np.concatenate([o, d], axis=1).reshape(shape).astype(np.float32)
 
     def to_dict(self) -> dict:
-        return {"fx": float(self.fx), "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy),
-                "width": int(self.width), "height": int(self.height)}
+        d = {"fx": float(self.fx), "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy),
+             "width": int(self.width), "height": int(self.height)}
+        if self.distorted:
+            d["distortion"] = list(self.distortion)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> PinholeCamera:
-        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]),
+                   tuple(d.get("distortion") or ()))
+
+
+#: a distorted camera whose pinhole canvas would exceed this many times its own size in either direction
+#: has a distortion model that folds over inside the image (OpenCV's polynomial is not monotonic far out)
+MAX_CANVAS_FACTOR = 4
+
+
+@functools.lru_cache(maxsize=16)
+def _pinhole_canvas(camera: PinholeCamera) -> tuple[PinholeCamera, np.ndarray, np.ndarray]:
+    v, u = np.mgrid[0 : camera.height, 0 : camera.width]
+    xy = camera.normalised(np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1))
+    pu, pv = camera.fx * xy[:, 0] + camera.cx, camera.fy * xy[:, 1] + camera.cy  # undistorted pixel coordinates
+    back = camera.project(np.concatenate([xy, np.ones((len(xy), 1))], axis=1))[0] if np.isfinite(xy).all() else None
+    if back is None or np.abs(back - np.stack([u.ravel() + 0.5, v.ravel() + 0.5], axis=1)).max() > 0.1:
+        raise ValueError(f"distortion {list(camera.distortion)} cannot be undone at every pixel of a "
+                         f"{camera.width}x{camera.height} image (the model folds over inside it): the coefficients are "
+                         "wrong, in another model than OpenCV's, or for another image size")
+    u0, v0 = int(np.floor(pu.min())), int(np.floor(pv.min()))
+    w, h = int(np.floor(pu.max())) - u0 + 1, int(np.floor(pv.max())) - v0 + 1
+    if w > MAX_CANVAS_FACTOR * camera.width or h > MAX_CANVAS_FACTOR * camera.height:
+        raise ValueError(f"distortion {list(camera.distortion)} undistorts a {camera.width}x{camera.height} image to "
+                         f"{w}x{h} pixels: the coefficients are wrong (or in another model than OpenCV's)")
+    canvas = PinholeCamera(camera.fx, camera.fy, camera.cx - u0, camera.cy - v0, w, h)
+    cols = (np.floor(pu).astype(np.intp) - u0).reshape(camera.height, camera.width)
+    rows = (np.floor(pv).astype(np.intp) - v0).reshape(camera.height, camera.width)
+    rows.flags.writeable = cols.flags.writeable = False
+    return canvas, rows, cols
 
 
 def default_endoscope_camera(width: int = 1280, height: int = 960, fov_deg: float = 70.0) -> PinholeCamera:

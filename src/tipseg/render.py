@@ -6,6 +6,10 @@ Open3D's ``RaycastingScene`` through a pinhole camera. The paper's two speed-ups
 * quadric decimation of every mesh by a rate (10 by default), done once per mesh and cached;
 * rendering at ``1/s`` of the image size (s = 2 by default), then a nearest-neighbour resize.
 
+A camera with lens distortion (OpenCV's k1, k2, p1, p2, k3) is rendered through its pinhole canvas: the
+undistorted image that covers every pixel's ray is ray cast, and each distorted pixel reads the canvas pixel
+its centre's ray passes through (the images and labels stay as the camera took them).
+
 A third, exact one is ours: **ray culling**. Rays are cast only through pixels inside the projected convex
 hull of some (decimated) mesh piece, which covers everything the piece can hit; all other pixels are
 background without casting. Instruments are small in an endoscope image, so most rays are never cast.
@@ -122,6 +126,8 @@ class KinematicsRenderer:
         """
         cfg = self.config
         small = camera.scaled(1.0 / cfg.scale) if cfg.scale > 1 else camera
+        if small.distorted:
+            return self._distorted(small, camera_pose, arms, (camera.width, camera.height))
         return self._cast(small, camera_pose, arms, (camera.width, camera.height))
 
     def render_sampled(self, camera: PinholeCamera, camera_pose: Pose, arms: Sequence[ArmState],
@@ -139,9 +145,18 @@ class KinematicsRenderer:
         grid = small.sampled(r, c)
         if grid is not None:
             return self._cast(grid, camera_pose, arms, (grid.width, grid.height))
-        full = self._cast(small, camera_pose, arms, (small.width, small.height))
+        full = (self._distorted if small.distorted else self._cast)(small, camera_pose, arms, (small.width, small.height))
         ix = np.ix_(r, c)
         return RenderResult(full.labels[ix], full.arm_ids[ix], lambda: full.depth[ix], full.rays_cast, None)
+
+    def _distorted(self, small: PinholeCamera, camera_pose: Pose, arms: Sequence[ArmState], size: tuple[int, int]
+                   ) -> RenderResult:
+        """A distorted camera: render its pinhole canvas (culling and all), then read each pixel where its
+        centre's ray meets the canvas (:meth:`PinholeCamera.pinhole_canvas`)."""
+        canvas, rows, cols = small.pinhole_canvas()
+        flat = self._cast(canvas, camera_pose, arms, (canvas.width, canvas.height))
+        return RenderResult(flat.labels[rows, cols], flat.arm_ids[rows, cols], lambda: flat.depth[rows, cols],
+                            flat.rays_cast, None if (small.width, small.height) == tuple(size) else size)
 
     def _cast(self, small: PinholeCamera, camera_pose: Pose, arms: Sequence[ArmState], size: tuple[int, int]
               ) -> RenderResult:

@@ -239,9 +239,15 @@ def _camera(d, key: str, path: Path, log: ProblemLog) -> PinholeCamera | None:
     if missing:
         log.report(f"{key}: missing {', '.join(missing)}", path)
         return None
-    extra = sorted(set(d) - {"fx", "fy", "cx", "cy", "width", "height"})
+    extra = sorted(set(d) - {"fx", "fy", "cx", "cy", "width", "height", "distortion"})
     if extra:
-        log.report(f"{key}: unknown field(s) {', '.join(map(str, extra))}", path)
+        log.report(f"{key}: unknown field(s) {', '.join(map(str, extra))} (accepted: fx, fy, cx, cy, width, height, "
+                   "distortion)", path)
+        return None
+    dist = d.get("distortion")
+    if dist is not None and (not isinstance(dist, list) or len(dist) not in (4, 5) or any(
+            isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) for c in dist)):
+        log.report(f"{key}.distortion is {dist!r}; expected OpenCV's [k1, k2, p1, p2] or [k1, k2, p1, p2, k3]", path)
         return None
     for k in ("fx", "fy", "cx", "cy"):
         v = d[k]
@@ -255,7 +261,14 @@ def _camera(d, key: str, path: Path, log: ProblemLog) -> PinholeCamera | None:
     if d["fx"] <= 0 or d["fy"] <= 0:
         log.report(f"{key}: fx and fy must be positive", path)
         return None
-    return PinholeCamera.from_dict(d)
+    camera = PinholeCamera.from_dict(d)
+    if camera.distorted:
+        try:  # a model that folds over inside the image (checked at a quarter of the size: the same field of view)
+            camera.scaled(0.25).pinhole_canvas()
+        except ValueError as e:
+            log.report(f"{key}.{e}", path)
+            return None
+    return camera
 
 
 def check_rigid(T, where: str | Path, log: ProblemLog, name: str = "T_left_right", tol: float = 1e-4) -> np.ndarray | None:
