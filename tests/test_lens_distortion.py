@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from tipseg.config import RenderConfig
-from tipseg.geometry import PinholeCamera, Pose
+from tipseg.geometry import PinholeCamera
 from tipseg.instruments.scene import two_arm_scene
 from tipseg.render import ArmState, KinematicsRenderer
 
@@ -89,7 +89,7 @@ def test_camera_yaml_carries_the_coefficients(tiny_dataset, tmp_path, tipseg_mai
 
     root = tmp_path / "d"
     shutil.copytree(tiny_dataset, root)
-    proc = sorted(p for p in root.iterdir() if (p / "camera.yaml").is_file())[0]
+    proc = min(p for p in root.iterdir() if (p / "camera.yaml").is_file())
     cam = yaml.safe_load((proc / "camera.yaml").read_text())
     cam["left"]["distortion"] = list(DIST)
     (proc / "camera.yaml").write_text(yaml.safe_dump(cam))
