@@ -208,6 +208,39 @@ class TestTimeConfig(StrictModel):
     max_batches: int | None = Field(None, ge=1)
 
 
+class CorrectionConfig(StrictModel):
+    """Online kinematics correction from a segmentation (tipseg.correction, docs/correction.md).
+
+    The fit runs at ``work_width`` pixels across (the image scaled down, aspect kept): ``points_per_part``
+    rendered surface points per arm and part are matched to the segmentation's distance transform, and
+    ``seg_points_per_part`` segmented pixels per part to the nearest rendered point (a two-way Chamfer
+    term); Huber loss with ``huber_px`` (work pixels). Segmented pixels further than ``gate_px`` from every
+    rendered point of their part at the start are ignored (a non-robotic instrument, a false positive).
+    The priors are Gaussian with these standard deviations, in units of ``prior_weight`` times one
+    work pixel of mean residual. ``rounds``: re-render and refit (visibility changes with the correction).
+    ``camera_filter``: in a stream, the share of each frame's camera estimate taken into the slowly
+    varying hand-eye estimate (0 = frozen, 1 = per frame).
+    """
+
+    work_width: int = Field(320, ge=32, le=4096)
+    points_per_part: int = Field(80, ge=4, le=2000)
+    seg_points_per_part: int = Field(80, ge=4, le=2000)
+    iterations: int = Field(8, ge=1, le=100)
+    rounds: int = Field(2, ge=1, le=5)
+    huber_px: float = Field(2.0, gt=0.0)
+    gate_px: float = Field(30.0, gt=0.0)
+    decimation: float = Field(10.0, ge=1.0)
+    camera_rotation_deg: float = Field(2.0, gt=0.0)
+    camera_translation_mm: float = Field(6.0, gt=0.0)
+    arm_tilt_deg: float = Field(1.0, gt=0.0)
+    arm_roll_deg: float = Field(4.0, gt=0.0)
+    arm_translation_mm: float = Field(2.0, gt=0.0)
+    wrist_deg: float = Field(5.0, gt=0.0)
+    prior_weight: float = Field(0.3, gt=0.0)
+    camera_filter: float = Field(0.3, ge=0.0, le=1.0)
+    seed: int = 0
+
+
 # ---------------------------------------------------------------------------------------------------
 # Synthetic multi-procedure dataset (issue 3, tipseg.synth)
 # ---------------------------------------------------------------------------------------------------

@@ -1,0 +1,393 @@
+"""Fit a kinematics correction to a part segmentation (docs/correction.md).
+
+Rendered surface points ``X`` (part-local, taken where the current render's rays hit each arm's parts) are
+projected through the corrected chain and camera (tipseg.correction.parameters):
+
+    p(X) = R_c^T (q(X) - t_c),   q(X) = tau + B_R Rot(omega) b(X) + B_t,   uv = pi(p)
+
+with ``b(X)`` the point in base-frame coordinates (through the wrist-pitch and wrist-yaw rotations for wrist
+and tip points). The cost is a two-way Chamfer distance per part ``k`` between the render and the
+segmentation ``S``, plus Gaussian priors ``||theta / sigma||^2`` that keep the correction small:
+
+    E = 1/N1 sum_i rho(D_k(uv_i)^2) + 1/N2 sum_j rho(|uv_nn(j) - s_j|^2) + w sum (theta / sigma)^2
+
+``D_k`` is the distance transform of ``S == k``; ``uv_nn(j)`` the rendered point of part ``k`` nearest the
+segmented pixel ``s_j``; ``rho`` the Huber loss (IRLS weights). The first term pulls the render onto the
+segmentation, the second stops it shrinking into it (moving the camera back would fit term one alone).
+Minimised by Levenberg-Marquardt on the manifold: every update is a right perturbation of the current
+rotations, with analytic Jacobians (the derivative of a rotated point ``R Exp(d) x`` is ``-R [x]_x``, of a
+joint angle ``axis x point``, of ``pi`` the pinhole's 2x3). Written by hand because scipy's least_squares
+works on vector spaces and would need these same Jacobians plus a chart; the whole fit is a few small
+dense solves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from tipseg.config import CorrectionConfig, RenderConfig
+from tipseg.correction.parameters import ArmCorrection, Correction, rot_x, rot_z
+from tipseg.geometry import PinholeCamera, Pose
+from tipseg.render import ArmState, KinematicsRenderer
+
+PART_IDS = {"base": 1, "wrist": 2, "tip": 3}
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices ``[v]_x`` (``[v]_x w = v x w``)."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return S
+
+
+def _ez_cross(r: np.ndarray) -> np.ndarray:
+    """``e_z x r`` for (N, 3) r."""
+    return np.stack([-r[:, 1], r[:, 0], np.zeros(len(r))], axis=1)
+
+
+def _ex_cross(r: np.ndarray) -> np.ndarray:
+    """``e_x x r`` for (N, 3) r."""
+    return np.stack([np.zeros(len(r)), -r[:, 2], r[:, 1]], axis=1)
+
+
+@dataclass
+class FitResult:
+    correction: Correction
+    cost_before: float
+    cost_after: float
+    iterations: int
+    points: int  #: rendered points used (last round)
+    seg_points: int  #: segmented points kept after the gate (last round)
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _ArmPoints:
+    """Part-local points of one arm, and the logged chain in the logged camera frame."""
+
+    name: str
+    part: np.ndarray  #: (N,) part id 1..3
+    X: np.ndarray  #: (N, 3) part-local coordinates
+    B: np.ndarray  #: 4x4 base pose in the logged camera frame
+    Qw: np.ndarray  #: 4x4 B^-1 W (logged)
+    Qt: np.ndarray  #: 4x4 W^-1 T (logged)
+
+
+class _State:
+    """The correction being fitted: camera (R_c, t_c), per arm (Rot(omega), tau, pitch, yaw); rotation vectors
+    are kept beside the matrices for the priors."""
+
+    def __init__(self, corr: Correction, names: list[str]):
+        self.rc = corr.camera.rotation.as_rotvec()
+        self.Rc = corr.camera.rotation.as_matrix()
+        self.tc = np.asarray(corr.camera.position, dtype=np.float64).copy()
+        self.arms = {}
+        for n in names:
+            c = corr.arms.get(n, ArmCorrection())
+            rv = np.asarray(c.omega, dtype=np.float64)
+            self.arms[n] = [Rotation.from_rotvec(rv).as_matrix(), rv.copy(), np.asarray(c.tau, float).copy(),
+                            float(c.wrist_pitch), float(c.wrist_yaw)]
+
+    def step(self, delta: np.ndarray, names: list[str]) -> _State:
+        s = _State.__new__(_State)
+        R = Rotation.from_matrix(self.Rc) * Rotation.from_rotvec(delta[0:3])
+        s.Rc, s.rc, s.tc = R.as_matrix(), R.as_rotvec(), self.tc + delta[3:6]
+        s.arms = dict(self.arms)
+        for k, n in enumerate(names):
+            d = delta[6 + 8 * k: 14 + 8 * k]
+            Ra, _, tau, p, y = self.arms[n]
+            Rn = Rotation.from_matrix(Ra) * Rotation.from_rotvec(d[0:3])
+            s.arms[n] = [Rn.as_matrix(), Rn.as_rotvec(), tau + d[3:6], p + d[6], y + d[7]]
+        return s
+
+    def vector(self, names: list[str]) -> np.ndarray:
+        v = [self.rc, self.tc]
+        for n in names:
+            _, rv, tau, p, y = self.arms[n]
+            v += [rv, tau, [p, y]]
+        return np.concatenate(v)
+
+    def correction(self, names: list[str]) -> Correction:
+        cam = Pose(self.tc, Rotation.from_rotvec(self.rc).as_quat())
+        arms = {n: ArmCorrection(tuple(rv), tuple(tau), p, y) for n, (_, rv, tau, p, y) in self.arms.items()}
+        return Correction(cam, arms)
+
+
+def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(uv (N, 2), z (N,), J (N, 2, n_params))`` of every point under ``state``."""
+    uvs, zs, Js = [], [], []
+    RcT = state.Rc.T
+    for k, a in enumerate(arms):
+        Rw, _, tau, pitch, yaw = state.arms[a.name]
+        X = a.X
+        n = len(X)
+        b = X.copy()
+        J_local = np.zeros((n, 3, 2))  # d b / d (wrist pitch, wrist yaw), base-frame coordinates
+        wrist_or_tip = a.part >= 2
+        tip = a.part == 3
+        Rz, Rx = rot_z(pitch), rot_x(yaw)
+        QwR, Qwt, QtR, Qtt = a.Qw[:3, :3], a.Qw[:3, 3], a.Qt[:3, :3], a.Qt[:3, 3]
+        w = X.copy()
+        if tip.any():
+            ax = X[tip] @ Rx.T
+            w[tip] = ax @ QtR.T + Qtt
+            # d w / d yaw = Qt_R (e_x x (Rx X))
+            d_yaw_w = _ex_cross(ax) @ QtR.T
+        r = w[wrist_or_tip] @ Rz.T
+        b[wrist_or_tip] = r @ QwR.T + Qwt
+        J_local[wrist_or_tip, :, 0] = _ez_cross(r) @ QwR.T
+        if tip.any():
+            J_local[tip, :, 1] = d_yaw_w @ Rz.T @ QwR.T
+        M = a.B[:3, :3] @ Rw
+        q = tau + b @ M.T + a.B[:3, 3]
+        p = (q - state.tc) @ RcT.T  # = R_c^T (q - t_c)
+        J = np.zeros((n, 3, n_params))
+        N = RcT @ M  # a rotation: N [b]_x = [N b]_x N
+        c = b @ N.T
+        o = 6 + 8 * k
+        J[:, :, 0:3] = _skew(p)  # camera rotation: [p]_x
+        J[:, :, o:o + 3] = -_skew(c) @ N  # omega: -N [b]_x
+        J[:, :, 3:6] = -RcT  # camera translation
+        J[:, :, o + 3:o + 6] = RcT  # tau
+        J[:, :, o + 6] = J_local[:, :, 0] @ N.T  # wrist pitch
+        J[:, :, o + 7] = J_local[:, :, 1] @ N.T  # wrist yaw
+        z = p[:, 2]
+        zs_safe = np.where(z > 1e-4, z, 1e-4)
+        uv = np.stack([cam.fx * p[:, 0] / zs_safe + cam.cx, cam.fy * p[:, 1] / zs_safe + cam.cy], axis=1)
+        if cam.distorted:
+            uv = cam.project(p)[0]
+        P = np.zeros((n, 2, 3))
+        P[:, 0, 0] = cam.fx / zs_safe
+        P[:, 0, 2] = -cam.fx * p[:, 0] / zs_safe**2
+        P[:, 1, 1] = cam.fy / zs_safe
+        P[:, 1, 2] = -cam.fy * p[:, 1] / zs_safe**2
+        uvs.append(uv)
+        zs.append(z)
+        Js.append(P @ J)
+    if not uvs:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, n_params))
+    return np.concatenate(uvs), np.concatenate(zs), np.concatenate(Js)
+
+
+def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Sample an (H, W, C) float32 image at continuous pixel coordinates (pixel centres at +0.5), bilinear,
+    clamped to the border: ``(N, C)`` (OpenCV's remap, one call for all channels)."""
+    if len(uv) == 0:
+        return np.zeros((0, img.shape[2]), np.float32)
+    m = (uv.astype(np.float32) - np.float32(0.5)).reshape(-1, 1, 2)
+    out = cv2.remap(img, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(uv), -1)
+
+
+class _Problem:
+    """One round's least-squares problem: fixed rendered points, segmentation and priors."""
+
+    def __init__(self, fitter: CorrectionFitter, cam: PinholeCamera, arms: list[_ArmPoints], dts: dict,
+                 seg: dict[int, np.ndarray], state: _State, prior_mu: np.ndarray):
+        cfg = self.cfg = fitter.config
+        self.cam, self.arms, self.dts = cam, arms, dts
+        self.names = [a.name for a in arms]
+        self.n_params = 6 + 8 * len(arms)
+        self.part = np.concatenate([a.part for a in arms])
+        uv0, _, _ = _project(state, arms, cam, self.n_params)
+        self.seg = fitter._gate(seg, uv0, self.part)
+        # rendered points with no segmented pixel of their part within gate_px: a part the network missed
+        self.usable = np.zeros(len(self.part), bool)
+        for k, dgg in dts.items():
+            m = self.part == k
+            self.usable[m] = _bilinear(dgg, uv0[m])[:, 0] <= cfg.gate_px
+        self.sigma = np.concatenate([fitter._cam_sigma] + [fitter._arm_sigma] * len(arms))
+        self.mu = np.concatenate([prior_mu, np.zeros(8 * len(arms))])
+
+    def evaluate(self, st: _State, with_jacobian: bool = True):
+        """``(cost, H, g)``: the robust cost, and its Gauss-Newton Hessian and gradient (halved)."""
+        cfg, cam, part, n_params = self.cfg, self.cam, self.part, self.n_params
+        uv, z, J = _project(st, self.arms, cam, n_params)
+        res, jac, wts = [], [], []
+        # term 1: rendered points onto the segmentation's distance transforms
+        inside = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        inside &= self.usable
+        n1 = max(int(sum(((part == k) & inside).sum() for k in self.dts)), 1)
+        for k, dgg in self.dts.items():
+            m = (part == k) & inside
+            if not m.any():
+                continue
+            sample = _bilinear(dgg, uv[m]).astype(np.float64)
+            res.append(sample[:, 0])
+            jac.append(np.einsum("ni,nik->nk", sample[:, 1:3], J[m]))
+            wts.append(np.full(m.sum(), 1.0 / n1))
+        # term 2: segmented pixels onto the nearest rendered point of their part
+        n2 = max(sum(len(v) for v in self.seg.values()), 1)
+        for k, s in self.seg.items():
+            m = np.flatnonzero((part == k) & (z > 1e-3))
+            if len(s) == 0 or len(m) == 0:
+                continue
+            _, nn = cKDTree(uv[m]).query(s)
+            idx = m[nn]
+            res.append((uv[idx] - s).ravel())
+            jac.append(J[idx].reshape(-1, n_params))
+            wts.append(np.full(2 * len(s), 1.0 / n2))
+        r = np.concatenate(res) if res else np.zeros(0)
+        w = np.concatenate(wts) if wts else np.zeros(0)
+        a, hub = np.abs(r), cfg.huber_px
+        rho = np.where(a <= hub, a**2, 2 * hub * a - hub**2)
+        pr = (st.vector(self.names) - self.mu) / self.sigma * np.sqrt(cfg.prior_weight)
+        cost = float((w * rho).sum() + (pr**2).sum())
+        if not with_jacobian:
+            return cost, None, None
+        Jm = np.concatenate(jac) if jac else np.zeros((0, n_params))
+        W = w * np.where(a <= hub, 1.0, hub / np.maximum(a, 1e-12))  # IRLS weights of the Huber loss
+        H = Jm.T @ (Jm * W[:, None]) + np.diag(cfg.prior_weight / self.sigma**2)
+        g = Jm.T @ (W * r) + pr * np.sqrt(cfg.prior_weight) / self.sigma
+        return cost, H, g
+
+    def solve(self, state: _State) -> tuple[_State, float, float, int]:
+        """Levenberg-Marquardt: ``(state, cost at the start, cost at the end, iterations)``."""
+        cost, H, g = self.evaluate(state)
+        cost0, lam, its = cost, 1e-3, 0
+        for _ in range(self.cfg.iterations):
+            its += 1
+            improved = False
+            for _try in range(6):
+                try:
+                    delta = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                cand = state.step(delta, self.names)
+                c_new, _, _ = self.evaluate(cand, with_jacobian=False)
+                if c_new < cost:
+                    state, lam, improved = cand, max(lam / 3, 1e-6), True
+                    break
+                lam *= 10
+            if not improved:
+                break
+            previous = cost
+            cost, H, g = self.evaluate(state)
+            if previous - cost < 1e-4 * max(previous, 1e-9):
+                break
+        return state, cost0, cost, its
+
+
+class CorrectionFitter:
+    """``fitter.fit(camera, kinematics, instruments, segmentation)`` -> :class:`FitResult`.
+
+    ``segmentation``: (H, W) part labels (0-3) of the frame, at any size of the camera's aspect, or
+    (4, H, W) / (H, W, 4) probabilities (argmax taken).
+    """
+
+    def __init__(self, config: CorrectionConfig | None = None, renderer: KinematicsRenderer | None = None):
+        self.config = config or CorrectionConfig()
+        self.renderer = renderer or KinematicsRenderer(RenderConfig(decimation=self.config.decimation, scale=1))
+        c = self.config
+        deg, mm = np.deg2rad, 1e-3
+        self._cam_sigma = np.array([deg(c.camera_rotation_deg)] * 3 + [c.camera_translation_mm * mm] * 3)
+        self._arm_sigma = np.array([deg(c.arm_tilt_deg)] * 2 + [deg(c.arm_roll_deg)] + [c.arm_translation_mm * mm] * 3
+                                   + [deg(c.wrist_deg)] * 2)
+
+    # ------------------------------------------------------------------------------------------------
+    def work_camera(self, camera: PinholeCamera) -> PinholeCamera:
+        return camera.scaled(min(1.0, self.config.work_width / camera.width))
+
+    @staticmethod
+    def labels_of(segmentation: np.ndarray) -> np.ndarray:
+        s = np.asarray(segmentation)
+        if s.ndim == 3:
+            s = s.argmax(axis=0) if s.shape[0] == 4 else s.argmax(axis=-1)
+        return s.astype(np.uint8)
+
+    def fit(self, camera: PinholeCamera, kinematics, instruments: dict, segmentation: np.ndarray,
+            init: Correction | None = None, camera_prior: Pose | None = None) -> FitResult:
+        """Fit the correction; ``init`` warm-starts it, ``camera_prior`` centres the camera prior (default:
+        no correction)."""
+        cfg = self.config
+        cam = self.work_camera(camera)
+        labels = cv2.resize(self.labels_of(segmentation), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+        dts = {}
+        for k in (1, 2, 3):
+            if (labels == k).any():
+                d = cv2.distanceTransform((labels != k).astype(np.uint8), cv2.DIST_L2, 5)
+                gy, gx = np.gradient(d)
+                dts[k] = np.dstack([d, gx, gy]).astype(np.float32)  # distance and its gradient
+        names = sorted(kinematics.arms)
+        state = _State(init or Correction(), names)
+        prior_mu = Correction.camera_vector(camera_prior) if camera_prior is not None else np.zeros(6)
+        rng = np.random.default_rng(cfg.seed)
+        notes: list[str] = []
+        cost0, cost, iterations = None, float("nan"), 0
+        n_pts = n_seg = 0
+        for _round in range(cfg.rounds):
+            arms = self._sample(cam, kinematics, instruments, state.correction(names), rng)
+            if not arms:
+                notes.append("no instrument in view of the render: nothing to fit")
+                break
+            problem = _Problem(self, cam, arms, dts, self._seg_points(labels, rng), state, prior_mu)
+            n_pts, n_seg = int(problem.usable.sum()), sum(len(v) for v in problem.seg.values())
+            state, c0, cost, its = problem.solve(state)
+            cost0 = c0 if cost0 is None else cost0
+            iterations += its
+        return FitResult(state.correction(names), float(cost0 if cost0 is not None else 0.0), float(cost), iterations,
+                         n_pts, n_seg, notes)
+
+    # ------------------------------------------------------------------------------------------------
+    def _sample(self, cam: PinholeCamera, kinematics, instruments: dict, corr: Correction,
+                rng: np.random.Generator) -> list[_ArmPoints]:
+        """Rendered surface points per arm and part, in part-local coordinates, under ``corr``."""
+        k_corr = corr.apply(kinematics)
+        names = sorted(kinematics.arms)
+        states = [ArmState(instruments[k_corr.arms[n].instrument_type], k_corr.arms[n].parts, k_corr.arms[n].jaw)
+                  for n in names]
+        res = self.renderer.render(cam, k_corr.camera, states)
+        depth, labels, arm_ids = res.depth, res.labels, res.arm_ids
+        have = np.isfinite(depth) & (labels > 0)
+        out = []
+        C0 = kinematics.camera.inverse()
+        for i, n in enumerate(names):
+            arm_log = kinematics.arms[n]
+            B, W, T = ((C0 @ arm_log.parts[p]).matrix for p in ("base", "wrist", "tip"))
+            parts, Xs = [], []
+            for part, k in PART_IDS.items():
+                v, u = np.nonzero(have & (labels == k) & (arm_ids == i))
+                if len(u) == 0:
+                    continue
+                if len(u) > self.config.points_per_part:
+                    pick = rng.choice(len(u), self.config.points_per_part, replace=False)
+                    u, v = u[pick], v[pick]
+                rays = cam.pixel_rays(pixels=np.stack([u, v], axis=1))[:, 3:].astype(np.float64)
+                p_cam = rays * depth[v, u][:, None]  # in the corrected camera's frame
+                T_part = (k_corr.camera.inverse() @ k_corr.arms[n].parts[part]).matrix  # corrected, camera frame
+                X = (p_cam - T_part[:3, 3]) @ T_part[:3, :3]  # part-local
+                Xs.append(X)
+                parts.append(np.full(len(X), k))
+            if Xs:
+                out.append(_ArmPoints(n, np.concatenate(parts), np.concatenate(Xs), B, np.linalg.solve(B, W),
+                                      np.linalg.solve(W, T)))
+        return out
+
+    def _seg_points(self, labels: np.ndarray, rng: np.random.Generator) -> dict[int, np.ndarray]:
+        out = {}
+        for k in (1, 2, 3):
+            v, u = np.nonzero(labels == k)
+            if len(u) > self.config.seg_points_per_part:
+                pick = rng.choice(len(u), self.config.seg_points_per_part, replace=False)
+                u, v = u[pick], v[pick]
+            out[k] = np.stack([u + 0.5, v + 0.5], axis=1).astype(np.float64)
+        return out
+
+    def _gate(self, seg: dict[int, np.ndarray], uv: np.ndarray, part: np.ndarray) -> dict[int, np.ndarray]:
+        out = {}
+        for k, s in seg.items():
+            m = part == k
+            if len(s) == 0 or not m.any():
+                out[k] = s[:0]
+                continue
+            d, _ = cKDTree(uv[m]).query(s)
+            out[k] = s[d <= self.config.gate_px]
+        return out

@@ -1,0 +1,108 @@
+"""The kinematics correction: a camera pose correction plus per-arm terms along each instrument's chain.
+
+For the logged camera ``C`` and an arm's logged part poses ``B`` (base), ``W`` (wrist), ``T`` (tip), all
+in the world, the corrected poses are
+
+    C' = C E                                     E = (R_c, t_c): the hand-eye correction, camera frame
+    B' = Trans(tau) B Rot(omega)                 omega: base-frame rotation vector (z = the roll)
+    W' = B' (B^-1 W) Rz(pitch)                   the wrist-pitch joint turns about the wrist frame's z
+    T' = W' (W^-1 T) Rx(yaw)                     the wrist-yaw joint turns about the tip frame's x
+
+with ``tau`` a translation in the logged camera frame. Each wrist term is a rotation about that joint's
+own axis, through its origin (tipseg.instruments.kinematics: wrist z = the pitch axis, tip x = the yaw
+axis), so a corrected arm is still a valid chain, whatever the logged joint values; the logged relative
+transforms ``B^-1 W`` and ``W^-1 T`` carry the joint values (and any small inconsistency of the log)
+unchanged, and the zero correction gives the logged poses exactly. The jaw opening is not corrected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from tipseg.geometry import Pose
+
+#: per-arm parameter layout: omega (3: tilt x, tilt y, roll z), tau (3, metres), pitch, yaw (radians)
+ARM_PARAMS = ("tilt_x", "tilt_y", "roll", "tx", "ty", "tz", "wrist_pitch", "wrist_yaw")
+#: camera parameter layout: rotation vector (3), translation (3, metres), in the camera frame
+CAMERA_PARAMS = ("rx", "ry", "rz", "tx", "ty", "tz")
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class ArmCorrection:
+    """One arm's terms: ``omega`` (base-frame rotation vector), ``tau`` (metres, camera frame), wrist angles."""
+
+    omega: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tau: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wrist_pitch: float = 0.0
+    wrist_yaw: float = 0.0
+
+    @property
+    def vector(self) -> np.ndarray:
+        return np.array([*self.omega, *self.tau, self.wrist_pitch, self.wrist_yaw])
+
+    @classmethod
+    def from_vector(cls, v) -> ArmCorrection:
+        v = [float(x) for x in v]
+        return cls(tuple(v[0:3]), tuple(v[3:6]), v[6], v[7])
+
+
+@dataclass(frozen=True)
+class Correction:
+    """The camera correction ``E`` (a pose in the logged camera frame) and the per-arm terms, by arm name."""
+
+    camera: Pose = field(default_factory=Pose.identity)
+    arms: dict[str, ArmCorrection] = field(default_factory=dict)
+
+    @staticmethod
+    def camera_vector(pose: Pose) -> np.ndarray:
+        return np.concatenate([pose.rotation.as_rotvec(), pose.position])
+
+    @staticmethod
+    def camera_from_vector(v) -> Pose:
+        v = np.asarray(v, dtype=np.float64)
+        return Pose(v[3:6], Rotation.from_rotvec(v[0:3]).as_quat())
+
+    def with_camera(self, pose: Pose) -> Correction:
+        return replace(self, camera=pose)
+
+    def apply(self, kinematics):
+        """A corrected :class:`tipseg.data.FrameKinematics` (same arms, instruments, jaw and timestamps)."""
+        from tipseg.data.kinematics import ArmKinematics, FrameKinematics
+
+        C = kinematics.camera
+        arms = {}
+        for name, arm in kinematics.arms.items():
+            c = self.arms.get(name)
+            if c is None or not np.any(c.vector):
+                arms[name] = arm
+                continue
+            parts = corrected_parts(arm.parts, C, c)
+            arms[name] = ArmKinematics(arm.arm, arm.instrument_type, parts, arm.jaw, arm.timestamp_s)
+        return FrameKinematics(kinematics.timestamp_s, C @ self.camera, arms)
+
+
+def corrected_parts(parts: dict[str, Pose], camera: Pose, c: ArmCorrection) -> dict[str, Pose]:
+    """The corrected world poses of one arm's parts (the module docstring's equations)."""
+    B, W, T = (parts[p].matrix for p in ("base", "wrist", "tip"))
+    tau_world = camera.rotation.apply(np.asarray(c.tau))  # tau is given in the logged camera frame
+    Bn = B.copy()
+    Bn[:3, :3] = B[:3, :3] @ Rotation.from_rotvec(np.asarray(c.omega)).as_matrix()
+    Bn[:3, 3] = B[:3, 3] + tau_world
+    Rp, Ry = np.eye(4), np.eye(4)
+    Rp[:3, :3], Ry[:3, :3] = rot_z(c.wrist_pitch), rot_x(c.wrist_yaw)
+    Wn = Bn @ np.linalg.solve(B, W) @ Rp
+    Tn = Wn @ np.linalg.solve(W, T) @ Ry
+    return {"base": Pose.from_matrix(Bn), "wrist": Pose.from_matrix(Wn), "tip": Pose.from_matrix(Tn)}

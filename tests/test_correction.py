@@ -1,0 +1,128 @@
+"""tipseg.correction: a known perturbation of a synthetic frame's camera and joints is recovered, and a
+wrong segmentation (a missed tip, a non-robotic instrument) does not throw the fit (issue 10)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tipseg.config import SYNTH_PRESETS, CorrectionConfig, RenderConfig, SynthConfig, load_config
+from tipseg.correction import (
+    ArmCorrection,
+    Correction,
+    CorrectionFitter,
+    StreamCorrector,
+    tip_iou,
+    tip_offsets,
+)
+from tipseg.data import read_dataset
+from tipseg.geometry import Pose
+from tipseg.instruments import load_instrument
+from tipseg.render import KinematicsRenderer
+from tipseg.synth.generator import generate
+
+#: the perturbation: a hand-eye error of 1.2 degrees and 4 mm (mostly along the optical axis), and per arm a
+#: roll of 3 degrees, wrist errors of 4 degrees and a 1 mm shift, about the synthetic deviation model's size
+KNOWN = Correction(Pose((0.001, -0.001, 0.0038), Rotation.from_rotvec(np.deg2rad([0.7, -0.8, 0.5])).as_quat()),
+                   {})
+ARM = ArmCorrection((0.0, 0.0, np.deg2rad(3.0)), (0.001, 0.0005, -0.0005), np.deg2rad(4.0), np.deg2rad(-4.0))
+
+
+@pytest.fixture(scope="module")
+def exact(tmp_path_factory):
+    """A tiny dataset with exact kinematics: the labels are what the logged kinematics render."""
+    root = tmp_path_factory.mktemp("exact") / "d"
+    d = SYNTH_PRESETS["tiny"].model_dump() | {"workers": 1, "frames_per_procedure": 2}
+    d["deviation"] = {**d["deviation"], "scale": 0.0}
+    generate(root, load_config(SynthConfig, d), progress=False)
+    ds = read_dataset(root)
+    inst = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
+    frames = [(p.camera_left, p.load_frame(i, load_right=False)) for p in ds.procedures.values() for i in range(2)]
+    return frames, inst
+
+
+def _perturbed(kin):
+    return Correction(KNOWN.camera, {a: ARM for a in kin.arms}).apply(kin)
+
+
+def _render(cam, kin, inst):
+    return KinematicsRenderer(RenderConfig(decimation=10, scale=1)).render_frame(cam, kin, inst)
+
+
+def test_a_known_perturbation_is_recovered(exact):
+    """Tolerance: the corrected tip lands within 1.5 mm of the truth in the camera frame (about 3 pixels at
+    these depths, one work pixel being ~0.4 mm at 8 cm), and its render overlaps the label with a mean tip
+    IoU >= 0.6, 0.3 above the perturbed one: the tips here are 15-35 px across, so the 1-2 px left over cost
+    about a third of the IoU (the true kinematics render at IoU 0.96-0.99 against these polygon labels)."""
+    frames, inst = exact
+    fitter = CorrectionFitter(CorrectionConfig(rounds=3))
+    errs, before, after = [], [], []
+    for cam, fr in frames:
+        bad = _perturbed(fr.kinematics)
+        res = fitter.fit(cam, bad, inst, fr.labels)
+        fixed = res.correction.apply(bad)
+        for arm in fr.kinematics.arms:
+            truth = fr.kinematics.in_camera(arm, "tip").position
+            errs.append((np.linalg.norm(bad.in_camera(arm, "tip").position - truth),
+                         np.linalg.norm(fixed.in_camera(arm, "tip").position - truth)))
+        before.append(tip_iou(_render(cam, bad, inst).labels, fr.labels))
+        after.append(tip_iou(_render(cam, fixed, inst).labels, fr.labels))
+    errs = np.array(errs) * 1000
+    assert np.median(errs[:, 0]) > 3.0  # the perturbation is large (mm)
+    assert np.median(errs[:, 1]) < 1.5, errs
+    assert np.mean(after) >= 0.6 and np.mean(after) > np.mean(before) + 0.3, (before, after)
+
+
+def test_zero_correction_gives_the_logged_poses_and_a_valid_chain(exact):
+    frames, _ = exact
+    kin = frames[0][1].kinematics
+    same = Correction().apply(kin)
+    for arm in kin.arms:
+        for part in ("base", "wrist", "tip"):
+            np.testing.assert_allclose(same.arms[arm].parts[part].matrix, kin.arms[arm].parts[part].matrix, atol=1e-12)
+    bad = _perturbed(kin)
+    for arm in kin.arms:  # the wrist and tip keep their distances to the base: still the instrument's chain
+        for a, b in (("base", "wrist"), ("wrist", "tip")):
+            d0 = np.linalg.norm(kin.arms[arm].parts[a].position - kin.arms[arm].parts[b].position)
+            d1 = np.linalg.norm(bad.arms[arm].parts[a].position - bad.arms[arm].parts[b].position)
+            assert d1 == pytest.approx(d0, abs=1e-9)
+
+
+def test_a_missed_tip_and_a_non_robotic_instrument_do_not_throw_the_fit(exact):
+    """Robustness: Huber loss caps what a wrong pixel can pull, and segmented pixels further than gate_px
+    from every rendered part at the start are dropped (a non-robotic instrument, a false positive)."""
+    frames, inst = exact
+    fitter = CorrectionFitter(CorrectionConfig(rounds=2))
+    clean, wrong = [], []
+    for cam, fr in frames:
+        bad = _perturbed(fr.kinematics)
+        seg = fr.labels.copy()
+        first = sorted(np.unique(fr.instances[fr.labels == 3]))[:1]
+        for arm in first:  # the network missed this arm's tip
+            seg[(fr.labels == 3) & (fr.instances == arm)] = 0
+        h, w = seg.shape
+        yy, xx = np.mgrid[0:h, 0:w]
+        far = np.hypot(yy - 0.1 * h, xx - 0.1 * w) < 0.06 * w  # a suction tube in a corner, labelled tip and base
+        seg[far & (seg == 0) & (yy < 0.1 * h)] = 3
+        seg[far & (seg == 0)] = 1
+        for s, out in ((fr.labels, clean), (seg, wrong)):
+            fixed = fitter.fit(cam, bad, inst, s).correction.apply(bad)
+            r = _render(cam, fixed, inst)
+            off = tip_offsets(r.labels, r.arm_ids, fr.labels, fr.instances)
+            out.append(np.median(list(off.values())) if off else np.nan)
+    r0 = _render(frames[0][0], _perturbed(frames[0][1].kinematics), inst)
+    assert r0.labels.any()
+    clean, wrong = np.nanmedian(clean), np.nanmedian(wrong)
+    assert wrong < clean + 3.0, (clean, wrong)  # pixels at 320x240
+
+
+def test_a_stream_estimates_the_hand_eye_across_frames(exact):
+    frames, inst = exact
+    cam, fr = frames[0]
+    corrector = StreamCorrector(inst, CorrectionConfig(rounds=1, iterations=5, camera_filter=0.5))
+    bad = _perturbed(fr.kinematics)
+    for _ in range(3):
+        res = corrector.correct(cam, bad, fr.labels)
+    assert len(corrector.history) == 3 and res.correction.camera == corrector.hand_eye
+    assert not np.allclose(Correction.camera_vector(corrector.hand_eye), 0)
