@@ -124,5 +124,5 @@ def test_a_stream_estimates_the_hand_eye_across_frames(exact):
     bad = _perturbed(fr.kinematics)
     for _ in range(3):
         res = corrector.correct(cam, bad, fr.labels)
-    assert len(corrector.history) == 3 and res.correction.camera == corrector.hand_eye
+    assert len(corrector.history) == 3 and res.iterations >= 1
     assert not np.allclose(Correction.camera_vector(corrector.hand_eye), 0)

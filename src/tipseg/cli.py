@@ -313,6 +313,36 @@ def bench_memory_cmd(
                    f"{result['rss_mb_end']} MB at the end (growth {result['growth_mb']} MB)")
 
 
+@bench_app.command("correction")
+def bench_correction_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    dataset: str = typer.Option("data/small", "--dataset", help="A synthetic dataset (its labels are the truth)."),
+    procedures: list[str] = typer.Option(None, "--procedure", "-p", help="Procedures (default: the first three)."),
+    frames: int = typer.Option(7, "--frames", min=1, help="Frames per procedure, evenly spaced."),
+    segmentation: str = typer.Option("degraded", "--segmentation", help="labels or degraded (eroded/dilated, "
+                                     "20 %% of the tip removed)."),
+    correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    width: int = typer.Option(1280, min=32), height: int = typer.Option(960, min=32),
+):
+    """Kinematics correction: corrections per second, p50/p95 latency (fit + re-render), rendered tip IoU before/after.
+
+    Example: tipseg bench correction --json --out docs/results/bench_correction.json
+    """
+    from tipseg.bench import bench_correction
+
+    result = bench_correction(dataset, tuple(procedures or ()), frames, width, height, segmentation,
+                              config=_correction_config(True, correction_config))
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+    else:
+        typer.echo(f"{result['frames']} frames: rendered tip IoU {result['tip_iou_before']} -> {result['tip_iou_after']}, "
+                   f"median tip offset {result['tip_offset_px_before_median']} -> {result['tip_offset_px_after_median']} "
+                   f"px; {result['corrections_per_s']} corrections/s (p50 {result['latency_ms_p50']} ms, "
+                   f"p95 {result['latency_ms_p95']} ms)")
+
+
 # --- synthetic data (issue 3) -----------------------------------------------------------------------
 def _save_json(obj: dict, path: str | None) -> None:
     """Write ``obj`` as indented JSON to ``path`` (folders created); nothing when ``path`` is None."""
@@ -498,10 +528,14 @@ def evaluate_cmd(
     preset_name: str = typer.Option(None, "--preset", help="Refuse a checkpoint of another preset."),
     cache_dir: str = typer.Option(None, "--cache-dir"),
     as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
+    correct_kinematics: bool = typer.Option(False, "--correct-kinematics", help="Close the loop: correct the "
+                                            "kinematics from the predictions, re-render R, run the network again "
+                                            "(docs/correction.md)."),
+    correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
 ):
     """Score a checkpoint on one procedure: Dice / IoU of tip, wrist, base, instrument, with and without test-time BN.
 
-    Example: tipseg evaluate runs/tme/checkpoints/best.ckpt data/synthetic -p cadaver_tme
+    Example: tipseg evaluate runs/tme/checkpoints/best.ckpt data/synthetic -p cadaver_tme --correct-kinematics
     """
     from tipseg.engine.evaluate import evaluate_checkpoint
     from tipseg.errors import TipsegError
@@ -511,7 +545,8 @@ def evaluate_cmd(
         if m not in ("none", "bn", "tent"):
             raise TipsegError(f"unknown --test-time {m!r}; choose none, bn or tent")
     res = evaluate_checkpoint(checkpoint, dataset, procedure, modes, out, cache_dir,
-                              expect_method=method, expect_preset=preset_name)
+                              expect_method=method, expect_preset=preset_name,
+                              correction=_correction_config(correct_kinematics, correction_config))
     if as_json:
         emit_json(res)
         return
@@ -520,6 +555,21 @@ def evaluate_cmd(
                    f"IoU {100 * s['tip_iou']:.1f}; wrist {100 * s['wrist_dice']:.1f}, base {100 * s['base_dice']:.1f}, "
                    f"instrument {100 * s['instrument_dice']:.1f} ({s['images']} images, "
                    f"{100 * s['tip_empty_share']:.0f} % with no tip in label and prediction)")
+        if "correction" in s:
+            c, o = s["correction"], s["open_loop"]
+            typer.echo(f"  closed loop: tip Dice {100 * o['tip_dice']:.1f} -> {100 * s['tip_dice']:.1f}; rendered tip IoU "
+                       f"{c['render_tip_iou_before']} -> {c['render_tip_iou_after']}, median tip offset "
+                       f"{c['tip_offset_px_before_median']} -> {c['tip_offset_px_after_median']} px, "
+                       f"{c['corrections_per_s']} corrections/s")
+
+
+def _correction_config(enabled: bool, path: str | None):
+    """The CorrectionConfig of ``--correct-kinematics`` [``--correction-config FILE``], or None."""
+    if not enabled and path is None:
+        return None
+    from tipseg.config import CorrectionConfig, load_yaml_config
+
+    return load_yaml_config(CorrectionConfig, path) if path else CorrectionConfig()
 
 
 @app.command("cv")

@@ -1,10 +1,11 @@
 """Correcting a stream: warm starts and a temporal filter for the slowly varying hand-eye part.
 
-Per frame, the fit starts from the previous frame's correction. Its camera prior is centred on the
+Per frame, the fit starts from the previous frame's correction, and its camera prior is centred on the
 filtered hand-eye estimate ``E``; after the fit, ``E <- E + a (E_frame - E)`` on (rotation vector,
-translation) with ``a = camera_filter``: the hand-eye error changes over minutes, so ``E`` averages the
-per-frame camera estimates (in which per-arm errors and segmentation noise also show), while the per-arm
-terms follow each frame.
+translation) with ``a = camera_filter``. The hand-eye error changes over minutes, so ``E`` averages the
+per-frame camera estimates (in which per-arm errors and segmentation noise also show) and is what a robot
+team feeds back to its calibration; each frame's corrected kinematics are that frame's own fit (camera
+and arm terms fitted together), pulled towards ``E`` by the prior.
 """
 
 from __future__ import annotations
@@ -42,6 +43,6 @@ class StreamCorrector:
         self._frames += 1
         self.history.append({"timestamp_s": float(kinematics.timestamp_s), "hand_eye": he.tolist(),
                              "frame_camera": Correction.camera_vector(res.correction.camera).tolist()})
-        # what is used downstream: this frame's per-arm terms with the filtered hand-eye
-        return FitResult(res.correction.with_camera(self.hand_eye), res.cost_before, res.cost_after, res.iterations,
-                         res.points, res.seg_points, res.notes)
+        # downstream uses this frame's own fit: its per-arm terms were fitted together with its camera, whose
+        # prior the filtered hand-eye centres (swapping in the filtered camera would undo the arm terms' fit)
+        return res

@@ -88,9 +88,14 @@ def _write_prediction(folder: Path, frames: FrameSet, i: int, pred: np.ndarray) 
 
 
 def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, test_time: str = "bn",
-                     batch_size: int | None = None, device="cpu", predictions_dir: Path | None = None
-                     ) -> tuple[list[dict], dict]:
-    """(per-image rows, summary) of ``net`` on ``procedure``; ``net`` is adapted on a copy, never in place."""
+                     batch_size: int | None = None, device="cpu", predictions_dir: Path | None = None,
+                     correction=None, correction_out: Path | None = None) -> tuple[list[dict], dict]:
+    """(per-image rows, summary) of ``net`` on ``procedure``; ``net`` is adapted on a copy, never in place.
+
+    ``correction`` (a CorrectionConfig; kinematics methods only) closes the loop: the predictions correct
+    the kinematics, R is re-rendered and the network runs again; the rows and summary are the second
+    pass's, with the first pass's summary as ``open_loop`` and the correction's figures as ``correction``
+    (its corrected kinematics and hand-eye go to ``correction_out``)."""
     batch_size = batch_size or cfg.model.batch_size
     proc = dataset.procedures[procedure]
     refs = [(procedure, i) for i in range(len(proc.frames))]
@@ -100,13 +105,36 @@ def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
     net = copy.deepcopy(net).to(device)
     t0 = time.perf_counter()
     adapted = adapt(net, _adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
-    rows = []
-    for i, pred in predict_procedure(net, inputs, batch_size, device, predictions_dir):
-        _, labels, _ = inputs_with_labels(dataset, refs[i], inputs)
-        rec = proc.record(i)
-        rows.append({"method": cfg.method, "label": cfg.label, "seed": cfg.seed, "fold": procedure,
-                     "frame_id": rec.frame_id, **image_scores(pred, labels)})
-    summary = summarise(rows) | {"test_time": adapted, "seconds": round(time.perf_counter() - t0, 2)}
+    closed = correction is not None and renders is not None
+
+    def score(frames, out_dir):
+        rows, preds = [], {}
+        for i, pred in predict_procedure(net, frames, batch_size, device, out_dir):
+            _, labels, _ = inputs_with_labels(dataset, refs[i], frames)
+            rows.append({"method": cfg.method, "label": cfg.label, "seed": cfg.seed, "fold": procedure,
+                         "frame_id": proc.record(i).frame_id, **image_scores(pred, labels)})
+            preds[i] = pred
+        return rows, preds
+
+    rows, preds = score(inputs, None if closed else predictions_dir)
+    extra = {}
+    if closed:
+        from tipseg.engine.closed_loop import (
+            correct_procedure,
+            summarise_correction,
+            write_correction_outputs,
+        )
+
+        extra["open_loop"] = summarise(rows)
+        run = correct_procedure(dataset, procedure, preds, renders, cfg.render, correction, progress=False)
+        rows, _ = score(FrameSet(dataset, refs, cfg.model.input_hw, run.renders, labels=False), predictions_dir)
+        per_frame = {r["frame_id"]: r for r in run.rows}
+        for r in rows:
+            r.update({k: v for k, v in per_frame.get(r["frame_id"], {}).items() if k != "frame_id"})
+        extra["correction"] = summarise_correction(run) | {"config": correction.model_dump(mode="json")}
+        if correction_out is not None:
+            write_correction_outputs(correction_out, run)
+    summary = summarise(rows) | extra | {"test_time": adapted, "seconds": round(time.perf_counter() - t0, 2)}
     cos = node_cosine(getattr(net, "_nodes", []))
     if cos is not None:
         summary["node_cosine_between_images"] = cos
@@ -162,8 +190,10 @@ def read_rows(path: Path) -> list[dict]:
 
 def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str] | tuple[str, ...] = ("bn", "none"),
                         out: str | Path | None = None, cache_dir=None, device: str = "cpu",
-                        expect_method: str | None = None, expect_preset: str | None = None) -> dict:
-    """Score a checkpoint on ``procedure`` under each test-time mode; writes per-image CSVs + JSON to ``out``."""
+                        expect_method: str | None = None, expect_preset: str | None = None, correction=None) -> dict:
+    """Score a checkpoint on ``procedure`` under each test-time mode; writes per-image CSVs + JSON to ``out``.
+    ``correction`` (a CorrectionConfig) closes the loop (:func:`evaluate_network`); its corrected kinematics
+    and hand-eye go to ``out/correction-<mode>/``."""
     from tipseg.data import read_dataset
     from tipseg.data.render_cache import RenderCache
     from tipseg.data.splits import check_procedures
@@ -188,8 +218,12 @@ def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str]
     renders = RenderCache(ds, ckpt.config.render, cache_dir) if needs_r else None
     result = {"checkpoint": str(ckpt.path), "method": ckpt.config.method, "label": ckpt.config.label,
               "preset": ckpt.preset, "dataset": str(ds.root), "procedure": procedure, "modes": {}}
+    if correction is not None and not needs_r:
+        raise TipsegError(f"--correct-kinematics needs a kinematics method; {ckpt.config.label} uses no R")
     for mode in test_time:
-        rows, summary = evaluate_network(net, ckpt.config, ds, procedure, renders, mode, device=device)
+        rows, summary = evaluate_network(net, ckpt.config, ds, procedure, renders, mode, device=device,
+                                         correction=correction,
+                                         correction_out=out / f"correction-{mode}" if out is not None and correction else None)
         result["modes"][mode] = summary
         if out is not None:
             write_rows(out / f"per_image_tt-{mode}.csv", rows)

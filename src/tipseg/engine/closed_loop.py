@@ -1,0 +1,142 @@
+"""The closed loop (docs/correction.md): network -> kinematics correction -> re-render -> network again.
+
+``correct_procedure`` takes the network's predictions of one procedure (label-size part maps, in frame
+order), corrects each frame's kinematics with a :class:`tipseg.correction.StreamCorrector` (warm starts, a
+filtered hand-eye), and re-renders R from the corrected kinematics. ``CorrectedRenders`` then stands in
+for the render cache in a second pass of the network. The per-frame rendered tip IoU and tip offset
+against the labels, before and after, are what the correction is judged by.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tipseg.config import CorrectionConfig, RenderConfig
+
+
+@dataclass
+class CorrectedRenders:
+    """The corrected R of each frame, read like a render cache (``labels(procedure, index)``)."""
+
+    base: object  #: the RenderCache of the logged kinematics (frames not corrected fall back to it)
+    renders: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
+
+    @property
+    def tolerance_s(self) -> float:
+        return self.base.tolerance_s
+
+    def labels(self, procedure: str, index: int) -> np.ndarray:
+        r = self.renders.get((procedure, index))
+        return r if r is not None else self.base.labels(procedure, index)
+
+
+@dataclass
+class CorrectionRun:
+    renders: CorrectedRenders
+    rows: list[dict]  #: per frame: rendered tip IoU and median tip offset before / after, latency
+    history: list[dict]  #: the stream corrector's hand-eye estimate per frame
+    kinematics: list  #: corrected KinematicsRow objects (kinematics.csv format)
+    seconds: float
+
+
+def correct_procedure(dataset, procedure: str, predictions: dict[int, np.ndarray], base_renders, render: RenderConfig,
+                      config: CorrectionConfig | None = None, progress: bool | None = None) -> CorrectionRun:
+    """Correct every predicted frame of ``procedure`` (in timestamp order) and re-render it."""
+    from tipseg.correction import StreamCorrector, tip_iou, tip_offsets
+    from tipseg.data.kinematics import KinematicsRow
+    from tipseg.instruments import load_instrument
+    from tipseg.progress import track
+    from tipseg.render import KinematicsRenderer
+
+    proc = dataset.procedures[procedure]
+    cam = proc.camera_left
+    instruments = {t: load_instrument(s, dataset.root) for t, s in dataset.instruments.items()}
+    corrector = StreamCorrector(instruments, config)
+    renderer = KinematicsRenderer(render)
+    out = CorrectedRenders(base_renders)
+    rows, kin_rows = [], []
+    order = sorted(predictions, key=lambda i: proc.frames[i].timestamp_s)
+    t_all = time.perf_counter()
+    for i in track(order, f"correcting {procedure}", enabled=progress):
+        frame = proc.load_frame(i, base_renders.tolerance_s, load_right=False, load_labels=True)
+        t = time.perf_counter()
+        res = corrector.correct(cam, frame.kinematics, predictions[i])
+        fixed = res.correction.apply(frame.kinematics)
+        after = renderer.render_frame(cam, fixed, instruments)
+        latency = time.perf_counter() - t
+        out.renders[(procedure, i)] = after.labels
+        row = {"frame_id": proc.record(i).frame_id, "correction_ms": round(1000 * latency, 2)}
+        if frame.labels is not None:
+            before = renderer.render_frame(cam, frame.kinematics, instruments)
+            ob = tip_offsets(before.labels, before.arm_ids, frame.labels, frame.instances)
+            oa = tip_offsets(after.labels, after.arm_ids, frame.labels, frame.instances)
+            row |= {"render_tip_iou_before": round(tip_iou(before.labels, frame.labels), 5),
+                    "render_tip_iou_after": round(tip_iou(after.labels, frame.labels), 5),
+                    "tip_offset_px_before": round(float(np.median(list(ob.values()))), 3) if ob else "",
+                    "tip_offset_px_after": round(float(np.median(list(oa.values()))), 3) if oa else ""}
+        rows.append(row)
+        kin_rows.append(KinematicsRow(frame.timestamp_s, "camera", "endoscope", "camera", fixed.camera))
+        for name, arm in fixed.arms.items():
+            for part, pose in arm.parts.items():
+                kin_rows.append(KinematicsRow(frame.timestamp_s, name, arm.instrument_type, part, pose,
+                                              arm.jaw if part == "tip" else None))
+    return CorrectionRun(out, rows, corrector.history, kin_rows, time.perf_counter() - t_all)
+
+
+def summarise_correction(run: CorrectionRun) -> dict:
+    """Means of the rendered tip IoU, medians of the tip offset, before and after; corrections per second."""
+    def col(k):
+        return np.array([r[k] for r in run.rows if r.get(k, "") != ""], float)
+
+    out = {"frames": len(run.rows), "corrections_per_s": round(len(run.rows) / max(run.seconds, 1e-9), 2),
+           "latency_ms_p50": round(float(np.median(col("correction_ms"))), 2) if run.rows else None}
+    for k in ("render_tip_iou_before", "render_tip_iou_after"):
+        v = col(k)
+        out[k] = round(float(v.mean()), 4) if len(v) else None
+    for k in ("tip_offset_px_before", "tip_offset_px_after"):
+        v = col(k)
+        out[k + "_median"] = round(float(np.median(v)), 2) if len(v) else None
+    return out
+
+
+def write_correction_outputs(folder: Path, run: CorrectionRun) -> list[Path]:
+    """``corrected_kinematics.csv`` (kinematics.csv's format), ``hand_eye.csv`` and ``hand_eye.png``."""
+    import csv
+
+    from tipseg.data.kinematics import write_kinematics
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = [folder / "corrected_kinematics.csv", folder / "hand_eye.csv", folder / "hand_eye.png"]
+    write_kinematics(paths[0], run.kinematics)
+    with paths[1].open("w", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["timestamp_s", "rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m", "frame_rx_rad", "frame_ry_rad",
+                    "frame_rz_rad", "frame_tx_m", "frame_ty_m", "frame_tz_m"])
+        for h in run.history:
+            w.writerow([repr(h["timestamp_s"]), *(f"{v:.6g}" for v in h["hand_eye"] + h["frame_camera"])])
+    _plot_hand_eye(run.history, paths[2])
+    return paths
+
+
+def _plot_hand_eye(history: list[dict], path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    t = np.array([h["timestamp_s"] for h in history])
+    he = np.array([h["hand_eye"] for h in history]).reshape(-1, 6)
+    fr = np.array([h["frame_camera"] for h in history]).reshape(-1, 6)
+    fig = Figure(figsize=(9, 4.5))
+    for k, (sl, unit, scale, title) in enumerate([(slice(0, 3), "degrees", np.rad2deg(1.0), "rotation"),
+                                                  (slice(3, 6), "mm", 1000.0, "translation")]):
+        ax = fig.add_subplot(1, 2, k + 1)
+        for j, c in zip(range(sl.start, sl.stop), ("tab:red", "tab:green", "tab:blue")):
+            ax.plot(t, fr[:, j] * scale, ".", color=c, alpha=0.35, ms=3)
+            ax.plot(t, he[:, j] * scale, "-", color=c, label="xyz"[j - sl.start])
+        ax.set(xlabel="time (s)", ylabel=unit, title=f"hand-eye correction: {title}")
+        ax.legend(fontsize=8)
+    fig.suptitle("filtered estimate (lines) and per-frame fits (dots), camera frame", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
