@@ -248,3 +248,47 @@ def test_predict_a_folder_of_images_and_a_video_reporting_bad_frames(ckpt, tiny_
     code, _, err = tipseg_main("predict", path, small, "--out", tmp_path / "p4")
     assert code == 2 and "the frame is 160x120 but the camera is 320x240" in err
     assert len(list((tmp_path / "p4" / "labels").glob("*.png"))) == 2
+
+
+def test_the_closed_loop_through_evaluate_and_predict(ckpt, tiny_dataset, tmp_path, tipseg_main):
+    """--correct-kinematics: the loop runs, its figures and the robot team's outputs are written, and an
+    image-only checkpoint refuses it in one line (issue 10)."""
+    path, procs = ckpt
+    out = tmp_path / "ev"
+    code, stdout, err = tipseg_main("evaluate", path, tiny_dataset, "-p", procs[1], "--test-time", "none",
+                                    "--correct-kinematics", "--out", out, "--json")
+    assert code == 0, err
+    s = json.loads(stdout)["modes"]["none"]
+    c = s["correction"]
+    assert c["frames"] == s["images"] and 0.0 <= c["render_tip_iou_after"] <= 1.0 and "tip_dice" in s["open_loop"]
+    rows = list(csv_rows(out / "per_image_tt-none.csv"))
+    assert {"render_tip_iou_before", "render_tip_iou_after", "correction_ms"} <= set(rows[0])
+    kin = (out / "correction-none" / "corrected_kinematics.csv").read_text().splitlines()
+    assert kin[0].startswith("timestamp_s,arm,instrument_type,part,x,y,z,qx,qy,qz,qw")
+    assert len((out / "correction-none" / "hand_eye.csv").read_text().splitlines()) == 1 + s["images"]
+    assert (out / "correction-none" / "hand_eye.png").stat().st_size > 1000
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", tmp_path / "pred",
+                               "--correct-kinematics")
+    assert code == 0, err
+    lines = [json.loads(x) for x in (tmp_path / "pred" / "predictions.jsonl").read_text().splitlines()]
+    assert all("correction" in x["latency_ms"] for x in lines)
+    assert (tmp_path / "pred" / "corrected_kinematics.csv").is_file()
+
+
+def test_the_closed_loop_refuses_an_image_only_checkpoint(tiny_dataset, tmp_path, tipseg_main):
+    from tipseg.config import train_config
+    from tipseg.engine.train import train
+
+    procs = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"]
+    res = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method="unet", epochs=1), "tiny",
+                progress=False, limit_train_batches=1)
+    code, _, err = tipseg_main("evaluate", res.best, tiny_dataset, "-p", procs[1], "--correct-kinematics")
+    lines = [x for x in err.splitlines() if x.startswith("error:")]
+    assert code == 2 and len(lines) == 1 and "needs a kinematics method" in lines[0], err
+
+
+def csv_rows(path):
+    import csv
+
+    with open(path) as fh:
+        yield from csv.DictReader(fh)

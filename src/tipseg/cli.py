@@ -632,6 +632,10 @@ def predict_cmd(
     onnx: str = typer.Option(None, "--onnx", help="The ONNX file exported from this checkpoint (--backend onnx)."),
     precision: str = typer.Option(None, "--precision", help="fp32 or bf16 autocast (default: bf16 on cuda, fp32 on cpu)."),
     compile_net: bool = typer.Option(False, "--compile", help="torch.compile the network (PyTorch backend)."),
+    correct_kinematics: bool = typer.Option(False, "--correct-kinematics", help="Close the loop: correct the "
+                                            "kinematics from each prediction, re-render, segment again; writes "
+                                            "corrected_kinematics.csv and hand_eye.csv/png (docs/correction.md)."),
+    correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
 ):
     """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
@@ -647,7 +651,8 @@ def predict_cmd(
     src = open_source(source, procedure, kinematics=kinematics, camera=camera, timestamps=timestamps, fps=fps,
                       start=start, instruments=instruments, tolerance_s=tolerance)
     res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx, precision=precision,
-                         compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True))
+                         compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True),
+                         correction=_correction_config(correct_kinematics, correction_config))
     n_problems = len(res["problems"])
     extra = f", {n_problems} frame(s) skipped with a warning" if n_problems else ""
     if res["unassigned_frames"]:

@@ -223,10 +223,10 @@ class CorrectionConfig(StrictModel):
     """
 
     work_width: int = Field(320, ge=32, le=4096)
-    points_per_part: int = Field(80, ge=4, le=2000)
-    seg_points_per_part: int = Field(80, ge=4, le=2000)
-    iterations: int = Field(8, ge=1, le=100)
-    rounds: int = Field(2, ge=1, le=5)
+    points_per_part: int = Field(60, ge=4, le=2000)
+    seg_points_per_part: int = Field(60, ge=4, le=2000)
+    iterations: int = Field(12, ge=1, le=100)
+    rounds: int = Field(1, ge=1, le=5)
     huber_px: float = Field(2.0, gt=0.0)
     gate_px: float = Field(30.0, gt=0.0)
     decimation: float = Field(10.0, ge=1.0)

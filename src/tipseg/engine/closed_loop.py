@@ -47,7 +47,6 @@ def correct_procedure(dataset, procedure: str, predictions: dict[int, np.ndarray
                       config: CorrectionConfig | None = None, progress: bool | None = None) -> CorrectionRun:
     """Correct every predicted frame of ``procedure`` (in timestamp order) and re-render it."""
     from tipseg.correction import StreamCorrector, tip_iou, tip_offsets
-    from tipseg.data.kinematics import KinematicsRow
     from tipseg.instruments import load_instrument
     from tipseg.progress import track
     from tipseg.render import KinematicsRenderer
@@ -79,12 +78,22 @@ def correct_procedure(dataset, procedure: str, predictions: dict[int, np.ndarray
                     "tip_offset_px_before": round(float(np.median(list(ob.values()))), 3) if ob else "",
                     "tip_offset_px_after": round(float(np.median(list(oa.values()))), 3) if oa else ""}
         rows.append(row)
-        kin_rows.append(KinematicsRow(frame.timestamp_s, "camera", "endoscope", "camera", fixed.camera))
-        for name, arm in fixed.arms.items():
+        kin_rows.append(fixed)
+    return CorrectionRun(out, rows, corrector.history, kinematics_rows(kin_rows), time.perf_counter() - t_all)
+
+
+def kinematics_rows(frames: list) -> list:
+    """kinematics.csv rows (:class:`tipseg.data.kinematics.KinematicsRow`) of corrected FrameKinematics."""
+    from tipseg.data.kinematics import KinematicsRow
+
+    rows = []
+    for k in frames:
+        rows.append(KinematicsRow(k.timestamp_s, "camera", "endoscope", "camera", k.camera))
+        for name, arm in k.arms.items():
             for part, pose in arm.parts.items():
-                kin_rows.append(KinematicsRow(frame.timestamp_s, name, arm.instrument_type, part, pose,
-                                              arm.jaw if part == "tip" else None))
-    return CorrectionRun(out, rows, corrector.history, kin_rows, time.perf_counter() - t_all)
+                rows.append(KinematicsRow(k.timestamp_s, name, arm.instrument_type, part, pose,
+                                          arm.jaw if part == "tip" else None))
+    return rows
 
 
 def summarise_correction(run: CorrectionRun) -> dict:

@@ -166,14 +166,20 @@ def measure_fps(net, input_hw: tuple[int, int], runs: int = 20, warmup: int = 3,
     return round(runs / (time.perf_counter() - t0), 2)
 
 
+#: per-image columns the closed loop adds (engine.closed_loop)
+CLOSED_LOOP_KEYS = ("render_tip_iou_before", "render_tip_iou_after", "tip_offset_px_before", "tip_offset_px_after",
+                    "correction_ms")
+
+
 def write_rows(path: Path, rows: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
+    keys = list(ROW_KEYS) + [k for k in CLOSED_LOOP_KEYS if rows and k in rows[0]]
     with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=ROW_KEYS, extrasaction="ignore")
+        w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow({k: (f"{r[k]:.5f}" if isinstance(r[k], float) else r[k]) for k in ROW_KEYS})
+            w.writerow({k: (f"{r[k]:.5f}" if isinstance(r.get(k), float) else r.get(k, "")) for k in keys})
     tmp.replace(path)
 
 

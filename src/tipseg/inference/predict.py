@@ -108,8 +108,10 @@ def open_source(source, procedure: str | None = None, *, kinematics=None, camera
 
 def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = 0.15,
                    device: str = "cpu", progress: bool | None = None, onnx=None, warn=None,
-                   precision: str | None = None, compile: bool = False) -> dict:
-    """Segment every frame of ``src`` (see :func:`open_source`) into ``out``; resumable."""
+                   precision: str | None = None, compile: bool = False, correction=None) -> dict:
+    """Segment every frame of ``src`` (see :func:`open_source`) into ``out``; resumable. ``correction`` (a
+    CorrectionConfig) closes the loop; the corrected poses go to ``out/corrected_kinematics.csv`` and the
+    hand-eye estimate to ``out/hand_eye.csv`` / ``hand_eye.png`` (of the frames segmented in this run)."""
     from tipseg.inference.segmenter import Segmenter, tip_per_arm
 
     if fmt not in ("ours", "endovis"):
@@ -122,6 +124,9 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     seg.full_render = True  # the overlays draw R's outline at the frame's size
     if seg.uses_kinematics and src.kinematics is None:
         raise TipsegError(f"{seg.config.label} needs kinematics; the source has none")
+    if correction is not None:
+        seg.correct_kinematics(correction)
+    corrected: list = []
     (out / "labels").mkdir(parents=True, exist_ok=True)
     (out / "overlays").mkdir(exist_ok=True)
     jsonl = out / "predictions.jsonl"
@@ -159,6 +164,8 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
                 if missing:
                     raise TipsegError(f"frame {frame_id}: kinematics miss arm(s) {', '.join(missing)}")
             pred = seg.predict(image, kin, src.camera)
+            if pred.corrected_kinematics is not None:
+                corrected.append(pred.corrected_kinematics)
             labels = ENDOVIS_VALUES[pred.labels] if fmt == "endovis" else pred.labels
             _atomic_png(label_png, labels)
             _atomic_png(overlay_jpg, overlay(image, pred.labels, pred.render)[..., ::-1], ".jpg")
@@ -173,6 +180,10 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
             log.flush()
             written += 1
             kept.append((overlay_jpg, t))
+    if correction is not None and corrected:
+        from tipseg.engine.closed_loop import CorrectionRun, kinematics_rows, write_correction_outputs
+
+        write_correction_outputs(out, CorrectionRun(None, [], seg.corrector.history, kinematics_rows(corrected), 0.0))
     kept = [(p, t) for p, t in kept if p.is_file()]
     video = write_video([p for p, _ in kept], [t for _, t in kept], out / "overlay.mp4")
     return {"out": str(out), "frames": src.count, "written": written, "skipped": skipped, "problems": problems,

@@ -34,7 +34,9 @@ class Prediction:
     -1 none), or None for image-only methods. Unless the segmenter renders at full size
     (``Segmenter.full_render``), R was rendered only at the pixels the network takes and these two are its
     nearest-neighbour enlargement, made on first read. ``probabilities``: (4, H, W) float32 softmax, on
-    request. ``timings_ms``: render, network, other.
+    request. ``timings_ms``: render, network, other (and correction, in the closed loop, with render and
+    network summed over both passes). ``corrected_kinematics``: the corrected FrameKinematics in the closed
+    loop, else None.
     """
 
     def __init__(self, labels: np.ndarray, render: np.ndarray | None, render_arm_ids: np.ndarray | None,
@@ -43,6 +45,7 @@ class Prediction:
         self._render, self._arm_ids = render, render_arm_ids
         self.probabilities = probabilities
         self.timings_ms = timings_ms or {}
+        self.corrected_kinematics = None
 
     def _full(self, a: np.ndarray | None) -> np.ndarray | None:
         if a is None or a.shape == self.labels.shape:
@@ -86,6 +89,17 @@ class Segmenter:
         self.uses_kinematics = uses_kinematics(config.method, config.model)
         self.full_render = False  #: render R at the frame's size, not only at the network's input pixels
         self._renderer = None
+        self.corrector = None  #: a tipseg.correction.StreamCorrector when the loop is closed
+
+    def correct_kinematics(self, config=None) -> None:
+        """Close the loop (docs/correction.md): each :meth:`predict` segments, corrects the kinematics from
+        that segmentation (warm-started, hand-eye filtered over the frames), re-renders R and segments
+        again; the prediction carries the corrected kinematics."""
+        from tipseg.correction import StreamCorrector
+
+        if not self.uses_kinematics:
+            raise TipsegError(f"--correct-kinematics needs a kinematics method; {self.config.label} uses no R")
+        self.corrector = StreamCorrector(self.instruments, config)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None, onnx: str | Path | None = None,
@@ -168,8 +182,21 @@ class Segmenter:
         return Prediction(labels, prep.render, prep.arm_ids, probs, {k: round(v, 2) for k, v in timings.items()})
 
     def predict(self, image: np.ndarray, kinematics=None, camera=None, probabilities: bool = False) -> Prediction:
-        """Segment one RGB frame (H, W, 3) uint8, with its matched kinematics and camera."""
-        return self.infer(self.prepare(image, kinematics, camera), probabilities)
+        """Segment one RGB frame (H, W, 3) uint8, with its matched kinematics and camera (closed loop: see
+        :meth:`correct_kinematics`)."""
+        first = self.infer(self.prepare(image, kinematics, camera), probabilities and self.corrector is None)
+        if self.corrector is None:
+            return first
+        tc = time.perf_counter()
+        self.corrector.instruments = self.instruments
+        fit = self.corrector.correct(camera, kinematics, first.labels)
+        fixed = fit.correction.apply(kinematics)
+        ms = 1000 * (time.perf_counter() - tc)
+        out = self.infer(self.prepare(image, fixed, camera), probabilities)
+        out.corrected_kinematics = fixed
+        out.timings_ms = {k: round(first.timings_ms[k] + out.timings_ms[k], 2) for k in out.timings_ms} | {
+            "correction": round(ms, 2)}
+        return out
 
 
 @dataclass
@@ -227,7 +254,7 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
     def matched(t):
         return kinematics_log.match(t, tolerance_s, f"frame at t={t:g} s", mode=match) if segmenter.uses_kinematics else None
 
-    if not adapt_bn and pipelined:
+    if not adapt_bn and pipelined and segmenter.corrector is None:  # the closed loop runs frame by frame
         yield from _pipelined(segmenter, frames, matched, camera)
         return
     for n, (t, image) in enumerate(frames):
