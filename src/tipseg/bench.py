@@ -343,9 +343,26 @@ def _procedure_stream(dataset: str, procedure: str, width: int, height: int, n: 
     return camera, {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}, frames, _Log()
 
 
+def _timed_stream(seg, stream_frames, log, camera, n: int) -> dict:
+    """fps (after one warm-up frame), p50/p95 latency and the median split of ``seg.stream`` over the frames."""
+    import numpy as np
+
+    out = []
+    it = seg.stream(stream_frames, log, camera)
+    next(it)  # warm-up frame
+    t0 = time.perf_counter()
+    for r in it:
+        out.append(r.prediction.timings_ms)
+    wall = time.perf_counter() - t0
+    lat = [sum(t.values()) for t in out]
+    return {"fps": round(n / wall, 2), "latency_ms_p50": round(float(np.percentile(lat, 50)), 1),
+            "latency_ms_p95": round(float(np.percentile(lat, 95)), 1),
+            "split_ms": {k: round(float(np.median([t[k] for t in out])), 1) for k in out[0]}}
+
+
 def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 1280, height: int = 960,
                    frames: int | None = None, seed: int = 0, method: str = "vkgl", checkpoint: str | None = None,
-                   dataset: str | None = None, procedure: str | None = None) -> dict:
+                   dataset: str | None = None, procedure: str | None = None, closed_loop: bool = False) -> dict:
     """End-to-end fps of ``Segmenter.stream`` (its default: pipelined on a GPU, one frame after the other
     on a CPU) at ``width`` x ``height``, against network-only fps in the same run.
 
@@ -357,7 +374,9 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
     ``fps`` = frames / wall time of the stream after one warm-up frame; ``latency_ms_p50/p95``: per frame,
     from the start of its preparation to its labels; ``split_ms``: median render, network and other
     (letterbox, normalise, labels back at the camera's size) per frame; ``network_only_fps``: the network
-    alone on the same input tensors, batch 1, ``torch.inference_mode``.
+    alone on the same input tensors, batch 1, ``torch.inference_mode``. ``closed_loop``: the same stream
+    again with ``Segmenter.correct_kinematics`` (network, correction, re-render, network), as
+    ``closed_loop`` beside the open-loop figures.
     """
     import numpy as np
     import torch
@@ -398,22 +417,14 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
             for _ in range(max(3, n // 2)):
                 net(prep.image, prep.render_input)
             network_only_fps = max(3, n // 2) / (time.perf_counter() - t0)
-        out = []
-        it = seg.stream(stream_frames, log, camera)
-        next(it)  # warm-up frame
-        t0 = time.perf_counter()
-        for r in it:
-            out.append(r.prediction.timings_ms)
-        wall = time.perf_counter() - t0
-        lat = [sum(t.values()) for t in out]
-        results[name] = {
-            "input_hw": list(seg.config.model.input_hw), "frames": n, "fps": round(n / wall, 2),
-            "latency_ms_p50": round(float(np.percentile(lat, 50)), 1),
-            "latency_ms_p95": round(float(np.percentile(lat, 95)), 1),
-            "split_ms": {k: round(float(np.median([t[k] for t in out])), 1) for k in ("render", "network", "other")},
-            "network_only_fps": round(network_only_fps, 2),
-            "end_to_end_over_network_only": round((n / wall) / network_only_fps, 3),
-        }
+        open_loop = _timed_stream(seg, stream_frames, log, camera, n)
+        results[name] = {"input_hw": list(seg.config.model.input_hw), "frames": n, **open_loop,
+                         "network_only_fps": round(network_only_fps, 2),
+                         "end_to_end_over_network_only": round(open_loop["fps"] / network_only_fps, 3)}
+        if closed_loop and seg.uses_kinematics:
+            seg.correct_kinematics()
+            results[name]["closed_loop"] = _timed_stream(seg, stream_frames, log, camera, n)  # network twice + correction
+            seg.corrector = None
     source = ({"checkpoint": str(checkpoint), "dataset": str(dataset), "procedure": procedure}
               if checkpoint is not None else {"scene": "two-arm scene, random images, random weights"})
     return {"benchmark": "pipeline", "camera": [width, height], "method": method, "load_avg_1m_start": load_start,

@@ -273,6 +273,7 @@ def bench_pipeline_cmd(
     checkpoint: str = typer.Option(None, "--checkpoint", help="A trained checkpoint (its preset) instead of random weights."),
     dataset: str = typer.Option(None, "--dataset", help="With --checkpoint: the dataset whose frames are streamed."),
     procedure: str = typer.Option(None, "--procedure", help="With --checkpoint: the procedure streamed."),
+    closed_loop: bool = typer.Option(False, "--closed-loop", help="Also time the closed loop (--correct-kinematics)."),
 ):
     """End-to-end fps, p50/p95 latency and its split (render, network, other) against network-only fps.
 
@@ -286,7 +287,7 @@ def bench_pipeline_cmd(
     names = _model_presets(preset_names, ("cpu", "paper"))
     _check_method(method)
     _emit_per_preset(bench_pipeline(names, width, height, frames, method=method, checkpoint=checkpoint,
-                                    dataset=dataset, procedure=procedure), out, as_json)
+                                    dataset=dataset, procedure=procedure, closed_loop=closed_loop), out, as_json)
 
 
 @bench_app.command("memory")
