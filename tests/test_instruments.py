@@ -115,10 +115,37 @@ def test_cad_units_as_a_number_and_the_size_check(tmp_path):
             load_cad_instrument(folder)
         assert needle in str(err.value) and "instrument.yaml" in str(err.value)
     spec["units"] = "mm"
-    spec["parts"]["base"] = "base.dae"
-    (folder / "base.dae").write_text("<COLLADA/>")
+    spec["parts"]["base"] = "base.3ds"
+    (folder / "base.3ds").write_text("x")
     (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
-    with pytest.raises(TipsegError, match=r"unsupported mesh format '.dae'; supported: .stl, .obj, .ply"):
+    with pytest.raises(TipsegError, match=r"unsupported mesh format '.3ds'; supported: .stl, .obj, .ply.*\.dae"):
+        load_cad_instrument(folder)
+
+
+def test_collada_meshes_are_read_with_their_unit_checked(tmp_path):
+    """The dVRK ships COLLADA (.dae): read with trimesh + pycollada; its <unit> must agree with instrument.yaml."""
+    import trimesh
+
+    folder = write_cad_instrument(builtin_model("cadiere_forceps"), tmp_path / "cad", units="mm")
+    spec = yaml.safe_load((folder / "instrument.yaml").read_text())
+    ref = load_cad_instrument(folder)
+    base = trimesh.load(folder / spec["parts"]["base"], force="mesh")
+    text = trimesh.exchange.dae.export_collada(base).decode()  # trimesh writes no <unit>: add the file's own
+    assert "<unit" not in text and text.count("</asset>") == 1
+    (folder / "base.dae").write_text(text.replace("</asset>", '<unit meter="0.001" name="millimeter"/></asset>'))
+    spec["parts"]["base"] = "base.dae"
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    got = load_cad_instrument(folder)
+    ext = lambda m: np.ptp(np.asarray(m.pieces[0].mesh.vertices), axis=0)  # noqa: E731
+    np.testing.assert_allclose(ext(got), ext(ref), rtol=1e-6)
+    spec["units"] = "m"  # the file says millimetres
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    with pytest.raises(TipsegError, match=r"says 1 unit = 0.001 m but instrument.yaml's units give 1 m"):
+        load_cad_instrument(folder)
+    spec["units"] = "mm"
+    (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
+    (folder / "base.dae").write_text("<COLLADA/>")
+    with pytest.raises(TipsegError, match="COLLADA file not readable"):
         load_cad_instrument(folder)
 
 

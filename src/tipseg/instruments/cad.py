@@ -30,9 +30,9 @@ from tipseg.instruments.builtin import BUILTIN_MODELS, builtin_model
 from tipseg.instruments.model import PARTS, InstrumentModel, MeshPiece
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-#: What Open3D reads. COLLADA (.dae, the dVRK's meshes) is not among them: convert it (e.g. Blender or
-#: meshlab: File > Export as .stl/.ply) until a maintained reader is a dependency.
-MESH_FORMATS = (".stl", ".obj", ".ply", ".off", ".gltf", ".glb")
+#: What Open3D reads, plus COLLADA (.dae, the dVRK's meshes), read with trimesh and pycollada.
+OPEN3D_FORMATS = (".stl", ".obj", ".ply", ".off", ".gltf", ".glb")
+MESH_FORMATS = (*OPEN3D_FORMATS, ".dae")
 #: A surgical instrument's parts span millimetres (jaws) to about half a metre (a shaft).
 MIN_EXTENT_M, MAX_EXTENT_M = 0.002, 2.0
 
@@ -81,14 +81,36 @@ def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
     if not path.is_file():
         raise TipsegError("mesh file not found", path)
     if path.suffix.lower() not in MESH_FORMATS:
-        raise TipsegError(f"unsupported mesh format {path.suffix!r}; supported: {', '.join(MESH_FORMATS)}"
-                          + (" (convert COLLADA with Blender or meshlab)" if path.suffix.lower() == ".dae" else ""), path)
-    mesh = o3d.io.read_triangle_mesh(str(path))
+        raise TipsegError(f"unsupported mesh format {path.suffix!r}; supported: {', '.join(MESH_FORMATS)}", path)
+    mesh = _read_collada(path, scale) if path.suffix.lower() == ".dae" else o3d.io.read_triangle_mesh(str(path))
     if len(mesh.triangles) == 0:
         raise TipsegError("mesh has no triangles (unreadable or empty file)", path)
     mesh.remove_duplicated_vertices()  # STL stores each triangle's corners apart: decimation needs them joined
     mesh.scale(scale, center=np.zeros(3))
     mesh.compute_vertex_normals()
+    return mesh
+
+
+def _read_collada(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
+    """A COLLADA file's geometry (every node, its transforms applied) as one Open3D mesh, in the file's units.
+
+    A ``<unit meter="...">`` other than instrument.yaml's ``units`` is an error: the two must agree, so a
+    mesh is never scaled twice or not at all."""
+    import re
+
+    import trimesh
+
+    head = path.read_bytes()[:4096].decode("utf-8", "replace")
+    unit = re.search(r'<unit[^>]*meter\s*=\s*"([^"]+)"', head)
+    if unit is not None and not np.isclose(float(unit.group(1)), scale, rtol=1e-6):
+        raise TipsegError(f"the COLLADA file says 1 unit = {float(unit.group(1)):g} m but instrument.yaml's units "
+                          f"give {scale:g} m: make them agree (units: {float(unit.group(1)):g})", path)
+    try:
+        tm = trimesh.load(str(path), force="mesh")
+    except Exception as err:  # pycollada raises many kinds of errors on a bad file
+        raise TipsegError(f"COLLADA file not readable ({type(err).__name__}: {err})", path) from None
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(tm.vertices, dtype=np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(tm.faces, dtype=np.int32)))
     return mesh
 
 
