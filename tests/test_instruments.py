@@ -136,7 +136,7 @@ def test_collada_meshes_are_read_with_their_unit_checked(tmp_path):
     spec["parts"]["base"] = "base.dae"
     (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
     got = load_cad_instrument(folder)
-    ext = lambda m: np.ptp(np.asarray(m.pieces[0].mesh.vertices), axis=0)  # noqa: E731
+    ext = lambda m: np.ptp(np.asarray(m.pieces[0].mesh.vertices), axis=0)
     np.testing.assert_allclose(ext(got), ext(ref), rtol=1e-6)
     spec["units"] = "m"  # the file says millimetres
     (folder / "instrument.yaml").write_text(yaml.safe_dump(spec))
