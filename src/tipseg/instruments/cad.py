@@ -99,6 +99,7 @@ def _read_collada(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
     import re
 
     import trimesh
+    from collada.common import DaeError
 
     head = path.read_bytes()[:4096].decode("utf-8", "replace")
     unit = re.search(r'<unit[^>]*meter\s*=\s*"([^"]+)"', head)
@@ -107,7 +108,7 @@ def _read_collada(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
                           f"give {scale:g} m: make them agree (units: {float(unit.group(1)):g})", path)
     try:
         tm = trimesh.load(str(path), force="mesh")
-    except Exception as err:  # pycollada raises many kinds of errors on a bad file
+    except (DaeError, ValueError, KeyError, IndexError, AttributeError) as err:  # what a bad file raises in pycollada
         raise TipsegError(f"COLLADA file not readable ({type(err).__name__}: {err})", path) from None
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(tm.vertices, dtype=np.float64)),
                                      o3d.utility.Vector3iVector(np.asarray(tm.faces, dtype=np.int32)))
