@@ -156,3 +156,25 @@ def test_robustness_sweep_scores_the_fold_models_on_scaled_kinematics_errors(tin
     assert next(out.glob("runs/colleoni-*/*/robustness/scale-0.csv")).is_file()
     code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--methods", "unet", *FAST, "--robustness", "two=x")
     assert code == 2 and "SCALE=DATASET" in err
+
+
+def test_cv_closes_the_loop_for_kinematics_methods_and_pairs_each_image(tiny_dataset, tmp_path, tipseg_main):
+    """--correct-kinematics (issue 10): the kinematics method's fold model is scored again with the loop
+    closed, paired per image with its open-loop score; image-only methods are left out; a rerun reuses the
+    committed rows."""
+    out = tmp_path / "cv"
+    fold = _procs(tiny_dataset)[0]
+    args = ("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", "vkgl", "--methods", "unet", *FAST,
+            "--correct-kinematics")
+    code, _, err = tipseg_main(*args)
+    assert code == 0, err
+    res = json.loads((out / "closed_loop.json").read_text())
+    assert [t["label"] for t in res["folds"]] == ["vkgl"] and set(res["pooled"]) == {"vkgl"}
+    t = res["folds"][0]
+    assert t["images"] > 0 and 0 <= t["closed"] <= 1 and t["diff"]["mean_diff"] == pytest.approx(t["closed"] - t["open"])
+    assert "**pooled**" in (out / "closed_loop.md").read_text()
+    rows = next(out.glob("runs/vkgl-*/*/closed-loop-*/per_image_tt-bn.csv"))
+    before = rows.stat().st_mtime_ns
+    code, _, err = tipseg_main(*args)
+    assert code == 0, err
+    assert rows.stat().st_mtime_ns == before  # not recomputed

@@ -591,6 +591,9 @@ def cv_cmd(
     robustness: list[str] = typer.Option(None, "--robustness", help="SCALE=DATASET: score the fold models on the same "
                                          "images with kinematics errors x SCALE (repeatable)."),
     report_only: bool = typer.Option(False, "--report-only", help="Train nothing: write the tables of finished folds."),
+    correct_kinematics: bool = typer.Option(False, "--correct-kinematics", help="Also score the kinematics methods' "
+                                            "fold models with the loop closed: closed_loop.md (docs/correction.md)."),
+    correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
 ):
     """Leave-one-procedure-out cross-validation; resumable; writes Tables I-III, statistics and figures.
 
@@ -605,7 +608,8 @@ def cv_cmd(
     specs = list(methods) + [f"vkgl[{v}]" for v in (variants or [])]
     scales = _parse_scales(robustness or [])
     res = cross_validate(dataset, specs, out, base, preset_name if not config else config, seeds or [0], folds,
-                         cache_dir, limit_train_batches=max_batches, robustness=scales, report_only=report_only)
+                         cache_dir, limit_train_batches=max_batches, robustness=scales, report_only=report_only,
+                         correction=_correction_config(correct_kinematics, correction_config))
     not_run = f", {res['folds_missing']} not run yet" if res["folds_missing"] else ""
     typer.echo(f"{res['folds_run']} fold(s) trained, {res['folds_skipped']} already done{not_run}; results in {out}")
     for f in res["files"]:

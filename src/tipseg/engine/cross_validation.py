@@ -381,10 +381,12 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], 
 def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: str, seeds=(0,),
                    folds: list[str] | None = None, cache_dir=None, progress: bool | None = None,
                    log=None, limit_train_batches=None, robustness: dict[float, str] | None = None,
-                   report_only: bool = False) -> dict:
+                   report_only: bool = False, correction=None) -> dict:
     """Run every (method, seed, fold) not finished yet, then write the tables and figures.
 
-    ``report_only``: train nothing; write the tables and figures of the folds already finished."""
+    ``report_only``: train nothing; write the tables and figures of the folds already finished.
+    ``correction`` (a CorrectionConfig): also score the kinematics methods' fold models with the loop
+    closed (:func:`tipseg.engine.closed_loop.cv_closed_loop`: closed_loop.md / .json)."""
     from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures, lopo_folds
 
@@ -441,5 +443,9 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     if robustness:
         rows, _, _ = collect(out, key)
         paths += run_robustness(out, runs, all_folds, robustness, rows, made_by, cache_dir, log)
+    if correction is not None:
+        from tipseg.engine.closed_loop import cv_closed_loop
+
+        paths += cv_closed_loop(out, ds, runs, all_folds, correction, made_by, cache_dir, log)
     return {"out": str(out), "folds_skipped": done, "folds_run": ran, "folds_busy": busy, "folds_missing": missing, "files": [str(p) for p in paths],
             "comparison_key": key}
