@@ -7,8 +7,8 @@ makes the render match the segmentation; re-render with it and use the corrected
 
 from tipseg.correction.fit import CorrectionFitter, FitResult
 from tipseg.correction.metrics import tip_iou, tip_offsets
-from tipseg.correction.parameters import ARM_PARAMS, CAMERA_PARAMS, ArmCorrection, Correction, corrected_parts
+from tipseg.correction.parameters import ArmCorrection, Correction, corrected_parts
 from tipseg.correction.stream import StreamCorrector
 
-__all__ = ["ARM_PARAMS", "CAMERA_PARAMS", "ArmCorrection", "Correction", "CorrectionFitter", "FitResult",
+__all__ = ["ArmCorrection", "Correction", "CorrectionFitter", "FitResult",
            "StreamCorrector", "corrected_parts", "tip_iou", "tip_offsets"]

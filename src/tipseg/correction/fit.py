@@ -31,8 +31,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from tipseg.config import CorrectionConfig, RenderConfig
-from tipseg.correction.parameters import ArmCorrection, Correction, rot_x, rot_z
+from tipseg.correction.parameters import ArmCorrection, Correction
 from tipseg.geometry import PinholeCamera, Pose
+from tipseg.instruments.shapes import rot_x, rot_z
 from tipseg.render import ArmState, KinematicsRenderer
 
 PART_IDS = {"base": 1, "wrist": 2, "tip": 3}
@@ -132,7 +133,7 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         J_local = np.zeros((n, 3, 2))  # d b / d (wrist pitch, wrist yaw), base-frame coordinates
         wrist_or_tip = a.part >= 2
         tip = a.part == 3
-        Rz, Rx = rot_z(pitch), rot_x(yaw)
+        Rz, Rx = rot_z(pitch)[:3, :3], rot_x(yaw)[:3, :3]
         QwR, Qwt, QtR, Qtt = a.Qw[:3, :3], a.Qw[:3, 3], a.Qt[:3, :3], a.Qt[:3, 3]
         w = X.copy()
         if tip.any():

@@ -17,27 +17,13 @@ unchanged, and the zero correction gives the logged poses exactly. The jaw openi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tipseg.geometry import Pose
-
-#: per-arm parameter layout: omega (3: tilt x, tilt y, roll z), tau (3, metres), pitch, yaw (radians)
-ARM_PARAMS = ("tilt_x", "tilt_y", "roll", "tx", "ty", "tz", "wrist_pitch", "wrist_yaw")
-#: camera parameter layout: rotation vector (3), translation (3, metres), in the camera frame
-CAMERA_PARAMS = ("rx", "ry", "rz", "tx", "ty", "tz")
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+from tipseg.instruments.shapes import rot_x, rot_z
 
 
 @dataclass(frozen=True)
@@ -51,12 +37,8 @@ class ArmCorrection:
 
     @property
     def vector(self) -> np.ndarray:
+        """``(omega (3), tau (3), wrist pitch, wrist yaw)``."""
         return np.array([*self.omega, *self.tau, self.wrist_pitch, self.wrist_yaw])
-
-    @classmethod
-    def from_vector(cls, v) -> ArmCorrection:
-        v = [float(x) for x in v]
-        return cls(tuple(v[0:3]), tuple(v[3:6]), v[6], v[7])
 
 
 @dataclass(frozen=True)
@@ -74,9 +56,6 @@ class Correction:
     def camera_from_vector(v) -> Pose:
         v = np.asarray(v, dtype=np.float64)
         return Pose(v[3:6], Rotation.from_rotvec(v[0:3]).as_quat())
-
-    def with_camera(self, pose: Pose) -> Correction:
-        return replace(self, camera=pose)
 
     def apply(self, kinematics):
         """A corrected :class:`tipseg.data.FrameKinematics` (same arms, instruments, jaw and timestamps)."""
@@ -101,8 +80,6 @@ def corrected_parts(parts: dict[str, Pose], camera: Pose, c: ArmCorrection) -> d
     Bn = B.copy()
     Bn[:3, :3] = B[:3, :3] @ Rotation.from_rotvec(np.asarray(c.omega)).as_matrix()
     Bn[:3, 3] = B[:3, 3] + tau_world
-    Rp, Ry = np.eye(4), np.eye(4)
-    Rp[:3, :3], Ry[:3, :3] = rot_z(c.wrist_pitch), rot_x(c.wrist_yaw)
-    Wn = Bn @ np.linalg.solve(B, W) @ Rp
-    Tn = Wn @ np.linalg.solve(W, T) @ Ry
+    Wn = Bn @ np.linalg.solve(B, W) @ rot_z(c.wrist_pitch)
+    Tn = Wn @ np.linalg.solve(W, T) @ rot_x(c.wrist_yaw)
     return {"base": Pose.from_matrix(Bn), "wrist": Pose.from_matrix(Wn), "tip": Pose.from_matrix(Tn)}
