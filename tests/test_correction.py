@@ -51,10 +51,12 @@ def _render(cam, kin, inst):
 
 
 def test_a_known_perturbation_is_recovered(exact):
-    """Tolerance: the corrected tip lands within 1.5 mm of the truth in the camera frame (about 3 pixels at
-    these depths, one work pixel being ~0.4 mm at 8 cm), and its render overlaps the label with a mean tip
-    IoU >= 0.6, 0.3 above the perturbed one: the tips here are 15-35 px across, so the 1-2 px left over cost
-    about a third of the IoU (the true kinematics render at IoU 0.96-0.99 against these polygon labels)."""
+    """Tolerance: the corrected tip lands within 1 mm of the truth in the camera frame (median; about two
+    pixels at these depths, one work pixel being ~0.4 mm at 8 cm), and its render overlaps the label with a
+    mean tip IoU >= 0.75, 0.5 above the perturbed one. Measured: 0.57 mm and 0.85, from 4.9 mm and 0.19; the
+    tips here are 15-35 px across and the true kinematics render at IoU 0.96-0.99 against these polygon
+    labels. (The first version of the fit, which matched sparse points spread over each part, reached
+    1.44 mm and 0.66 here.)"""
     frames, inst = exact
     fitter = CorrectionFitter(CorrectionConfig(rounds=3))
     errs, before, after = [], [], []
@@ -70,8 +72,37 @@ def test_a_known_perturbation_is_recovered(exact):
         after.append(tip_iou(_render(cam, fixed, inst).labels, fr.labels))
     errs = np.array(errs) * 1000
     assert np.median(errs[:, 0]) > 3.0  # the perturbation is large (mm)
-    assert np.median(errs[:, 1]) < 1.5, errs
-    assert np.mean(after) >= 0.6 and np.mean(after) > np.mean(before) + 0.3, (before, after)
+    assert np.median(errs[:, 1]) < 1.0, errs
+    assert np.mean(after) >= 0.75 and np.mean(after) > np.mean(before) + 0.5, (before, after)
+
+
+def test_the_analytic_jacobian_matches_finite_differences(exact):
+    """Every column of the projection's Jacobian (camera, per-arm omega and tau, wrist pitch and yaw) against
+    central differences of the solver's own update, at a correction away from zero."""
+    from tipseg.correction.fit import _project, _State
+
+    frames, inst = exact
+    fitter = CorrectionFitter()
+    for cam, fr in frames:  # a frame where every arm shows its tip, so that every column is exercised
+        names = sorted(fr.kinematics.arms)
+        start = Correction(KNOWN.camera, {a: ARM for a in names})
+        arms = fitter._sample(fitter.work_camera(cam), fr.kinematics, inst, start, np.random.default_rng(0))
+        if len(arms) == len(names) and all((a.part == 3).any() for a in arms):
+            break
+    else:
+        pytest.fail("no frame shows every arm's tip")
+    n_params = 6 + 8 * len(arms)
+    state = _State(start, [a.name for a in arms])
+    _, _, J = _project(state, arms, fitter.work_camera(cam), n_params)
+    h = 1e-6
+    for j in range(n_params):
+        e = np.zeros(n_params)
+        e[j] = h
+        plus, _, _ = _project(state.step(e, [a.name for a in arms]), arms, fitter.work_camera(cam), n_params, False)
+        minus, _, _ = _project(state.step(-e, [a.name for a in arms]), arms, fitter.work_camera(cam), n_params, False)
+        numeric = (plus - minus) / (2 * h)
+        scale = max(np.abs(numeric).max(), 1.0)
+        assert np.abs(J[:, :, j] - numeric).max() < 1e-4 * scale, j
 
 
 def test_zero_correction_gives_the_logged_poses_and_a_valid_chain(exact):

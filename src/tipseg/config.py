@@ -211,10 +211,14 @@ class TestTimeConfig(StrictModel):
 class CorrectionConfig(StrictModel):
     """Online kinematics correction from a segmentation (tipseg.correction, docs/correction.md).
 
-    The fit runs at ``work_width`` pixels across (the image scaled down, aspect kept): ``points_per_part``
-    rendered surface points per arm and part are matched to the segmentation's distance transform, and
-    ``seg_points_per_part`` segmented pixels per part to the nearest rendered point (a two-way Chamfer
-    term); Huber loss with ``huber_px`` (work pixels). Segmented pixels further than ``gate_px`` from every
+    The fit runs at ``work_width`` pixels across (the image scaled down, aspect kept). Per arm and part, the
+    render gives ``contour_points_per_part`` points on its silhouette's outline and ``points_per_part`` inside
+    it; every rendered point is matched to the segmentation's distance transform, and
+    ``seg_points_per_part`` pixels of the segmentation's outline per part to the nearest rendered outline
+    point (a two-way Chamfer term between outlines); Huber loss with ``huber_px`` (work pixels). Matching
+    outline to outline keeps the second term near zero at the right pose: sparse points spread over the
+    whole part (the first version) left a few pixels of nearest-point residual there, which pulled the fit
+    away from the truth (docs/correction.md). Segmented pixels further than ``gate_px`` from every
     rendered point of their part at the start are ignored (a non-robotic instrument, a false positive).
     The priors are Gaussian with these standard deviations, in units of ``prior_weight`` times one
     work pixel of mean residual. ``rounds``: re-render and refit (visibility changes with the correction).
@@ -223,8 +227,9 @@ class CorrectionConfig(StrictModel):
     """
 
     work_width: int = Field(320, ge=32, le=4096)
-    points_per_part: int = Field(60, ge=4, le=2000)
-    seg_points_per_part: int = Field(60, ge=4, le=2000)
+    contour_points_per_part: int = Field(300, ge=4, le=5000)
+    points_per_part: int = Field(30, ge=0, le=2000)
+    seg_points_per_part: int = Field(100, ge=4, le=2000)
     iterations: int = Field(12, ge=1, le=100)
     rounds: int = Field(1, ge=1, le=5)
     huber_px: float = Field(2.0, gt=0.0)

@@ -11,9 +11,11 @@ segmentation ``S``, plus Gaussian priors ``||theta / sigma||^2`` that keep the c
 
     E = 1/N1 sum_i rho(D_k(uv_i)^2) + 1/N2 sum_j rho(|uv_nn(j) - s_j|^2) + w sum (theta / sigma)^2
 
-``D_k`` is the distance transform of ``S == k``; ``uv_nn(j)`` the rendered point of part ``k`` nearest the
-segmented pixel ``s_j``; ``rho`` the Huber loss (IRLS weights). The first term pulls the render onto the
+``D_k`` is the distance transform of ``S == k``, taken at every rendered point (outline and inside);
+``s_j`` a pixel of the outline of ``S == k`` and ``uv_nn(j)`` the rendered *outline* point of part ``k``
+nearest it; ``rho`` the Huber loss (IRLS weights). The first term pulls the render onto the
 segmentation, the second stops it shrinking into it (moving the camera back would fit term one alone).
+Both ends of the second term lie on outlines, densely sampled, so it is near zero at the right pose.
 Minimised by Levenberg-Marquardt on the manifold: every update is a right perturbation of the current
 rotations, with analytic Jacobians (the derivative of a rotated point ``R Exp(d) x`` is ``-R [x]_x``, of a
 joint angle ``axis x point``, of ``pi`` the pinhole's 2x3). Written by hand because scipy's least_squares
@@ -47,6 +49,17 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
+def _exp(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (OpenCV's Rodrigues: the solver calls it per step and arm, where
+    scipy's Rotation round trips cost milliseconds)."""
+    return cv2.Rodrigues(np.asarray(v, dtype=np.float64))[0]
+
+
+def _log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix."""
+    return cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].ravel()
+
+
 def _ez_cross(r: np.ndarray) -> np.ndarray:
     """``e_z x r`` for (N, 3) r."""
     return np.stack([-r[:, 1], r[:, 0], np.zeros(len(r))], axis=1)
@@ -75,6 +88,7 @@ class _ArmPoints:
     name: str
     part: np.ndarray  #: (N,) part id 1..3
     X: np.ndarray  #: (N, 3) part-local coordinates
+    outline: np.ndarray  #: (N,) True where the point lies on its part's rendered outline
     B: np.ndarray  #: 4x4 base pose in the logged camera frame
     Qw: np.ndarray  #: 4x4 B^-1 W (logged)
     Qt: np.ndarray  #: 4x4 W^-1 T (logged)
@@ -97,14 +111,14 @@ class _State:
 
     def step(self, delta: np.ndarray, names: list[str]) -> _State:
         s = _State.__new__(_State)
-        R = Rotation.from_matrix(self.Rc) * Rotation.from_rotvec(delta[0:3])
-        s.Rc, s.rc, s.tc = R.as_matrix(), R.as_rotvec(), self.tc + delta[3:6]
+        s.Rc = self.Rc @ _exp(delta[0:3])
+        s.rc, s.tc = _log(s.Rc), self.tc + delta[3:6]
         s.arms = dict(self.arms)
         for k, n in enumerate(names):
             d = delta[6 + 8 * k: 14 + 8 * k]
             Ra, _, tau, p, y = self.arms[n]
-            Rn = Rotation.from_matrix(Ra) * Rotation.from_rotvec(d[0:3])
-            s.arms[n] = [Rn.as_matrix(), Rn.as_rotvec(), tau + d[3:6], p + d[6], y + d[7]]
+            Rn = Ra @ _exp(d[0:3])
+            s.arms[n] = [Rn, _log(Rn), tau + d[3:6], p + d[6], y + d[7]]
         return s
 
     def vector(self, names: list[str]) -> np.ndarray:
@@ -120,9 +134,10 @@ class _State:
         return Correction(cam, arms)
 
 
-def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params: int
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(uv (N, 2), z (N,), J (N, 2, n_params))`` of every point under ``state``."""
+def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params: int, jacobian: bool = True
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(uv (N, 2), z (N,), J (N, 2, n_params))`` of every point under ``state`` (``J`` None unless
+    ``jacobian``: a trial step of the solver needs only the cost)."""
     uvs, zs, Js = [], [], []
     RcT = state.Rc.T
     for k, a in enumerate(arms):
@@ -130,7 +145,6 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         X = a.X
         n = len(X)
         b = X.copy()
-        J_local = np.zeros((n, 3, 2))  # d b / d (wrist pitch, wrist yaw), base-frame coordinates
         wrist_or_tip = a.part >= 2
         tip = a.part == 3
         Rz, Rx = rot_z(pitch)[:3, :3], rot_x(yaw)[:3, :3]
@@ -139,42 +153,66 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         if tip.any():
             ax = X[tip] @ Rx.T
             w[tip] = ax @ QtR.T + Qtt
-            # d w / d yaw = Qt_R (e_x x (Rx X))
-            d_yaw_w = _ex_cross(ax) @ QtR.T
         r = w[wrist_or_tip] @ Rz.T
         b[wrist_or_tip] = r @ QwR.T + Qwt
-        J_local[wrist_or_tip, :, 0] = _ez_cross(r) @ QwR.T
-        if tip.any():
-            J_local[tip, :, 1] = d_yaw_w @ Rz.T @ QwR.T
         M = a.B[:3, :3] @ Rw
         q = tau + b @ M.T + a.B[:3, 3]
         p = (q - state.tc) @ RcT.T  # = R_c^T (q - t_c)
-        J = np.zeros((n, 3, n_params))
-        N = RcT @ M  # a rotation: N [b]_x = [N b]_x N
-        c = b @ N.T
-        o = 6 + 8 * k
-        J[:, :, 0:3] = _skew(p)  # camera rotation: [p]_x
-        J[:, :, o:o + 3] = -_skew(c) @ N  # omega: -N [b]_x
-        J[:, :, 3:6] = -RcT  # camera translation
-        J[:, :, o + 3:o + 6] = RcT  # tau
-        J[:, :, o + 6] = J_local[:, :, 0] @ N.T  # wrist pitch
-        J[:, :, o + 7] = J_local[:, :, 1] @ N.T  # wrist yaw
         z = p[:, 2]
         zs_safe = np.where(z > 1e-4, z, 1e-4)
         uv = np.stack([cam.fx * p[:, 0] / zs_safe + cam.cx, cam.fy * p[:, 1] / zs_safe + cam.cy], axis=1)
         if cam.distorted:
             uv = cam.project(p)[0]
+        uvs.append(uv)
+        zs.append(z)
+        if not jacobian:
+            continue
+        J_local = np.zeros((n, 3, 2))  # d b / d (wrist pitch, wrist yaw), base-frame coordinates
+        J_local[wrist_or_tip, :, 0] = _ez_cross(r) @ QwR.T
+        if tip.any():
+            # d w / d yaw = Qt_R (e_x x (Rx X))
+            J_local[tip, :, 1] = _ex_cross(ax) @ QtR.T @ Rz.T @ QwR.T
+        # d p / d (camera rotation, camera translation, omega, tau, wrist pitch, wrist yaw): this arm's points
+        # depend on the camera's 6 parameters and their own arm's 8 only
+        Jb = np.zeros((n, 3, 14))
+        N = RcT @ M  # a rotation: N [b]_x = [N b]_x N
+        c = b @ N.T
+        Jb[:, :, 0:3] = _skew(p)  # camera rotation: [p]_x
+        Jb[:, :, 3:6] = -RcT  # camera translation
+        Jb[:, :, 6:9] = -_skew(c) @ N  # omega: -N [b]_x
+        Jb[:, :, 9:12] = RcT  # tau
+        Jb[:, :, 12] = J_local[:, :, 0] @ N.T  # wrist pitch
+        Jb[:, :, 13] = J_local[:, :, 1] @ N.T  # wrist yaw
         P = np.zeros((n, 2, 3))
         P[:, 0, 0] = cam.fx / zs_safe
         P[:, 0, 2] = -cam.fx * p[:, 0] / zs_safe**2
         P[:, 1, 1] = cam.fy / zs_safe
         P[:, 1, 2] = -cam.fy * p[:, 1] / zs_safe**2
-        uvs.append(uv)
-        zs.append(z)
-        Js.append(P @ J)
+        PJ = P @ Jb
+        J = np.zeros((n, 2, n_params))
+        o = 6 + 8 * k
+        J[:, :, 0:6], J[:, :, o:o + 8] = PJ[:, :, 0:6], PJ[:, :, 6:14]
+        Js.append(J)
     if not uvs:
-        return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, n_params))
-    return np.concatenate(uvs), np.concatenate(zs), np.concatenate(Js)
+        return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, n_params)) if jacobian else None
+    return np.concatenate(uvs), np.concatenate(zs), np.concatenate(Js) if jacobian else None
+
+
+def outline(mask: np.ndarray) -> np.ndarray:
+    """The pixels of ``mask`` with a 8-neighbour outside it; the image border does not count as outside,
+    so a part cut by the frame has no outline there, in the render as in the segmentation."""
+    m = mask.astype(np.uint8)
+    inner = cv2.erode(m, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    return (m == 1) & (inner == 0)
+
+
+def _pick(mask: np.ndarray, cap: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of up to ``cap`` pixels of ``mask``, drawn without replacement."""
+    v, u = np.nonzero(mask)
+    if len(u) > cap:
+        pick = rng.choice(len(u), cap, replace=False)
+        v, u = v[pick], u[pick]
+    return v, u
 
 
 def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -197,7 +235,8 @@ class _Problem:
         self.names = [a.name for a in arms]
         self.n_params = 6 + 8 * len(arms)
         self.part = np.concatenate([a.part for a in arms])
-        uv0, _, _ = _project(state, arms, cam, self.n_params)
+        self.outline = np.concatenate([a.outline for a in arms])
+        uv0, _, _ = _project(state, arms, cam, self.n_params, jacobian=False)
         self.seg = fitter._gate(seg, uv0, self.part)
         # rendered points with no segmented pixel of their part within gate_px: a part the network missed
         self.usable = np.zeros(len(self.part), bool)
@@ -210,7 +249,7 @@ class _Problem:
     def evaluate(self, st: _State, with_jacobian: bool = True):
         """``(cost, H, g)``: the robust cost, and its Gauss-Newton Hessian and gradient (halved)."""
         cfg, cam, part, n_params = self.cfg, self.cam, self.part, self.n_params
-        uv, z, J = _project(st, self.arms, cam, n_params)
+        uv, z, J = _project(st, self.arms, cam, n_params, jacobian=with_jacobian)
         res, jac, wts = [], [], []
         # term 1: rendered points onto the segmentation's distance transforms
         inside = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
@@ -222,18 +261,20 @@ class _Problem:
                 continue
             sample = _bilinear(dgg, uv[m]).astype(np.float64)
             res.append(sample[:, 0])
-            jac.append(np.einsum("ni,nik->nk", sample[:, 1:3], J[m]))
+            if with_jacobian:
+                jac.append(np.einsum("ni,nik->nk", sample[:, 1:3], J[m]))
             wts.append(np.full(m.sum(), 1.0 / n1))
-        # term 2: segmented pixels onto the nearest rendered point of their part
+        # term 2: the segmentation's outline pixels onto the nearest rendered outline point of their part
         n2 = max(sum(len(v) for v in self.seg.values()), 1)
         for k, s in self.seg.items():
-            m = np.flatnonzero((part == k) & (z > 1e-3))
+            m = np.flatnonzero((part == k) & (z > 1e-3) & self.outline)
             if len(s) == 0 or len(m) == 0:
                 continue
             _, nn = cKDTree(uv[m]).query(s)
             idx = m[nn]
             res.append((uv[idx] - s).ravel())
-            jac.append(J[idx].reshape(-1, n_params))
+            if with_jacobian:
+                jac.append(J[idx].reshape(-1, n_params))
             wts.append(np.full(2 * len(s), 1.0 / n2))
         r = np.concatenate(res) if res else np.zeros(0)
         w = np.concatenate(wts) if wts else np.zeros(0)
@@ -340,7 +381,8 @@ class CorrectionFitter:
     # ------------------------------------------------------------------------------------------------
     def _sample(self, cam: PinholeCamera, kinematics, instruments: dict, corr: Correction,
                 rng: np.random.Generator) -> list[_ArmPoints]:
-        """Rendered surface points per arm and part, in part-local coordinates, under ``corr``."""
+        """Rendered surface points per arm and part, in part-local coordinates, under ``corr``: up to
+        ``contour_points_per_part`` on the part's outline in the render, ``points_per_part`` inside it."""
         k_corr = corr.apply(kinematics)
         names = sorted(kinematics.arms)
         states = [ArmState(instruments[k_corr.arms[n].instrument_type], k_corr.arms[n].parts, k_corr.arms[n].jaw)
@@ -353,32 +395,37 @@ class CorrectionFitter:
         for i, n in enumerate(names):
             arm_log = kinematics.arms[n]
             B, W, T = ((C0 @ arm_log.parts[p]).matrix for p in ("base", "wrist", "tip"))
-            parts, Xs = [], []
+            parts, Xs, outlines = [], [], []
             for part, k in PART_IDS.items():
-                v, u = np.nonzero(have & (labels == k) & (arm_ids == i))
-                if len(u) == 0:
+                region = have & (labels == k) & (arm_ids == i)
+                if not region.any():
                     continue
-                if len(u) > self.config.points_per_part:
-                    pick = rng.choice(len(u), self.config.points_per_part, replace=False)
-                    u, v = u[pick], v[pick]
+                edge = outline(region)
+                u, v, on_edge = [], [], []
+                for mask, cap, flag in ((edge, self.config.contour_points_per_part, True),
+                                        (region & ~edge, self.config.points_per_part, False)):
+                    vv, uu = _pick(mask, cap, rng)
+                    u.append(uu)
+                    v.append(vv)
+                    on_edge.append(np.full(len(uu), flag))
+                u, v = np.concatenate(u), np.concatenate(v)
                 rays = cam.pixel_rays(pixels=np.stack([u, v], axis=1))[:, 3:].astype(np.float64)
                 p_cam = rays * depth[v, u][:, None]  # in the corrected camera's frame
                 T_part = (k_corr.camera.inverse() @ k_corr.arms[n].parts[part]).matrix  # corrected, camera frame
                 X = (p_cam - T_part[:3, 3]) @ T_part[:3, :3]  # part-local
                 Xs.append(X)
                 parts.append(np.full(len(X), k))
+                outlines.append(np.concatenate(on_edge))
             if Xs:
-                out.append(_ArmPoints(n, np.concatenate(parts), np.concatenate(Xs), B, np.linalg.solve(B, W),
-                                      np.linalg.solve(W, T)))
+                out.append(_ArmPoints(n, np.concatenate(parts), np.concatenate(Xs), np.concatenate(outlines), B,
+                                      np.linalg.solve(B, W), np.linalg.solve(W, T)))
         return out
 
     def _seg_points(self, labels: np.ndarray, rng: np.random.Generator) -> dict[int, np.ndarray]:
+        """Pixels of each part's outline in the segmentation, ``seg_points_per_part`` at most."""
         out = {}
         for k in (1, 2, 3):
-            v, u = np.nonzero(labels == k)
-            if len(u) > self.config.seg_points_per_part:
-                pick = rng.choice(len(u), self.config.seg_points_per_part, replace=False)
-                u, v = u[pick], v[pick]
+            v, u = _pick(outline(labels == k), self.config.seg_points_per_part, rng)
             out[k] = np.stack([u + 0.5, v + 0.5], axis=1).astype(np.float64)
         return out
 
