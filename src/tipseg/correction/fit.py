@@ -174,24 +174,23 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
             J_local[tip, :, 1] = _ex_cross(ax) @ QtR.T @ Rz.T @ QwR.T
         # d p / d (camera rotation, camera translation, omega, tau, wrist pitch, wrist yaw): this arm's points
         # depend on the camera's 6 parameters and their own arm's 8 only
-        Jb = np.zeros((n, 3, 14))
+        Jb = np.empty((n, 3, 14))
         N = RcT @ M  # a rotation: N [b]_x = [N b]_x N
         c = b @ N.T
         Jb[:, :, 0:3] = _skew(p)  # camera rotation: [p]_x
         Jb[:, :, 3:6] = -RcT  # camera translation
-        Jb[:, :, 6:9] = -_skew(c) @ N  # omega: -N [b]_x
+        Jb[:, :, 6:9] = (_skew(-c).reshape(-1, 3) @ N).reshape(n, 3, 3)  # omega: -N [b]_x = -[c]_x N
         Jb[:, :, 9:12] = RcT  # tau
         Jb[:, :, 12] = J_local[:, :, 0] @ N.T  # wrist pitch
         Jb[:, :, 13] = J_local[:, :, 1] @ N.T  # wrist yaw
-        P = np.zeros((n, 2, 3))
-        P[:, 0, 0] = cam.fx / zs_safe
-        P[:, 0, 2] = -cam.fx * p[:, 0] / zs_safe**2
-        P[:, 1, 1] = cam.fy / zs_safe
-        P[:, 1, 2] = -cam.fy * p[:, 1] / zs_safe**2
-        PJ = P @ Jb
+        # the pinhole's 2x3 Jacobian [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]], applied row by row
+        iz = 1.0 / zs_safe
+        du = (cam.fx * iz)[:, None] * Jb[:, 0] - (cam.fx * p[:, 0] * iz**2)[:, None] * Jb[:, 2]
+        dv = (cam.fy * iz)[:, None] * Jb[:, 1] - (cam.fy * p[:, 1] * iz**2)[:, None] * Jb[:, 2]
         J = np.zeros((n, 2, n_params))
         o = 6 + 8 * k
-        J[:, :, 0:6], J[:, :, o:o + 8] = PJ[:, :, 0:6], PJ[:, :, 6:14]
+        J[:, 0, 0:6], J[:, 0, o:o + 8] = du[:, 0:6], du[:, 6:14]
+        J[:, 1, 0:6], J[:, 1, o:o + 8] = dv[:, 0:6], dv[:, 6:14]
         Js.append(J)
     if not uvs:
         return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, n_params)) if jacobian else None
@@ -291,28 +290,33 @@ class _Problem:
         return cost, H, g
 
     def solve(self, state: _State) -> tuple[_State, float, float, int]:
-        """Levenberg-Marquardt: ``(state, cost at the start, cost at the end, iterations)``."""
+        """Levenberg-Marquardt: ``(state, cost at the start, cost at the end, iterations)``.
+
+        An iteration's first trial step is evaluated with its Jacobian, which is kept if the step is taken
+        (most are); after a rejected step the retries are evaluated for their cost only."""
         cost, H, g = self.evaluate(state)
         cost0, lam, its = cost, 1e-3, 0
         for _ in range(self.cfg.iterations):
             its += 1
-            improved = False
-            for _try in range(6):
+            accepted = None
+            for attempt in range(6):
                 try:
                     delta = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g)
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
                 cand = state.step(delta, self.names)
-                c_new, _, _ = self.evaluate(cand, with_jacobian=False)
-                if c_new < cost:
-                    state, lam, improved = cand, max(lam / 3, 1e-6), True
+                trial = self.evaluate(cand, with_jacobian=attempt == 0)
+                if trial[0] < cost:
+                    accepted, lam = (cand, trial), max(lam / 3, 1e-6)
                     break
                 lam *= 10
-            if not improved:
+            if accepted is None:
                 break
             previous = cost
-            cost, H, g = self.evaluate(state)
+            state, (cost, H, g) = accepted
+            if H is None:
+                cost, H, g = self.evaluate(state)
             if previous - cost < 1e-4 * max(previous, 1e-9):
                 break
         return state, cost0, cost, its
