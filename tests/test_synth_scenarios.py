@@ -43,7 +43,7 @@ def test_replayed_effects_are_the_drawn_ones(tmp_path, monkeypatch):
         sc = frame_scenarios(ds, name, progress=False)
         assert set(sc) == {f.frame_id for f in proc.frames}
         for f in proc.frames:
-            fx = drawn[(name, int(round((f.timestamp_s - T0) * cfg.frame_fps)))]
+            fx = drawn[(name, round((f.timestamp_s - T0) * cfg.frame_fps))]
             s = sc[f.frame_id]
             assert (s.smoke, s.non_robotic, s.blood, s.reflections, s.motion_blur) == (
                 fx.smoke, fx.non_robotic, bool(fx.blood_arms), fx.reflections > 0, fx.motion_blur > 0)

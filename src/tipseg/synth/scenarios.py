@@ -87,7 +87,7 @@ def frame_scenarios(dataset, procedure: str, progress: bool | None = None) -> di
     for i in track(range(len(proc.frames)), f"scenarios {procedure}", enabled=progress):
         frame = proc.load_frame(i, load_right=False)
         t = frame.timestamp_s
-        slot = int(round((t - T0) * cfg.frame_fps))
+        slot = round((t - T0) * cfg.frame_fps)
         rng = np.random.default_rng([cfg.seed, index, _SLOT, slot])
         fx = draw_effects(profile.artefacts, len(world.plan.arms), rng)
         arms = {}
