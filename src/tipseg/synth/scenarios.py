@@ -19,7 +19,6 @@ Used to break results down by scenario (docs/correction.md); it works on any dat
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -55,16 +54,40 @@ class FrameScenario:
         return asdict(self) | {"scenarios": " ".join(self.names())}
 
 
-def frame_scenarios(dataset, procedure: str, progress: bool | None = None) -> dict[str, FrameScenario]:
-    """``{frame_id: FrameScenario}`` for every frame of ``procedure`` of a dataset read by
-    :func:`tipseg.data.read_dataset` and written by ``tipseg synth``."""
-    from tipseg.config import RenderConfig, SynthConfig
-    from tipseg.data.kinematics import ArmKinematics, FrameKinematics
-    from tipseg.instruments import load_instrument
-    from tipseg.progress import track
-    from tipseg.render import KinematicsRenderer
-    from tipseg.synth.frame import draw_effects
-    from tipseg.synth.generator import _SLOT, T0, ProcedureJob, ProcedureWorld
+@dataclass(frozen=True)
+class Replay:
+    """A synthetic procedure's generator world, rebuilt from dataset.yaml: ``truth(t)`` gives the error-free
+    kinematics of time ``t`` (what the images were rendered from), ``effects(t)`` the frame's drawn effects."""
+
+    world: object  #: tipseg.synth.generator.ProcedureWorld
+    config: object  #: tipseg.config.SynthConfig
+    index: int  #: the procedure's index in the generator's random streams
+
+    def truth(self, t: float):
+        from tipseg.data.kinematics import ArmKinematics, FrameKinematics
+
+        plan = self.world.plan
+        arms = {}
+        for k, arm in enumerate(plan.arms):
+            poses, jaw = plan.part_poses(k, t)
+            arms[arm.name] = ArmKinematics(arm.name, arm.instrument_type, dict(poses), jaw, t)
+        return FrameKinematics(t, plan.camera_pose(t), dict(sorted(arms.items())))
+
+    def effects(self, t: float):
+        from tipseg.synth.frame import draw_effects
+        from tipseg.synth.generator import _SLOT, T0
+
+        cfg = self.config
+        slot = round((t - T0) * cfg.frame_fps)
+        rng = np.random.default_rng([cfg.seed, self.index, _SLOT, slot])
+        return draw_effects(self.world.job.profile.artefacts, len(self.world.plan.arms), rng)
+
+
+def replay(dataset, procedure: str) -> Replay:
+    """Rebuild ``procedure``'s generator world from a dataset written by ``tipseg synth`` (a clear error for
+    any other dataset or an unknown procedure)."""
+    from tipseg.config import SynthConfig
+    from tipseg.synth.generator import ProcedureJob, ProcedureWorld
     from tipseg.synth.profiles import ProcedureProfile
 
     meta = dataset.meta or {}
@@ -78,7 +101,18 @@ def frame_scenarios(dataset, procedure: str, progress: bool | None = None) -> di
     cfg = SynthConfig.model_validate(meta["provenance"]["config"])
     index = names.index(procedure)
     profile = ProcedureProfile.model_validate(meta["profiles"][procedure])
-    world = ProcedureWorld(ProcedureJob(index, profile, cfg))
+    return Replay(ProcedureWorld(ProcedureJob(index, profile, cfg)), cfg, index)
+
+
+def frame_scenarios(dataset, procedure: str, progress: bool | None = None) -> dict[str, FrameScenario]:
+    """``{frame_id: FrameScenario}`` for every frame of ``procedure`` of a dataset read by
+    :func:`tipseg.data.read_dataset` and written by ``tipseg synth``."""
+    from tipseg.config import RenderConfig
+    from tipseg.instruments import load_instrument
+    from tipseg.progress import track
+    from tipseg.render import KinematicsRenderer
+
+    rp = replay(dataset, procedure)
     proc = dataset.procedures[procedure]
     cam = proc.camera_left
     instruments = {t: load_instrument(s, dataset.root) for t, s in dataset.instruments.items()}
@@ -87,19 +121,12 @@ def frame_scenarios(dataset, procedure: str, progress: bool | None = None) -> di
     for i in track(range(len(proc.frames)), f"scenarios {procedure}", enabled=progress):
         frame = proc.load_frame(i, load_right=False)
         t = frame.timestamp_s
-        slot = round((t - T0) * cfg.frame_fps)
-        rng = np.random.default_rng([cfg.seed, index, _SLOT, slot])
-        fx = draw_effects(profile.artefacts, len(world.plan.arms), rng)
-        arms = {}
-        for k, arm in enumerate(world.plan.arms):
-            poses, jaw = world.plan.part_poses(k, t)
-            arms[arm.name] = ArmKinematics(arm.name, arm.instrument_type, dict(poses), jaw, t)
-        truth = renderer.render_frame(cam, FrameKinematics(t, world.plan.camera_pose(t), dict(sorted(arms.items()))),
-                                      instruments)
+        fx, true_kinematics = rp.effects(t), rp.truth(t)
+        truth = renderer.render_frame(cam, true_kinematics, instruments)
         hidden, cut = 0.0, False
         border = np.zeros(truth.labels.shape, bool)
         border[[0, -1], :] = border[:, [0, -1]] = True
-        for a in range(len(arms)):
+        for a in range(len(true_kinematics.arms)):
             tip = (truth.labels == 3) & (truth.arm_ids == a)
             if tip.any():
                 shown = tip & (frame.labels == 3)
@@ -110,19 +137,3 @@ def frame_scenarios(dataset, procedure: str, progress: bool | None = None) -> di
         out[frame.frame_id] = FrameScenario(fx.smoke, fx.non_robotic, bool(fx.blood_arms), fx.reflections > 0,
                                             fx.motion_blur > 0, round(float(hidden), 4), cut)
     return out
-
-
-def write_scenarios(dataset, path: str | Path, procedures=None, progress: bool | None = None) -> Path:
-    """A CSV of every frame's scenarios (procedure, frame_id, the fields, and their names)."""
-    import csv
-
-    path = Path(path)
-    rows = []
-    for p in procedures or list(dataset.procedures):
-        rows += [{"procedure": p, "frame_id": f, **s.as_row()} for f, s in frame_scenarios(dataset, p, progress).items()]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["procedure", "frame_id"])
-        w.writeheader()
-        w.writerows(rows)
-    return path
