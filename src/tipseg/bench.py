@@ -508,7 +508,8 @@ def bench_correction(dataset: str = "data/small", procedures: tuple[str, ...] | 
     Per frame, as in a stream (:class:`tipseg.correction.StreamCorrector`, frames in time order): fit the
     correction to the segmentation (``labels``, or ``degraded`` labels: :func:`degrade_segmentation`), then
     re-render R at ``width x height`` (decimation 10, s = 2). ``latency_ms``: that fit + re-render, wall
-    clock; ``corrections_per_s`` = 1 / its mean. The rendered tip IoU and the median per-arm tip offset
+    clock, after one untimed warm-up frame per procedure (mesh decimation is cached per instrument);
+    ``corrections_per_s`` = 1 / its mean. The rendered tip IoU and the median per-arm tip offset
     against the labels are measured at the dataset's own size (640x480 for ``small``), before and after.
     """
     import cv2
@@ -530,6 +531,14 @@ def bench_correction(dataset: str = "data/small", procedures: tuple[str, ...] | 
     instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
     fast, exact = KinematicsRenderer(RenderConfig()), KinematicsRenderer(RenderConfig(decimation=10, scale=1))
     rng = np.random.default_rng(seed)
+    # one untimed fit and render first: each instrument's decimated meshes are built once and cached, so the
+    # steady state of a stream is what is timed
+    for name in names:
+        proc = ds.procedures[name]
+        fr, big = proc.load_frame(0, load_right=False), proc.camera_left.scaled(width / proc.camera_left.width)
+        seg = cv2.resize(fr.labels, (big.width, big.height), interpolation=cv2.INTER_NEAREST)
+        fast.render_frame(big, StreamCorrector(instruments, cfg).correct(big, fr.kinematics, seg).correction.apply(
+            fr.kinematics), instruments)
     rows = []
     for name in names:
         proc = ds.procedures[name]
