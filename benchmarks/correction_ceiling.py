@@ -7,8 +7,9 @@ procedures), with the labels as the segmentation (no network error), the rendere
 
 * ``logged``: the kinematics as logged;
 * ``truth_in_model``: the true kinematics (replayed from dataset.yaml, tipseg.synth.scenarios) expressed
-  in the correction's own terms (camera, per-arm base rotation and shift, wrist pitch and yaw); the jaw stays
-  as logged, since the correction does not fit it. The best any fit of this model can do;
+  in the correction's own terms (camera, per-arm base rotation and shift, wrist pitch and yaw, jaw). The
+  best any fit of this model can do; ``truth_jaw_as_logged`` the same with the logged jaw (what the first
+  version of the correction, without a jaw term, could at best reach);
 * ``fit``: the fit from the logged kinematics (one frame at a time, no stream);
 * ``fit_from_truth``: the same fit started at ``truth_in_model``. If it walks away from the truth, the cost
   function, not the solver, is what limits the fit.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -50,8 +52,9 @@ def as_correction(logged, truth) -> Correction:
         tau = logged.camera.rotation.inv().apply(Bt[:3, 3] - B[:3, 3])
         Rp = np.linalg.solve(np.linalg.solve(B, W), np.linalg.solve(Bt, Wt))
         Ry = np.linalg.solve(np.linalg.solve(W, T), np.linalg.solve(Wt, Tt))
+        jaw = (truth.arms[n].jaw - a.jaw) if a.jaw is not None and truth.arms[n].jaw is not None else 0.0
         arms[n] = ArmCorrection(tuple(omega), tuple(tau), float(np.arctan2(Rp[1, 0], Rp[0, 0])),
-                                float(np.arctan2(Ry[2, 1], Ry[1, 1])))
+                                float(np.arctan2(Ry[2, 1], Ry[1, 1])), float(jaw))
     return Correction(logged.camera.inverse() @ truth.camera, arms)
 
 
@@ -70,6 +73,7 @@ for name in list(ds.procedures)[:3]:
         seg = cv2.resize(fr.labels, (big.width, big.height), interpolation=cv2.INTER_NEAREST)
         best = as_correction(fr.kinematics, rp.truth(fr.timestamp_s))
         variants = {"logged": Correction(), "truth_in_model": best,
+                    "truth_jaw_as_logged": Correction(best.camera, {n: replace(c, jaw=0.0) for n, c in best.arms.items()}),
                     "fit": fitter.fit(big, fr.kinematics, instruments, seg).correction,
                     "fit_from_truth": fitter.fit(big, fr.kinematics, instruments, seg, init=best).correction}
         row = {"procedure": name, "frame": int(i)}
@@ -82,7 +86,7 @@ for name in list(ds.procedures)[:3]:
 
 summary = {v: {"tip_iou_mean": round(float(np.mean([r[v][0] for r in rows])), 3),
                "tip_offset_px_median": round(float(np.nanmedian([r[v][1] for r in rows])), 2)}
-           for v in ("logged", "truth_in_model", "fit", "fit_from_truth")}
+           for v in ("logged", "truth_in_model", "truth_jaw_as_logged", "fit", "fit_from_truth")}
 result = {"benchmark": "correction_ceiling", "dataset": str(ds.root), "segmentation": "labels",
           "frames": len(rows), "evaluated_at": f"{cam.width}x{cam.height}", "summary": summary, "rows": rows,
           "made_by": "benchmarks/correction_ceiling.py", "provenance": provenance(cfg.model_dump(mode="json"), cfg.seed)}

@@ -23,10 +23,12 @@ from tipseg.render import KinematicsRenderer
 from tipseg.synth.generator import generate
 
 #: the perturbation: a hand-eye error of 1.2 degrees and 4 mm (mostly along the optical axis), and per arm a
-#: roll of 3 degrees, wrist errors of 4 degrees and a 1 mm shift, about the synthetic deviation model's size
+#: roll of 3 degrees, wrist errors of 4 degrees, a 1 mm shift and the jaw opened 6 degrees more, about the
+#: synthetic deviation model's size
 KNOWN = Correction(Pose((0.001, -0.001, 0.0038), Rotation.from_rotvec(np.deg2rad([0.7, -0.8, 0.5])).as_quat()),
                    {})
-ARM = ArmCorrection((0.0, 0.0, np.deg2rad(3.0)), (0.001, 0.0005, -0.0005), np.deg2rad(4.0), np.deg2rad(-4.0))
+ARM = ArmCorrection((0.0, 0.0, np.deg2rad(3.0)), (0.001, 0.0005, -0.0005), np.deg2rad(4.0), np.deg2rad(-4.0),
+                    np.deg2rad(6.0))
 
 
 @pytest.fixture(scope="module")
@@ -77,9 +79,9 @@ def test_a_known_perturbation_is_recovered(exact):
 
 
 def test_the_analytic_jacobian_matches_finite_differences(exact):
-    """Every column of the projection's Jacobian (camera, per-arm omega and tau, wrist pitch and yaw) against
-    central differences of the solver's own update, at a correction away from zero."""
-    from tipseg.correction.fit import _project, _State
+    """Every column of the projection's Jacobian (camera, per-arm omega and tau, wrist pitch and yaw, jaw)
+    against central differences of the solver's own update, at a correction away from zero."""
+    from tipseg.correction.fit import ARM_PARAMS, _project, _State
 
     frames, inst = exact
     fitter = CorrectionFitter()
@@ -87,13 +89,14 @@ def test_the_analytic_jacobian_matches_finite_differences(exact):
         names = sorted(fr.kinematics.arms)
         start = Correction(KNOWN.camera, {a: ARM for a in names})
         arms = fitter._sample(fitter.work_camera(cam), fr.kinematics, inst, start, np.random.default_rng(0))
-        if len(arms) == len(names) and all((a.part == 3).any() for a in arms):
+        if len(arms) == len(names) and all((a.part == 3).any() and a.jaw0 + ARM.jaw > 0 for a in arms):
             break
     else:
-        pytest.fail("no frame shows every arm's tip")
-    n_params = 6 + 8 * len(arms)
+        pytest.fail("no frame shows every arm's tip with its jaw open")
+    n_params = 6 + ARM_PARAMS * len(arms)
     state = _State(start, [a.name for a in arms])
     _, _, J = _project(state, arms, fitter.work_camera(cam), n_params)
+    assert all(np.abs(J[:, :, 6 + ARM_PARAMS * (k + 1) - 1]).max() > 0 for k in range(len(arms)))  # the jaw moves
     h = 1e-6
     for j in range(n_params):
         e = np.zeros(n_params)

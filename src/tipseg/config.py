@@ -241,6 +241,7 @@ class CorrectionConfig(StrictModel):
     arm_roll_deg: float = Field(4.0, gt=0.0)
     arm_translation_mm: float = Field(2.0, gt=0.0)
     wrist_deg: float = Field(5.0, gt=0.0)
+    jaw_deg: float = Field(6.0, gt=0.0)
     prior_weight: float = Field(0.3, gt=0.0)
     camera_filter: float = Field(0.3, ge=0.0, le=1.0)
     seed: int = 0

@@ -6,7 +6,7 @@ projected through the corrected chain and camera (tipseg.correction.parameters):
     p(X) = R_c^T (q(X) - t_c),   q(X) = tau + B_R Rot(omega) b(X) + B_t,   uv = pi(p)
 
 with ``b(X)`` the point in base-frame coordinates (through the wrist-pitch and wrist-yaw rotations for wrist
-and tip points). The cost is a two-way Chamfer distance per part ``k`` between the render and the
+and tip points; a jaw point also turns about the yaw axis by -/+ half the change of the jaw opening). The cost is a two-way Chamfer distance per part ``k`` between the render and the
 segmentation ``S``, plus Gaussian priors ``||theta / sigma||^2`` that keep the correction small:
 
     E = 1/N1 sum_i rho(D_k(uv_i)^2) + 1/N2 sum_j rho(|uv_nn(j) - s_j|^2) + w sum (theta / sigma)^2
@@ -35,10 +35,13 @@ from scipy.spatial.transform import Rotation
 from tipseg.config import CorrectionConfig, RenderConfig
 from tipseg.correction.parameters import ArmCorrection, Correction
 from tipseg.geometry import PinholeCamera, Pose
-from tipseg.instruments.shapes import rot_x, rot_z
+from tipseg.instruments.model import DEFAULT_JAW
+from tipseg.instruments.shapes import rot_z
 from tipseg.render import ArmState, KinematicsRenderer
 
 PART_IDS = {"base": 1, "wrist": 2, "tip": 3}
+#: per-arm parameters: omega (3), tau (3), wrist pitch, wrist yaw, jaw
+ARM_PARAMS = 9
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -92,11 +95,14 @@ class _ArmPoints:
     B: np.ndarray  #: 4x4 base pose in the logged camera frame
     Qw: np.ndarray  #: 4x4 B^-1 W (logged)
     Qt: np.ndarray  #: 4x4 W^-1 T (logged)
+    hinge: np.ndarray  #: (N,) +1 upper jaw, -1 lower jaw, 0 not on a hinged jaw
+    jaw0: float  #: the logged jaw opening (the renderer's default when the log has none)
+    jaw_sampled: float  #: the jaw correction the points were sampled under
 
 
 class _State:
-    """The correction being fitted: camera (R_c, t_c), per arm (Rot(omega), tau, pitch, yaw); rotation vectors
-    are kept beside the matrices for the priors."""
+    """The correction being fitted: camera (R_c, t_c), per arm (Rot(omega), tau, pitch, yaw, jaw); rotation
+    vectors are kept beside the matrices for the priors."""
 
     def __init__(self, corr: Correction, names: list[str]):
         self.rc = corr.camera.rotation.as_rotvec()
@@ -107,7 +113,7 @@ class _State:
             c = corr.arms.get(n, ArmCorrection())
             rv = np.asarray(c.omega, dtype=np.float64)
             self.arms[n] = [Rotation.from_rotvec(rv).as_matrix(), rv.copy(), np.asarray(c.tau, float).copy(),
-                            float(c.wrist_pitch), float(c.wrist_yaw)]
+                            float(c.wrist_pitch), float(c.wrist_yaw), float(c.jaw)]
 
     def step(self, delta: np.ndarray, names: list[str]) -> _State:
         s = _State.__new__(_State)
@@ -115,22 +121,22 @@ class _State:
         s.rc, s.tc = _log(s.Rc), self.tc + delta[3:6]
         s.arms = dict(self.arms)
         for k, n in enumerate(names):
-            d = delta[6 + 8 * k: 14 + 8 * k]
-            Ra, _, tau, p, y = self.arms[n]
+            d = delta[6 + ARM_PARAMS * k: 6 + ARM_PARAMS * (k + 1)]
+            Ra, _, tau, p, y, jaw = self.arms[n]
             Rn = Ra @ _exp(d[0:3])
-            s.arms[n] = [Rn, _log(Rn), tau + d[3:6], p + d[6], y + d[7]]
+            s.arms[n] = [Rn, _log(Rn), tau + d[3:6], p + d[6], y + d[7], jaw + d[8]]
         return s
 
     def vector(self, names: list[str]) -> np.ndarray:
         v = [self.rc, self.tc]
         for n in names:
-            _, rv, tau, p, y = self.arms[n]
-            v += [rv, tau, [p, y]]
+            _, rv, tau, p, y, jaw = self.arms[n]
+            v += [rv, tau, [p, y, jaw]]
         return np.concatenate(v)
 
     def correction(self, names: list[str]) -> Correction:
         cam = Pose(self.tc, Rotation.from_rotvec(self.rc).as_quat())
-        arms = {n: ArmCorrection(tuple(rv), tuple(tau), p, y) for n, (_, rv, tau, p, y) in self.arms.items()}
+        arms = {n: ArmCorrection(tuple(rv), tuple(tau), p, y, jaw) for n, (_, rv, tau, p, y, jaw) in self.arms.items()}
         return Correction(cam, arms)
 
 
@@ -141,17 +147,23 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
     uvs, zs, Js = [], [], []
     RcT = state.Rc.T
     for k, a in enumerate(arms):
-        Rw, _, tau, pitch, yaw = state.arms[a.name]
+        Rw, _, tau, pitch, yaw, jaw = state.arms[a.name]
         X = a.X
         n = len(X)
         b = X.copy()
         wrist_or_tip = a.part >= 2
         tip = a.part == 3
-        Rz, Rx = rot_z(pitch)[:3, :3], rot_x(yaw)[:3, :3]
+        Rz = rot_z(pitch)[:3, :3]
         QwR, Qwt, QtR, Qtt = a.Qw[:3, :3], a.Qw[:3, 3], a.Qt[:3, :3], a.Qt[:3, 3]
         w = X.copy()
         if tip.any():
-            ax = X[tip] @ Rx.T
+            # a jaw point turns about the tip frame's x by the wrist yaw and by -/+ half the change of the opening
+            # (opened from the points' own, clamped at closed as the renderer does)
+            opening = max(a.jaw0 + jaw, 0.0)
+            h = a.hinge[tip]
+            angle = yaw - h / 2 * (opening - max(a.jaw0 + a.jaw_sampled, 0.0))
+            ca, sa, Xt = np.cos(angle), np.sin(angle), X[tip]
+            ax = np.stack([Xt[:, 0], ca * Xt[:, 1] - sa * Xt[:, 2], sa * Xt[:, 1] + ca * Xt[:, 2]], axis=1)
             w[tip] = ax @ QtR.T + Qtt
         r = w[wrist_or_tip] @ Rz.T
         b[wrist_or_tip] = r @ QwR.T + Qwt
@@ -167,14 +179,15 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         zs.append(z)
         if not jacobian:
             continue
-        J_local = np.zeros((n, 3, 2))  # d b / d (wrist pitch, wrist yaw), base-frame coordinates
+        J_local = np.zeros((n, 3, 3))  # d b / d (wrist pitch, wrist yaw, jaw), base-frame coordinates
         J_local[wrist_or_tip, :, 0] = _ez_cross(r) @ QwR.T
         if tip.any():
-            # d w / d yaw = Qt_R (e_x x (Rx X))
+            # d w / d yaw = Qt_R (e_x x (Rx X)); the jaw turns its points about the same axis, by -h/2 as much
             J_local[tip, :, 1] = _ex_cross(ax) @ QtR.T @ Rz.T @ QwR.T
-        # d p / d (camera rotation, camera translation, omega, tau, wrist pitch, wrist yaw): this arm's points
-        # depend on the camera's 6 parameters and their own arm's 8 only
-        Jb = np.empty((n, 3, 14))
+            J_local[tip, :, 2] = J_local[tip, :, 1] * (-h / 2 * float(a.jaw0 + jaw > 0))[:, None]
+        # d p / d (camera rotation, camera translation, omega, tau, wrist pitch, wrist yaw, jaw): this arm's
+        # points depend on the camera's 6 parameters and their own arm's 9 only
+        Jb = np.empty((n, 3, 6 + ARM_PARAMS))
         N = RcT @ M  # a rotation: N [b]_x = [N b]_x N
         c = b @ N.T
         Jb[:, :, 0:3] = _skew(p)  # camera rotation: [p]_x
@@ -183,14 +196,15 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         Jb[:, :, 9:12] = RcT  # tau
         Jb[:, :, 12] = J_local[:, :, 0] @ N.T  # wrist pitch
         Jb[:, :, 13] = J_local[:, :, 1] @ N.T  # wrist yaw
+        Jb[:, :, 14] = J_local[:, :, 2] @ N.T  # jaw
         # the pinhole's 2x3 Jacobian [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]], applied row by row
         iz = 1.0 / zs_safe
         du = (cam.fx * iz)[:, None] * Jb[:, 0] - (cam.fx * p[:, 0] * iz**2)[:, None] * Jb[:, 2]
         dv = (cam.fy * iz)[:, None] * Jb[:, 1] - (cam.fy * p[:, 1] * iz**2)[:, None] * Jb[:, 2]
         J = np.zeros((n, 2, n_params))
-        o = 6 + 8 * k
-        J[:, 0, 0:6], J[:, 0, o:o + 8] = du[:, 0:6], du[:, 6:14]
-        J[:, 1, 0:6], J[:, 1, o:o + 8] = dv[:, 0:6], dv[:, 6:14]
+        o = 6 + ARM_PARAMS * k
+        J[:, 0, 0:6], J[:, 0, o:o + ARM_PARAMS] = du[:, 0:6], du[:, 6:]
+        J[:, 1, 0:6], J[:, 1, o:o + ARM_PARAMS] = dv[:, 0:6], dv[:, 6:]
         Js.append(J)
     if not uvs:
         return np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2, n_params)) if jacobian else None
@@ -232,7 +246,7 @@ class _Problem:
         cfg = self.cfg = fitter.config
         self.cam, self.arms, self.dts = cam, arms, dts
         self.names = [a.name for a in arms]
-        self.n_params = 6 + 8 * len(arms)
+        self.n_params = 6 + ARM_PARAMS * len(arms)
         self.part = np.concatenate([a.part for a in arms])
         self.outline = np.concatenate([a.outline for a in arms])
         uv0, _, _ = _project(state, arms, cam, self.n_params, jacobian=False)
@@ -243,7 +257,7 @@ class _Problem:
             m = self.part == k
             self.usable[m] = _bilinear(dgg, uv0[m])[:, 0] <= cfg.gate_px
         self.sigma = np.concatenate([fitter._cam_sigma] + [fitter._arm_sigma] * len(arms))
-        self.mu = np.concatenate([prior_mu, np.zeros(8 * len(arms))])
+        self.mu = np.concatenate([prior_mu, np.zeros(ARM_PARAMS * len(arms))])
 
     def evaluate(self, st: _State, with_jacobian: bool = True):
         """``(cost, H, g)``: the robust cost, and its Gauss-Newton Hessian and gradient (halved)."""
@@ -336,7 +350,7 @@ class CorrectionFitter:
         deg, mm = np.deg2rad, 1e-3
         self._cam_sigma = np.array([deg(c.camera_rotation_deg)] * 3 + [c.camera_translation_mm * mm] * 3)
         self._arm_sigma = np.array([deg(c.arm_tilt_deg)] * 2 + [deg(c.arm_roll_deg)] + [c.arm_translation_mm * mm] * 3
-                                   + [deg(c.wrist_deg)] * 2)
+                                   + [deg(c.wrist_deg)] * 2 + [deg(c.jaw_deg)])
 
     # ------------------------------------------------------------------------------------------------
     def work_camera(self, camera: PinholeCamera) -> PinholeCamera:
@@ -421,8 +435,14 @@ class CorrectionFitter:
                 parts.append(np.full(len(X), k))
                 outlines.append(np.concatenate(on_edge))
             if Xs:
-                out.append(_ArmPoints(n, np.concatenate(parts), np.concatenate(Xs), np.concatenate(outlines), B,
-                                      np.linalg.solve(B, W), np.linalg.solve(W, T)))
+                part_of, X = np.concatenate(parts), np.concatenate(Xs)
+                # which jaw a tip point lies on: the upper jaw (hinge +1) opens towards the tip frame's +y
+                model = instruments[arm_log.instrument_type]
+                hinged = any(pc.hinge for pc in model.pieces if pc.part == "tip")
+                hinge = np.where((part_of == 3) & hinged, np.sign(X[:, 1]), 0.0)
+                jaw0 = float(arm_log.jaw if arm_log.jaw is not None else DEFAULT_JAW)
+                out.append(_ArmPoints(n, part_of, X, np.concatenate(outlines), B, np.linalg.solve(B, W),
+                                      np.linalg.solve(W, T), hinge, jaw0, corr.arms.get(n, ArmCorrection()).jaw))
         return out
 
     def _seg_points(self, labels: np.ndarray, rng: np.random.Generator) -> dict[int, np.ndarray]:

@@ -7,12 +7,14 @@ in the world, the corrected poses are
     B' = Trans(tau) B Rot(omega)                 omega: base-frame rotation vector (z = the roll)
     W' = B' (B^-1 W) Rz(pitch)                   the wrist-pitch joint turns about the wrist frame's z
     T' = W' (W^-1 T) Rx(yaw)                     the wrist-yaw joint turns about the tip frame's x
+    jaw' = jaw + djaw                            the jaw opening (each jaw turns by -/+ jaw/2 about that x)
 
 with ``tau`` a translation in the logged camera frame. Each wrist term is a rotation about that joint's
 own axis, through its origin (tipseg.instruments.kinematics: wrist z = the pitch axis, tip x = the yaw
 axis), so a corrected arm is still a valid chain, whatever the logged joint values; the logged relative
 transforms ``B^-1 W`` and ``W^-1 T`` carry the joint values (and any small inconsistency of the log)
-unchanged, and the zero correction gives the logged poses exactly. The jaw opening is not corrected.
+unchanged, and the zero correction gives the logged poses exactly. A log without a jaw column is
+corrected from the renderer's default opening (tipseg.instruments.model.DEFAULT_JAW).
 """
 
 from __future__ import annotations
@@ -28,17 +30,19 @@ from tipseg.instruments.shapes import rot_x, rot_z
 
 @dataclass(frozen=True)
 class ArmCorrection:
-    """One arm's terms: ``omega`` (base-frame rotation vector), ``tau`` (metres, camera frame), wrist angles."""
+    """One arm's terms: ``omega`` (base-frame rotation vector), ``tau`` (metres, camera frame), wrist angles
+    and the jaw opening (radians)."""
 
     omega: tuple[float, float, float] = (0.0, 0.0, 0.0)
     tau: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wrist_pitch: float = 0.0
     wrist_yaw: float = 0.0
+    jaw: float = 0.0
 
     @property
     def vector(self) -> np.ndarray:
-        """``(omega (3), tau (3), wrist pitch, wrist yaw)``."""
-        return np.array([*self.omega, *self.tau, self.wrist_pitch, self.wrist_yaw])
+        """``(omega (3), tau (3), wrist pitch, wrist yaw, jaw)``."""
+        return np.array([*self.omega, *self.tau, self.wrist_pitch, self.wrist_yaw, self.jaw])
 
 
 @dataclass(frozen=True)
@@ -69,8 +73,17 @@ class Correction:
                 arms[name] = arm
                 continue
             parts = corrected_parts(arm.parts, C, c)
-            arms[name] = ArmKinematics(arm.arm, arm.instrument_type, parts, arm.jaw, arm.timestamp_s)
+            arms[name] = ArmKinematics(arm.arm, arm.instrument_type, parts, corrected_jaw(arm.jaw, c), arm.timestamp_s)
         return FrameKinematics(kinematics.timestamp_s, C @ self.camera, arms)
+
+
+def corrected_jaw(jaw: float | None, c: ArmCorrection) -> float | None:
+    """The corrected jaw opening: ``jaw + c.jaw`` (from the renderer's default when the log has none)."""
+    from tipseg.instruments.model import DEFAULT_JAW
+
+    if c.jaw == 0.0:
+        return jaw
+    return float(jaw if jaw is not None else DEFAULT_JAW) + c.jaw
 
 
 def corrected_parts(parts: dict[str, Pose], camera: Pose, c: ArmCorrection) -> dict[str, Pose]:
