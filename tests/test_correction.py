@@ -55,10 +55,10 @@ def _render(cam, kin, inst):
 def test_a_known_perturbation_is_recovered(exact):
     """Tolerance: the corrected tip lands within 1 mm of the truth in the camera frame (median; about two
     pixels at these depths, one work pixel being ~0.4 mm at 8 cm), and its render overlaps the label with a
-    mean tip IoU >= 0.75, 0.5 above the perturbed one. Measured: 0.57 mm and 0.85, from 4.9 mm and 0.19; the
+    mean tip IoU >= 0.75, 0.5 above the perturbed one. Measured: 0.65 mm and 0.83, from 4.9 mm and 0.17; the
     tips here are 15-35 px across and the true kinematics render at IoU 0.96-0.99 against these polygon
-    labels. (The first version of the fit, which matched sparse points spread over each part, reached
-    1.44 mm and 0.66 here.)"""
+    labels. (The first version of the fit, which matched sparse points spread over each part and had no jaw
+    term, reached 1.44 mm and 0.66 here without the jaw error.)"""
     frames, inst = exact
     fitter = CorrectionFitter(CorrectionConfig(rounds=3))
     errs, before, after = [], [], []
