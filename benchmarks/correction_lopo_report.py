@@ -83,6 +83,11 @@ if missing:
         w.writeheader()
         w.writerows(sorted(scen.values(), key=lambda r: (r["procedure"], r["frame_id"])))
 
+def num(text: str) -> float:
+    """A CSV cell as a float; empty (no tip to measure in the frame) as NaN."""
+    return float(text) if text != "" else float("nan")
+
+
 by = {}
 for fold in folds_done:
     closed = rows(out / fold / "per_image_tt-bn.csv")
@@ -90,8 +95,8 @@ for fold in folds_done:
     for fid, r in closed.items():
         for name in scen[(fold, fid)]["scenarios"].split():
             by.setdefault(name, []).append((float(r["tip_dice"]), float(opened[fid]["tip_dice"]),
-                                            float(r["render_tip_iou_before"]), float(r["render_tip_iou_after"]),
-                                            float(r["tip_offset_px_before"]), float(r["tip_offset_px_after"])))
+                                            num(r["render_tip_iou_before"]), num(r["render_tip_iou_after"]),
+                                            num(r["tip_offset_px_before"]), num(r["tip_offset_px_after"])))
 order = ["clear", "smoke", "occlusion", "tip_out_of_view", "non_robotic", "blood", "reflections", "motion_blur"]
 srows, sjson = [], {}
 for name in [n for n in order if n in by]:
