@@ -1,13 +1,14 @@
 """Fit a kinematics correction to a part segmentation (docs/correction.md).
 
-Rendered surface points ``X`` (part-local, taken where the current render's rays hit each arm's parts) are
-projected through the corrected chain and camera (tipseg.correction.parameters):
+Rendered surface points ``X`` (part-local, taken where the current render's rays hit each arm's parts: on
+each part's outline and, fewer, inside it) are projected through the corrected chain and camera (tipseg.correction.parameters):
 
     p(X) = R_c^T (q(X) - t_c),   q(X) = tau + B_R Rot(omega) b(X) + B_t,   uv = pi(p)
 
 with ``b(X)`` the point in base-frame coordinates (through the wrist-pitch and wrist-yaw rotations for wrist
-and tip points; a jaw point also turns about the yaw axis by -/+ half the change of the jaw opening). The cost is a two-way Chamfer distance per part ``k`` between the render and the
-segmentation ``S``, plus Gaussian priors ``||theta / sigma||^2`` that keep the correction small:
+and tip points; a jaw point also turns about the yaw axis by -/+ half the change of the jaw opening). The
+cost is a two-way Chamfer distance per part ``k`` between the render and the segmentation ``S``, plus
+Gaussian priors ``||theta / sigma||^2`` that keep the correction small:
 
     E = 1/N1 sum_i rho(D_k(uv_i)^2) + 1/N2 sum_j rho(|uv_nn(j) - s_j|^2) + w sum (theta / sigma)^2
 
