@@ -1,7 +1,8 @@
 """Fit a kinematics correction to a part segmentation (docs/correction.md).
 
 Rendered surface points ``X`` (part-local, taken where the current render's rays hit each arm's parts: on
-each part's outline and, fewer, inside it) are projected through the corrected chain and camera (tipseg.correction.parameters):
+each part's outline and, fewer, inside it) are projected through the corrected chain and camera
+(tipseg.correction.parameters):
 
     p(X) = R_c^T (q(X) - t_c),   q(X) = tau + B_R Rot(omega) b(X) + B_t,   uv = pi(p)
 
