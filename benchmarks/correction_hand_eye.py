@@ -42,12 +42,11 @@ result, lines = {}, []
 for path in sorted(out.glob("*/correction-bn/hand_eye.csv")):
     fold = path.parent.parent.name
     proc, rp = ds.procedures[fold], replay(ds, fold)
-    logged = {round(f.timestamp_s, 6): i for i, f in enumerate(proc.frames)}
     rows = []
     with open(path) as fh:
         for r in csv.DictReader(fh):
             t = float(r["timestamp_s"])
-            cam_log = proc.load_frame(logged[round(t, 6)], load_right=False, load_labels=False).kinematics.camera
+            cam_log = proc.frame_kinematics(t).camera  # the kinematics matched to the frame, no image read
             target = cam_log.inverse() @ rp.truth(t).camera
             est = Correction.camera_from_vector([float(r[k]) for k in ("rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m")])
             own = Correction.camera_from_vector([float(r["frame_" + k]) for k in ("rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m")])

@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 from tipseg.config import CorrectionConfig, RenderConfig
 from tipseg.correction.parameters import ArmCorrection, Correction
 from tipseg.geometry import PinholeCamera, Pose
-from tipseg.instruments.model import DEFAULT_JAW
+from tipseg.instruments.model import hinge_opening, logged_jaw
 from tipseg.instruments.shapes import rot_z
 from tipseg.render import ArmState, KinematicsRenderer
 
@@ -161,9 +161,8 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         if tip.any():
             # a jaw point turns about the tip frame's x by the wrist yaw and by -/+ half the change of the opening
             # (opened from the points' own, clamped at closed as the renderer does)
-            opening = max(a.jaw0 + jaw, 0.0)
             h = a.hinge[tip]
-            angle = yaw - h / 2 * (opening - max(a.jaw0 + a.jaw_sampled, 0.0))
+            angle = yaw - h / 2 * (hinge_opening(a.jaw0 + jaw) - hinge_opening(a.jaw0 + a.jaw_sampled))
             ca, sa, Xt = np.cos(angle), np.sin(angle), X[tip]
             ax = np.stack([Xt[:, 0], ca * Xt[:, 1] - sa * Xt[:, 2], sa * Xt[:, 1] + ca * Xt[:, 2]], axis=1)
             w[tip] = ax @ QtR.T + Qtt
@@ -442,7 +441,7 @@ class CorrectionFitter:
                 model = instruments[arm_log.instrument_type]
                 hinged = any(pc.hinge for pc in model.pieces if pc.part == "tip")
                 hinge = np.where((part_of == 3) & hinged, np.sign(X[:, 1]), 0.0)
-                jaw0 = float(arm_log.jaw if arm_log.jaw is not None else DEFAULT_JAW)
+                jaw0 = logged_jaw(arm_log.jaw)
                 out.append(_ArmPoints(n, part_of, X, np.concatenate(outlines), B, np.linalg.solve(B, W),
                                       np.linalg.solve(W, T), hinge, jaw0, corr.arms.get(n, ArmCorrection()).jaw))
         return out

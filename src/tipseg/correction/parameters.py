@@ -79,11 +79,11 @@ class Correction:
 
 def corrected_jaw(jaw: float | None, c: ArmCorrection) -> float | None:
     """The corrected jaw opening: ``jaw + c.jaw`` (from the renderer's default when the log has none)."""
-    from tipseg.instruments.model import DEFAULT_JAW
+    from tipseg.instruments.model import logged_jaw
 
     if c.jaw == 0.0:
         return jaw
-    return float(jaw if jaw is not None else DEFAULT_JAW) + c.jaw
+    return logged_jaw(jaw) + c.jaw
 
 
 def corrected_parts(parts: dict[str, Pose], camera: Pose, c: ArmCorrection) -> dict[str, Pose]:

@@ -23,6 +23,16 @@ MATERIALS = ("shaft", "metal", "dark")
 DEFAULT_JAW = 0.35
 
 
+def logged_jaw(jaw: float | None) -> float:
+    """The jaw opening the kinematics stand for (radians): the logged one, or :data:`DEFAULT_JAW` if none."""
+    return float(jaw if jaw is not None else DEFAULT_JAW)
+
+
+def hinge_opening(jaw: float | None) -> float:
+    """The opening the jaws are drawn at: closed jaws (a negative opening, grip force) touch, no overlap."""
+    return max(logged_jaw(jaw), 0.0)
+
+
 @dataclass(frozen=True, eq=False)
 class MeshPiece:
     """One rigid mesh of a part, in the part frame (metres)."""
@@ -51,8 +61,7 @@ class MeshPiece:
         """Transform of the piece within its part frame for a jaw opening ``jaw`` (radians)."""
         if not self.hinge:
             return np.eye(4)
-        opening = max(float(jaw if jaw is not None else DEFAULT_JAW), 0.0)  # closed jaws touch, no overlap
-        return rot_x(-self.hinge * opening / 2)
+        return rot_x(-self.hinge * hinge_opening(jaw) / 2)
 
 
 @dataclass(eq=False)
