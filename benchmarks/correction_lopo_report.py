@@ -35,9 +35,10 @@ def rows(path):
         return {r["frame_id"]: r for r in csv.DictReader(fh)}
 
 
+evaluations = sorted(out.glob("*/evaluation.json"))  # the finished folds
+folds_done = [ev.parent.name for ev in evaluations]
 folds, pooled_a, pooled_b, table = {}, [], [], []
-for ev in sorted(out.glob("*/evaluation.json")):
-    fold = ev.parent.name
+for ev, fold in zip(evaluations, folds_done):
     closed, opened = rows(ev.parent / "per_image_tt-bn.csv"), rows(run / fold / "per_image_tt-bn.csv")
     ids = sorted(closed)
     a = [float(closed[i]["tip_dice"]) for i in ids]
@@ -71,7 +72,6 @@ scen = {}
 if scen_path.exists():
     with open(scen_path) as fh:
         scen = {(r["procedure"], r["frame_id"]): r for r in csv.DictReader(fh)}
-folds_done = sorted(ev.parent.name for ev in out.glob("*/evaluation.json"))
 missing = [f for f in folds_done if not any(p == f for p, _ in scen)]
 if missing:
     ds = read_dataset(args.dataset)

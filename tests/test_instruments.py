@@ -69,6 +69,15 @@ def test_builtin_models_have_realistic_sizes(name):
     assert wrist[:, 0].max() == pytest.approx(WRIST_LINK_A + 0.0026, abs=3e-4)  # yaw hub at 9.1 mm
     opened = np.asarray(m.part_mesh("tip", jaw=1.0).vertices)
     assert np.ptp(opened[:, 1]) > np.ptp(tip[:, 1]) + 0.005  # opening the jaws spreads them
+    assert m.hinged_jaws
+
+
+def test_a_rigid_tip_has_no_hinged_jaws():
+    from tipseg.instruments.model import InstrumentModel, MeshPiece
+
+    m = builtin_model(BUILTIN_MODELS[0])
+    rigid = InstrumentModel("rigid", [MeshPiece(pc.part, pc.mesh, frame=pc.frame) for pc in m.pieces])
+    assert not rigid.hinged_jaws
 
 
 def test_decimation_is_cached_and_keeps_a_floor():

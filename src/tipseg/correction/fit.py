@@ -438,8 +438,7 @@ class CorrectionFitter:
             if Xs:
                 part_of, X = np.concatenate(parts), np.concatenate(Xs)
                 # which jaw a tip point lies on: the upper jaw (hinge +1) opens towards the tip frame's +y
-                model = instruments[arm_log.instrument_type]
-                hinged = any(pc.hinge for pc in model.pieces if pc.part == "tip")
+                hinged = instruments[arm_log.instrument_type].hinged_jaws
                 hinge = np.where((part_of == 3) & hinged, np.sign(X[:, 1]), 0.0)
                 jaw0 = logged_jaw(arm_log.jaw)
                 out.append(_ArmPoints(n, part_of, X, np.concatenate(outlines), B, np.linalg.solve(B, W),

@@ -83,6 +83,11 @@ class InstrumentModel:
         if missing:
             raise ValueError(f"instrument {self.name!r} has no mesh for part(s) {missing}")
 
+    @property
+    def hinged_jaws(self) -> bool:
+        """Whether the tip opens: some tip piece turns about the hinge with the jaw angle."""
+        return any(pc.hinge for pc in self.pieces if pc.part == "tip")
+
     # meshes ------------------------------------------------------------------------------------------
     def _faithful_rate(self, k: int, pc: MeshPiece, rate: float) -> float:
         """The largest of rate, rate/2, ..., 1 whose decimated silhouettes keep DECIMATION_TOLERANCE IoU."""
