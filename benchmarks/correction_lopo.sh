@@ -5,11 +5,9 @@
 # A fold whose evaluation.json exists is skipped; a fold without a checkpoint here is skipped with a note.
 set -u
 cd "$(dirname "$0")/.."
-TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 RUN=${RUN:-docs/results/cv-small-40/runs/vkgl-seed0-4eee19f14a}
 OUT=${OUT:-docs/results/correction-lopo}
-export OMP_WAIT_POLICY=PASSIVE OPENBLAS_NUM_THREADS=1
-mkdir -p "$OUT"
+export OPENBLAS_NUM_THREADS=1
 source benchmarks/lib.sh
 for fold in $FOLDS; do
   ckpt="$RUN/$fold/checkpoints/best.ckpt"

@@ -6,13 +6,8 @@
 #   DATA=/path/to/small bash benchmarks/cv_small.sh
 set -u
 cd "$(dirname "$0")/.."
-DATA=${DATA:-data/small}
 OUT=${OUT:-docs/results/cv-small}
-TIPSEG=${TIPSEG:-.venv/bin/tipseg}
-export OMP_WAIT_POLICY=PASSIVE   # the machine is shared with other work (docs/performance.md)
-mkdir -p "$OUT"
 source benchmarks/lib.sh
-FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
 [ -f "$DATA/dataset.yaml" ] || { say "synth $DATA"; "$TIPSEG" synth "$DATA" --preset small --seed 0; }
 fold_loop() {  # seed, methods...
   local seed=$1; shift

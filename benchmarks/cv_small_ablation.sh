@@ -8,11 +8,8 @@
 #   WORKER=1 bash benchmarks/cv_small_ablation.sh & WORKER=2 OMP_NUM_THREADS=1 bash benchmarks/cv_small_ablation.sh
 set -u
 cd "$(dirname "$0")/.."
-DATA=${DATA:-data/small}
 OUT=${OUT:-docs/results/cv-small}
-TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 WORKER=${WORKER:-1}
-export OMP_WAIT_POLICY=PASSIVE   # two trainings share two cores (docs/performance.md)
 WHO="ablation $WORKER"
 source benchmarks/lib.sh
 for fold in $FOLDS; do

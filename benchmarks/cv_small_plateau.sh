@@ -6,14 +6,11 @@
 #   FOLD=porcine_distal_gastrectomy EPOCHS=40 bash benchmarks/cv_small_plateau.sh
 set -u
 cd "$(dirname "$0")/.."
-DATA=${DATA:-data/small}
 OUT=${OUT:-docs/results/cv-small-plateau}
-TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 FOLD=${FOLD:-porcine_distal_gastrectomy}
 EPOCHS=${EPOCHS:-40}
-export OMP_WAIT_POLICY=PASSIVE CV_ARGS="--epochs $EPOCHS"
+export CV_ARGS="--epochs $EPOCHS"
 WHO="plateau"
-mkdir -p "$OUT"
 source benchmarks/lib.sh
 for m in ${METHODS:-unet vkgl colleoni}; do
   cv_unit "$m" 0 "$FOLD" "$OUT/.stderr.log"

@@ -6,13 +6,10 @@
 #   WORKER=1 bash benchmarks/cv_small_realtime.sh & WORKER=2 OMP_NUM_THREADS=1 bash benchmarks/cv_small_realtime.sh
 set -u
 cd "$(dirname "$0")/.."
-DATA=${DATA:-data/small}
 OUT=${OUT:-docs/results/cv-small-realtime}
-TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 WORKER=${WORKER:-1}
-export OMP_WAIT_POLICY=PASSIVE PRESET=realtime
+export PRESET=realtime
 WHO="realtime $WORKER"
-mkdir -p "$OUT"
 source benchmarks/lib.sh
 for fold in $FOLDS; do
   cv_unit vkgl 0 "$fold" "$OUT/.stderr$WORKER.log"

@@ -4,15 +4,12 @@
 # two meet in the middle without doing any unit twice. Usage: bash benchmarks/cv_small_worker.sh
 set -u
 cd "$(dirname "$0")/.."
-DATA=${DATA:-data/small}
 OUT=${OUT:-docs/results/cv-small}
-TIPSEG=${TIPSEG:-.venv/bin/tipseg}
 SEED=${SEED:-0}
 METHODS=${METHODS:-"colleoni unet vkgl"}
-export OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-WHO="worker 2"
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+WHO="worker 2" WORKER=2  # lib.sh walks the folds backwards
 source benchmarks/lib.sh
-FOLDS="cadaver_tme cadaver_prostatectomy cadaver_fundoplication cadaver_distal_gastrectomy porcine_distal_gastrectomy"
 for fold in $FOLDS; do
   for m in $METHODS; do
     cv_unit "$m" "$SEED" "$fold" "$OUT/.stderr2.log"

@@ -1,5 +1,10 @@
-# Shared by the benchmark scripts: logging and committing each finished unit's small result files.
-# Source it after setting OUT (results folder) and, optionally, WHO (a tag for the log lines).
+# Shared by the benchmark scripts: defaults, logging and committing each finished unit's small result files.
+# Source it from the repository root after setting OUT (results folder) and, optionally, WHO (a tag for the
+# log lines), WORKER (2: walk the folds backwards), DATA and TIPSEG.
+DATA=${DATA:-data/small}
+TIPSEG=${TIPSEG:-.venv/bin/tipseg}
+export OMP_WAIT_POLICY=PASSIVE  # trainings share the machine: OpenMP spin-waiting costs 5-60x (docs/performance.md)
+mkdir -p "$OUT"
 LOG="$OUT/benchmark.log"
 say() { echo "$(date -u +%FT%TZ)${WHO:+ [$WHO]} $*" | tee -a "$LOG"; }
 commit() {  # message; retried because several workers commit into the same repository
