@@ -160,3 +160,28 @@ def test_a_stream_estimates_the_hand_eye_across_frames(exact):
         res = corrector.correct(cam, bad, fr.labels)
     assert len(corrector.history) == 3 and res.iterations >= 1
     assert not np.allclose(Correction.camera_vector(corrector.hand_eye), 0)
+
+
+def test_the_fit_runs_blas_on_one_thread_and_gives_the_threads_back(exact, monkeypatch):
+    """Multi-threaded OpenBLAS spins after the fit's small products and slows the network pass after it."""
+    from threadpoolctl import threadpool_info
+
+    from tipseg.correction.fit import CorrectionFitter
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    seen = []
+    inner = CorrectionFitter._fit
+
+    def spy(self, *a):
+        seen.extend(blas_threads())
+        return inner(self, *a)
+
+    monkeypatch.setattr(CorrectionFitter, "_fit", spy)
+    frames, inst = exact
+    cam, frame = frames[0]
+    before = blas_threads()
+    CorrectionFitter().fit(cam, frame.kinematics, inst, _render(cam, frame.kinematics, inst).labels)
+    assert seen and set(seen) == {1}
+    assert blas_threads() == before

@@ -337,6 +337,26 @@ class _Problem:
         return state, cost0, cost, its
 
 
+_BLAS = None
+
+
+def _one_blas_thread():
+    """A context in which every BLAS library of the process (numpy's, scipy's, OpenCV's OpenBLAS) runs on one
+    thread (threadpoolctl).
+
+    The fit's products are small (a few hundred residuals by 9 parameters per arm), so more threads do not
+    speed them up, and multi-threaded OpenBLAS keeps its workers spinning after each call, taking the
+    cores from the torch and Open3D threads that run next. Measured on the 2-core machine: in the closed
+    loop the network's pass after the correction took 1.4-2x the pass before it, and the same with one
+    BLAS thread (docs/correction.md)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
 class CorrectionFitter:
     """``fitter.fit(camera, kinematics, instruments, segmentation)`` -> :class:`FitResult`.
 
@@ -367,7 +387,11 @@ class CorrectionFitter:
     def fit(self, camera: PinholeCamera, kinematics, instruments: dict, segmentation: np.ndarray,
             init: Correction | None = None, camera_prior: Pose | None = None) -> FitResult:
         """Fit the correction; ``init`` warm-starts it, ``camera_prior`` centres the camera prior (default:
-        no correction)."""
+        no correction). BLAS runs on one thread meanwhile (:func:`_one_blas_thread`)."""
+        with _one_blas_thread():
+            return self._fit(camera, kinematics, instruments, segmentation, init, camera_prior)
+
+    def _fit(self, camera, kinematics, instruments, segmentation, init, camera_prior) -> FitResult:
         cfg = self.config
         cam = self.work_camera(camera)
         labels = cv2.resize(self.labels_of(segmentation), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
