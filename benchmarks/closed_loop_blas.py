@@ -20,7 +20,7 @@ CKPT = "docs/results/cv-small-40/runs/vkgl-seed0-4eee19f14a/cadaver_tme/checkpoi
 def one(mode: str) -> dict:
     import numpy as np
 
-    import tipseg.correction.fit as fit
+    from tipseg.correction import fit
     from tipseg import bench
     from tipseg.inference import segmenter
 
