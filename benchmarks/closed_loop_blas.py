@@ -20,8 +20,8 @@ CKPT = "docs/results/cv-small-40/runs/vkgl-seed0-4eee19f14a/cadaver_tme/checkpoi
 def one(mode: str) -> dict:
     import numpy as np
 
-    from tipseg.correction import fit
     from tipseg import bench
+    from tipseg.correction import fit
     from tipseg.inference import segmenter
 
     if mode == "before":

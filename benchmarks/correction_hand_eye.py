@@ -33,6 +33,9 @@ out = Path(args.out)
 ds = read_dataset(args.dataset)
 
 
+CAMERA_COLUMNS = ("rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m")  # hand_eye.csv; frame_<column>: the frame's own fit
+
+
 def size(pose) -> tuple[float, float]:
     """(rotation angle in degrees, translation in mm)."""
     return float(np.degrees(np.linalg.norm(pose.rotation.as_rotvec()))), float(1000 * np.linalg.norm(pose.position))
@@ -48,8 +51,7 @@ for path in sorted(out.glob("*/correction-bn/hand_eye.csv")):
             t = float(r["timestamp_s"])
             cam_log = proc.frame_kinematics(t).camera  # the kinematics matched to the frame, no image read
             target = cam_log.inverse() @ rp.truth(t).camera
-            est = Correction.camera_from_vector([float(r[k]) for k in ("rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m")])
-            own = Correction.camera_from_vector([float(r["frame_" + k]) for k in ("rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m")])
+            est, own = (Correction.camera_from_vector([float(r[prefix + k]) for k in CAMERA_COLUMNS]) for prefix in ("", "frame_"))
             rows.append((*size(target), *size(est.inverse() @ target), *size(own.inverse() @ target)))
     v = np.array(rows)
     last = v[len(v) // 2:]  # the second half of the stream, once the filter has settled

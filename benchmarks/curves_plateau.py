@@ -18,8 +18,8 @@ args = p.parse_args()
 root, w = Path(args.folder), args.window
 lines = [f"<!-- made by: .venv/bin/python benchmarks/curves_plateau.py {args.folder} -->", "",
          "# How near the plateau: validation tip Dice x100 over the last epochs", "",
-         f"Mean validation tip Dice of the last {w} epochs, of the {w} epochs ten before them, the gain between the "
-         "two (points per ten epochs), and the epoch of the best validation score (the checkpoint scored).", "",
+         (f"Mean validation tip Dice of the last {w} epochs, of the {w} epochs ten before them, the gain between the "
+         "two (points per ten epochs), and the epoch of the best validation score (the checkpoint scored)."), "",
          f"| method | held-out procedure | epochs | last {w} | ten epochs before | gain | best epoch |",
          "|---|---|---|---|---|---|---|"]
 gains = {}

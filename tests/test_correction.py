@@ -166,8 +166,6 @@ def test_the_fit_runs_blas_on_one_thread_and_gives_the_threads_back(exact, monke
     """Multi-threaded OpenBLAS spins after the fit's small products and slows the network pass after it."""
     from threadpoolctl import threadpool_info
 
-    from tipseg.correction.fit import CorrectionFitter
-
     def blas_threads():
         return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
 

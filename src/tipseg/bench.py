@@ -531,14 +531,21 @@ def bench_correction(dataset: str = "data/small", procedures: tuple[str, ...] | 
     instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
     fast, exact = KinematicsRenderer(RenderConfig()), KinematicsRenderer(RenderConfig(decimation=10, scale=1))
     rng = np.random.default_rng(seed)
-    # one untimed fit and render first: each instrument's decimated meshes are built once and cached, so the
-    # steady state of a stream is what is timed
+
+    def correct(corrector, big, fr, seg):
+        """The timed step: fit the correction to ``seg`` (resized to ``big``) and re-render R at ``big``."""
+        seg_big = cv2.resize(seg, (big.width, big.height), interpolation=cv2.INTER_NEAREST)
+        t = time.perf_counter()
+        fixed = corrector.correct(big, fr.kinematics, seg_big).correction.apply(fr.kinematics)
+        fast.render_frame(big, fixed, instruments)
+        return fixed, time.perf_counter() - t
+
+    # one untimed step first: each instrument's decimated meshes are built once and cached, so the steady
+    # state of a stream is what is timed
     for name in names:
         proc = ds.procedures[name]
-        fr, big = proc.load_frame(0, load_right=False), proc.camera_left.scaled(width / proc.camera_left.width)
-        seg = cv2.resize(fr.labels, (big.width, big.height), interpolation=cv2.INTER_NEAREST)
-        fast.render_frame(big, StreamCorrector(instruments, cfg).correct(big, fr.kinematics, seg).correction.apply(
-            fr.kinematics), instruments)
+        fr = proc.load_frame(0, load_right=False)
+        correct(StreamCorrector(instruments, cfg), proc.camera_left.scaled(width / proc.camera_left.width), fr, fr.labels)
     rows = []
     for name in names:
         proc = ds.procedures[name]
@@ -548,12 +555,7 @@ def bench_correction(dataset: str = "data/small", procedures: tuple[str, ...] | 
         for i in np.linspace(0, len(proc.frames) - 1, frames).round().astype(int):
             fr = proc.load_frame(int(i), load_right=False)
             seg = fr.labels if segmentation == "labels" else degrade_segmentation(fr.labels, rng)
-            seg_big = cv2.resize(seg, (big.width, big.height), interpolation=cv2.INTER_NEAREST)
-            t = time.perf_counter()
-            res = corrector.correct(big, fr.kinematics, seg_big)
-            fixed = res.correction.apply(fr.kinematics)
-            fast.render_frame(big, fixed, instruments)
-            latency = time.perf_counter() - t
+            fixed, latency = correct(corrector, big, fr, seg)
             before, after = exact.render_frame(cam, fr.kinematics, instruments), exact.render_frame(cam, fixed, instruments)
             ob = tip_offsets(before.labels, before.arm_ids, fr.labels, fr.instances)
             oa = tip_offsets(after.labels, after.arm_ids, fr.labels, fr.instances)

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tipseg.geometry import Pose
+from tipseg.instruments.model import logged_jaw
 from tipseg.instruments.shapes import rot_x, rot_z
 
 
@@ -79,8 +80,6 @@ class Correction:
 
 def corrected_jaw(jaw: float | None, c: ArmCorrection) -> float | None:
     """The corrected jaw opening: ``jaw + c.jaw`` (from the renderer's default when the log has none)."""
-    from tipseg.instruments.model import logged_jaw
-
     if c.jaw == 0.0:
         return jaw
     return logged_jaw(jaw) + c.jaw
