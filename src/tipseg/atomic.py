@@ -91,7 +91,7 @@ def write_text_atomic(path: str | Path, text: str, encoding: str = "utf-8") -> P
 
 def write_json_atomic(path: str | Path, obj: Any, indent: int | None = 2, sort_keys: bool = False,
                       default: Callable[[Any], Any] | None = None) -> Path:
-    """Write ``obj`` as JSON (``json.dumps(obj, indent=...)`` plus a final newline) atomically; returns ``path``."""
+    """Write ``obj`` as JSON (``json.dumps(obj, indent=...)`` and a newline) atomically; returns ``path``."""
     try:
         text = json.dumps(obj, indent=indent, sort_keys=sort_keys, default=default)
     except (TypeError, ValueError) as e:
@@ -100,7 +100,7 @@ def write_json_atomic(path: str | Path, obj: Any, indent: int | None = 2, sort_k
 
 
 def write_png_atomic(path: str | Path, image: Any, params: list[int] | None = None) -> Path:
-    """Encode ``image`` (an OpenCV array, BGR order, or a PIL image) by the suffix of ``path`` and write it atomically.
+    """Encode ``image`` (an OpenCV BGR array or a PIL image) by the suffix of ``path``; write it atomically.
 
     An image OpenCV cannot encode raises :class:`TipsegError` (``cv2.imwrite`` would only return False).
     """
@@ -202,7 +202,7 @@ def append_jsonl(path: str | Path, record: Any, warn: Warn | None = None) -> Non
 
 
 def read_jsonl(path: str | Path, warn: Warn | None = None) -> list[Any]:
-    """The records of a JSON-lines log; a torn last line is ignored with a warning, any other bad line raises."""
+    """The records of a JSON-lines log; a torn last line is ignored (a warning), any other bad line raises."""
     path = Path(path)
     warn = warn or _warn_default
     try:
