@@ -9,8 +9,12 @@ from __future__ import annotations
 import math
 import os
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
+
+from tipseg.errors import TipsegError
 
 
 def _times_ms(fn: Callable[[], object], warmup: int, runs: int) -> list[float]:
@@ -499,7 +503,28 @@ def degrade_segmentation(labels, rng, tip_drop: float = 0.2):
     return out
 
 
-def bench_correction(dataset: str = "data/small", procedures: tuple[str, ...] | None = None, frames: int = 7,
+DEFAULT_CORRECTION_DATASET = "data/small"
+
+
+def default_dataset(path: str | Path = DEFAULT_CORRECTION_DATASET, preset: str = "small", seed: int = 0) -> Path:
+    """The synthetic dataset at ``path``, generated there (``preset``, ``seed``) when it does not exist yet.
+
+    A fresh clone holds no data (``data/`` is ignored by git): a benchmark that defaults to ``data/small``
+    makes it on first use instead of failing, and later runs reuse it.
+    """
+    from tipseg.config import SYNTH_PRESETS
+    from tipseg.synth.generator import generate
+
+    path = Path(path)
+    if not (path / "dataset.yaml").is_file():
+        if path.exists() and any(path.iterdir()):
+            raise TipsegError("exists but holds no dataset.yaml; pass --dataset or remove the folder", path)
+        print(f"{path}: no dataset yet; synthesising the {preset!r} preset, seed {seed} (once)", file=sys.stderr)
+        generate(path, SYNTH_PRESETS[preset].model_copy(update={"seed": seed}), overwrite=path.exists())
+    return path
+
+
+def bench_correction(dataset: str | None = None, procedures: tuple[str, ...] | None = None, frames: int = 7,
                      width: int = 1280, height: int = 960, segmentation: str = "degraded", seed: int = 0,
                      config=None) -> dict:
     """Kinematics correction on a fixed set: ``frames`` evenly spaced frames of each procedure (default: the
@@ -526,7 +551,7 @@ def bench_correction(dataset: str = "data/small", procedures: tuple[str, ...] | 
     if segmentation not in ("labels", "degraded"):
         raise TipsegError(f"unknown segmentation {segmentation!r}; choose labels or degraded")
     cfg = config or CorrectionConfig()
-    ds = read_dataset(dataset)
+    ds = read_dataset(default_dataset() if dataset is None else dataset)
     names = list(procedures) if procedures else list(ds.procedures)[:3]
     instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
     fast, exact = KinematicsRenderer(RenderConfig()), KinematicsRenderer(RenderConfig(decimation=10, scale=1))

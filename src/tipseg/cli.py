@@ -317,7 +317,8 @@ def bench_memory_cmd(
 @bench_app.command("correction")
 def bench_correction_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    dataset: str = typer.Option("data/small", "--dataset", help="A synthetic dataset (its labels are the truth)."),
+    dataset: str = typer.Option(None, "--dataset", help="A synthetic dataset (its labels are the truth); default: "
+                                "data/small, synthesised there (small preset, seed 0, about a minute) when missing."),
     procedures: list[str] = typer.Option(None, "--procedure", "-p", help="Procedures (default: the first three)."),
     frames: int = typer.Option(7, "--frames", min=1, help="Frames per procedure, evenly spaced."),
     segmentation: str = typer.Option("degraded", "--segmentation", help="labels or degraded (eroded/dilated, "
