@@ -9,12 +9,21 @@ against the labels, before and after, are what the correction is judged by.
 
 from __future__ import annotations
 
+import io
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from tipseg.atomic import (
+    atomic_open,
+    temporary_name,
+    write_bytes_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 from tipseg.config import CorrectionConfig, RenderConfig
 
 
@@ -120,8 +129,13 @@ def write_correction_outputs(folder: Path, run: CorrectionRun) -> list[Path]:
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = [folder / "corrected_kinematics.csv", folder / "hand_eye.csv", folder / "hand_eye.png"]
-    write_kinematics(paths[0], run.kinematics)
-    with paths[1].open("w", newline="") as fh:
+    tmp = temporary_name(paths[0])  # each file whole or not at all: temporary file + rename
+    try:
+        write_kinematics(tmp, run.kinematics)
+        os.replace(tmp, paths[0])
+    finally:
+        tmp.unlink(missing_ok=True)
+    with atomic_open(paths[1], "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["timestamp_s", "rx_rad", "ry_rad", "rz_rad", "tx_m", "ty_m", "tz_m", "frame_rx_rad", "frame_ry_rad",
                     "frame_rz_rad", "frame_tx_m", "frame_ty_m", "frame_tz_m"])
@@ -148,7 +162,9 @@ def _plot_hand_eye(history: list[dict], path: Path) -> None:
         ax.legend(fontsize=8)
     fig.suptitle("filtered estimate (lines) and per-frame fits (dots), camera frame", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def cv_closed_loop(out: Path, ds, runs: list, folds, correction: CorrectionConfig, made_by: str, cache_dir=None,
@@ -192,7 +208,7 @@ def cv_closed_loop(out: Path, ds, runs: list, folds, correction: CorrectionConfi
                                                  RenderCache(ds, run.cfg.render, cache_dir), mode,
                                                  correction=correction, correction_out=cdir)
                 write_rows(rows_path, rows)
-                summary_path.write_text(json.dumps(summary | {"made_by": made_by}, indent=2) + "\n")
+                write_json_atomic(summary_path, summary | {"made_by": made_by})  # the fold's "done" marker: last
             closed = {r["frame_id"]: float(r["tip_dice"]) for r in read_rows(rows_path)}
             opened = {r["frame_id"]: float(r["tip_dice"]) for r in read_rows(fdir / f"per_image_tt-{mode}.csv")}
             ids = sorted(set(closed) & set(opened))
@@ -209,7 +225,7 @@ def cv_closed_loop(out: Path, ds, runs: list, folds, correction: CorrectionConfi
     pooled_stats = {lab: paired_bootstrap(a, b) for lab, (a, b) in pooled.items()}
     payload = {"made_by": made_by, "correction_config": correction.model_dump(mode="json"), "config_hash": key,
                "folds": table, "pooled": pooled_stats}
-    (out / "closed_loop.json").write_text(json.dumps(payload, indent=2) + "\n")
+    write_json_atomic(out / "closed_loop.json", payload)
     head = (f"# Closed loop (--correct-kinematics) against open loop, tip Dice x100\n\nMade by `{made_by}`; "
             f"correction config `{key}` (closed_loop.json). Each image is paired with its open-loop score from the "
             "same checkpoint; 95 % bootstrap CI over images.\n")
@@ -225,5 +241,5 @@ def cv_closed_loop(out: Path, ds, runs: list, folds, correction: CorrectionConfi
     for lab, d in pooled_stats.items():
         lines.append(f"| {lab} | **pooled** | {d['n']} | {100 * d['mean_theirs']:.1f} | {100 * d['mean_ours']:.1f} | "
                      f"**{100 * d['mean_diff']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]** | | |")
-    (out / "closed_loop.md").write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "closed_loop.md", "\n".join(lines) + "\n")
     return [out / "closed_loop.json", out / "closed_loop.md"]

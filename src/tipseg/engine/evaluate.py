@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import json
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from tipseg.atomic import atomic_open, write_json_atomic, write_png_atomic
 from tipseg.config import TestTimeConfig, TrainConfig
 from tipseg.data.torch_dataset import FrameSet
 from tipseg.engine.metrics import SCORE_KEYS, image_scores, summarise
@@ -75,16 +75,11 @@ def predict_procedure(net, frames: FrameSet, batch_size: int = 4, device="cpu", 
 
 
 def _write_prediction(folder: Path, frames: FrameSet, i: int, pred: np.ndarray) -> None:
-    import os
-
-    import cv2
-
+    """The label PNG of frame ``i`` (temporary file + rename; a failed write raises TipsegError)."""
     proc, idx = frames.frames[i]
     rec = frames.dataset.procedures[proc].record(idx)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".{rec.frame_id}.tmp.png"
-    cv2.imwrite(str(tmp), pred)
-    os.replace(tmp, folder / f"{rec.frame_id}.png")
+    write_png_atomic(folder / f"{rec.frame_id}.png", pred)
 
 
 def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, test_time: str = "bn",
@@ -173,14 +168,12 @@ CLOSED_LOOP_KEYS = ("render_tip_iou_before", "render_tip_iou_after", "tip_offset
 
 def write_rows(path: Path, rows: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     keys = list(ROW_KEYS) + [k for k in CLOSED_LOOP_KEYS if rows and k in rows[0]]
-    with tmp.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:  # a unique temporary name: two writers never share one
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{r[k]:.5f}" if isinstance(r.get(k), float) else r.get(k, "")) for k in keys})
-    tmp.replace(path)
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -235,5 +228,5 @@ def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str]
             write_rows(out / f"per_image_tt-{mode}.csv", rows)
     result["provenance"] = provenance(ckpt.config.model_dump(mode="json"), ckpt.config.seed)
     if out is not None:
-        (out / "evaluation.json").write_text(json.dumps(result, indent=2) + "\n")
+        write_json_atomic(out / "evaluation.json", result)
     return result

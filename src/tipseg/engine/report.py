@@ -27,7 +27,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import textwrap
 from collections import defaultdict
 from collections.abc import Collection, Iterable, Mapping, Sequence
@@ -36,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from tipseg.atomic import write_bytes_atomic, write_text_atomic
 from tipseg.engine.statistics import (
     ABLATION_LADDER,
     Row,
@@ -435,11 +435,9 @@ def _clean(obj: Any) -> Any:
 
 
 def _write_text(path: Path, text: str) -> Path:
-    """Write via a temporary name and rename, so a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    """Write via a unique temporary name and rename, so a reader never sees half a file (and two writers
+    never share a temporary file)."""
+    return write_text_atomic(path, text)
 
 
 def _csv_text(rows: Sequence[Mapping[str, Any]]) -> str:
@@ -527,12 +525,11 @@ def _figure(width_in: float, height_in: float):
 def _save(fig, path: str | Path, made_by: str | None, tight: bool = True) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
     meta = {"Description": _one_line(made_by)} if made_by else {}
-    fig.savefig(tmp, format="png", dpi=DPI, metadata=meta, bbox_inches="tight" if tight else None,
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI, metadata=meta, bbox_inches="tight" if tight else None,
                 pad_inches=0.05)
-    os.replace(tmp, path)
-    return path
+    return write_bytes_atomic(path, buf.getvalue())
 
 
 def learning_curves(curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], path: str | Path,
