@@ -43,7 +43,7 @@ from tipseg.data.labelme import (
     labelme_to_label_map,
     write_labelme,
 )
-from tipseg.data.problems import ProblemLog, at_line, read_mapping, strict
+from tipseg.data.problems import ProblemLog, at_line, read_csv, read_mapping, strict
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
 
@@ -97,21 +97,92 @@ class Frame:
     kinematics: FrameKinematics
 
 
-def read_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; ``size`` = (width, height) it must have."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _truncation(data: bytes) -> str | None:
+    """Why a PNG or JPEG file is cut short (None when complete or another format). Checked before decoding:
+    OpenCV decodes a truncated JPEG into a grey lower part without an error."""
+    if data.startswith(_PNG_SIGNATURE):
+        i = len(_PNG_SIGNATURE)
+        while i + 8 <= len(data):  # walk the chunks: length (4), type (4), data, CRC (4)
+            n, kind = int.from_bytes(data[i:i + 4], "big"), data[i + 4:i + 8]
+            i += 12 + n
+            if kind == b"IEND":
+                return None if i <= len(data) else "truncated PNG (the IEND chunk is cut short)"
+        return f"truncated PNG ({len(data)} bytes, no IEND chunk)"
+    # JPEG: its last scan (0xFF 0xDA) must be followed by the end marker 0xFF 0xD9 (0xFF is escaped in the scan data)
+    if data.startswith(b"\xff\xd8") and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+        return f"truncated JPEG ({len(data)} bytes, no end-of-image marker after the last scan)"
+    return None
+
+
+def decode_image(data: bytes, what: str = "image") -> np.ndarray | str:
+    """Bytes of an image file -> (H, W, 3) uint8 RGB, or why not (a problem without the file name).
+
+    Refused rather than converted: a truncated PNG / JPEG, 16-bit or float pixels, grayscale (one channel,
+    or gray + alpha), and an alpha channel that is not fully opaque. An opaque alpha channel is dropped
+    (no information is lost). EXIF orientation is not applied: pixels are used as stored."""
+    if not data:
+        return f"{what} file is empty"
+    cut = _truncation(data)
+    if cut:
+        return f"cannot read {what}: {cut}"
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as err:  # e.g. more pixels than OpenCV's limit
+        return f"cannot read {what} ({' '.join(str(err).split())[-120:]})"
     if img is None:
-        raise DataFormatError("cannot read image (missing or not an image file)", path)
-    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
-        raise DataFormatError(f"image is {img.shape[1]}x{img.shape[0]}, camera.yaml says {size[0]}x{size[1]}", path)
+        return f"cannot read {what} (not an image file, or a corrupt one)"
+    if img.dtype != np.uint8:
+        return (f"{what} has {img.dtype} pixels ({8 * img.dtype.itemsize}-bit); tipseg reads 8-bit RGB and does not "
+                "convert (scale it to 8 bits yourself, e.g. cv2.convertScaleAbs or PIL .convert('RGB'))")
+    channels = 1 if img.ndim == 2 else img.shape[2]
+    if channels in (1, 2):
+        return (f"{what} is grayscale ({channels} channel{'s' if channels == 2 else ''}); tipseg reads 8-bit RGB "
+                "and does not convert (an endoscope frame is colour: a mask or a depth map in the wrong folder?)")
+    if channels == 4:
+        if not (img[..., 3] == 255).all():
+            return f"{what} has transparent pixels (an alpha channel below 255); tipseg reads 8-bit RGB"
+        img = img[..., :3]
+    elif channels != 3:
+        return f"{what} has {channels} channels; tipseg reads 8-bit RGB"
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def read_image(path: Path, size: tuple[int, int] | None = None, what: str | None = None,
+               where: str | Path | None = None) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB; ``size`` = (width, height) it must have.
+
+    The one image check, used by loading (render, train) and by ``tipseg validate`` alike: the file is
+    decoded in full (:func:`decode_image`). A missing file is reported at ``where`` (e.g. the frames.csv
+    line naming it), every other problem at the file itself."""
+    path, what = Path(path), f"{what} image" if what else "image"
+    data = _read_bytes(path, what, where)
+    img = decode_image(data, what)
+    if isinstance(img, str):
+        raise DataFormatError(img, path)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise DataFormatError(f"{what} is {img.shape[1]}x{img.shape[0]}, camera.yaml says {size[0]}x{size[1]}", path)
+    return img
+
+
+def _read_bytes(path: Path, what: str, where: str | Path | None = None) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DataFormatError(f"{what} {path} does not exist", where or path) from None
+    except OSError as err:
+        raise DataFormatError(f"cannot read {what} ({err.strerror or err})", path) from None
+
+
 def read_mask(path: Path, size: tuple[int, int] | None = None, max_value: int | None = None) -> np.ndarray:
-    """A single-channel uint8 PNG (masks/<frame>.png or <frame>_arm.png)."""
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """A single-channel uint8 PNG (masks/<frame>.png or <frame>_arm.png), decoded in full."""
+    data = _read_bytes(Path(path), "mask image")
+    cut = _truncation(data)
+    m = None if cut or not data else cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if m is None:
-        raise DataFormatError("cannot read mask image", path)
+        raise DataFormatError(f"cannot read mask image{f': {cut}' if cut else ' (empty)' if not data else ''}", path)
     if m.ndim != 2 or m.dtype != np.uint8:
         raise DataFormatError(f"mask must be a single-channel 8-bit PNG, got shape {m.shape} {m.dtype}", path)
     if size is not None and (m.shape[1], m.shape[0]) != tuple(size):
@@ -189,14 +260,16 @@ class Procedure:
         rec = self.record(frame)
         kin = self.frame_kinematics(rec.timestamp_s, tolerance_s, self._where(rec)) if self.has_kinematics else None
         cam = self.camera_left
-        left = read_image(rec.left, (cam.width, cam.height))
+        where = self._where(rec)
+        left = read_image(rec.left, (cam.width, cam.height), "left", where)
         right = None
         if load_right and rec.right is not None:
             rcam = self.camera_right or cam
-            right = read_image(rec.right, (rcam.width, rcam.height))
+            right = read_image(rec.right, (rcam.width, rcam.height), "right", where)
         labels = instances = None
         if load_labels and rec.label is not None:
-            labels, instances = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=self.dataset_root)
+            labels, instances = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=self.dataset_root,
+                                                     arms=self.arms if self.has_kinematics else None)
         return Frame(self.name, rec.frame_id, rec.timestamp_s, left, right, labels, instances, kin)
 
     def load_mask(self, frame: int | str) -> tuple[np.ndarray, np.ndarray | None] | None:
@@ -352,54 +425,50 @@ def _frame_path(folder: Path, dataset_root: Path, rel: str, column: str, where: 
 
 
 def read_frames_csv(path: Path, folder: Path, dataset_root: Path, log: ProblemLog) -> list[FrameRecord]:
-    try:
-        fh = path.open(newline="")
-    except OSError as err:
-        log.report(f"cannot read frames ({err.strerror or err})", path)
+    reader = read_csv(path, "frames", log)
+    if reader is None:
         return []
     frames: list[FrameRecord] = []
     seen: dict[str, int] = {}
-    with fh:
-        reader = csv.reader(fh)
-        header = [h.strip() for h in next(reader, [])]
-        missing = [c for c in REQUIRED_FRAME_COLUMNS if c not in header]
-        unknown = [c for c in header if c not in FRAME_COLUMNS + OPTIONAL_FRAME_COLUMNS]
-        if missing or unknown or len(set(header)) != len(header):
-            bits = ([f"missing column(s) {', '.join(missing)}"] if missing else []) + (
-                [f"unknown column(s) {', '.join(unknown)}"] if unknown else [])
-            log.report("; ".join(bits or ["repeated columns"]) + f" (header must be {','.join(FRAME_COLUMNS)}[,mask])",
-                      at_line(path, 1))
-            return []
-        col = {c: header.index(c) for c in header}
-        for line, row in enumerate(reader, start=2):
-            where = at_line(path, line)
-            if len(row) != len(header):
-                log.report(f"{len(row)} fields, the header has {len(header)}", where)
-                continue
-            fid = row[col["frame"]].strip()
-            bad = check_name(fid, "frame")
-            if bad:
-                log.report(bad, where)
-                continue
-            if fid in seen:
-                log.report(f"frame {fid!r} is listed twice (first on line {seen[fid]})", where)
-                continue
-            seen[fid] = line
-            try:
-                t = float(row[col["timestamp_s"]])
-            except ValueError:
-                t = math.nan
-            if not math.isfinite(t):
-                log.report(f"timestamp_s is {row[col['timestamp_s']]!r}, not a finite number", where)
-                continue
-            paths = {}
-            for c in ("left", "right", "label", "mask"):
-                paths[c] = _frame_path(folder, dataset_root, row[col[c]], c, where, log) if c in col else None
-            if paths["left"] is None:
-                if "left" in col and not row[col["left"]].strip():
-                    log.report("left image path is empty", where)
-                continue
-            frames.append(FrameRecord(fid, t, paths["left"], paths["right"], paths["label"], paths["mask"], line))
+    header = [h.strip() for h in next(reader, [])]
+    missing = [c for c in REQUIRED_FRAME_COLUMNS if c not in header]
+    unknown = [c for c in header if c not in FRAME_COLUMNS + OPTIONAL_FRAME_COLUMNS]
+    if missing or unknown or len(set(header)) != len(header):
+        bits = ([f"missing column(s) {', '.join(missing)}"] if missing else []) + (
+            [f"unknown column(s) {', '.join(unknown)}"] if unknown else [])
+        log.report("; ".join(bits or ["repeated columns"]) + f" (header must be {','.join(FRAME_COLUMNS)}[,mask])",
+                  at_line(path, 1))
+        return []
+    col = {c: header.index(c) for c in header}
+    for line, row in enumerate(reader, start=2):
+        where = at_line(path, line)
+        if len(row) != len(header):
+            log.report(f"{len(row)} fields, the header has {len(header)}", where)
+            continue
+        fid = row[col["frame"]].strip()
+        bad = check_name(fid, "frame")
+        if bad:
+            log.report(bad, where)
+            continue
+        if fid in seen:
+            log.report(f"frame {fid!r} is listed twice (first on line {seen[fid]})", where)
+            continue
+        seen[fid] = line
+        try:
+            t = float(row[col["timestamp_s"]])
+        except ValueError:
+            t = math.nan
+        if not math.isfinite(t):
+            log.report(f"timestamp_s is {row[col['timestamp_s']]!r}, not a finite number", where)
+            continue
+        paths = {}
+        for c in ("left", "right", "label", "mask"):
+            paths[c] = _frame_path(folder, dataset_root, row[col[c]], c, where, log) if c in col else None
+        if paths["left"] is None:
+            if "left" in col and not row[col["left"]].strip():
+                log.report("left image path is empty", where)
+            continue
+        frames.append(FrameRecord(fid, t, paths["left"], paths["right"], paths["label"], paths["mask"], line))
     return frames
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tipseg.data.problems import ProblemLog, at_line, strict
+from tipseg.data.problems import ProblemLog, at_line, read_csv, strict
 from tipseg.errors import DataFormatError, QuaternionError
 from tipseg.geometry import QUATERNION_NORM_TOLERANCE, Pose
 
@@ -242,95 +242,91 @@ def read_kinematics(path: str | Path, instrument_types: Iterable[str] | None = N
     log = strict() if log is None else log
     table = KinematicsTable(path=path, static_camera=static_camera)
     known = None if instrument_types is None else set(instrument_types)
-    try:
-        fh = path.open(newline="")
-    except OSError as err:
-        log.report(f"cannot read kinematics ({err.strerror or err})", path)
+    reader = read_csv(path, "kinematics", log)
+    if reader is None:
         return table
     # arm -> list of row sets; a row set = [timestamp, first line, {part: (pos, quat, jaw, type)}]
     sets: dict[str, list] = {}
     tainted: set[tuple[str, float]] = set()
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            log.report("empty file; expected the header " + ",".join(KINEMATICS_COLUMNS), path)
-            return table
-        header = [h.strip() for h in header]
-        missing = [c for c in KINEMATICS_COLUMNS if c not in header]
-        unknown = [c for c in header if c not in KINEMATICS_COLUMNS + OPTIONAL_KINEMATICS_COLUMNS]
-        dupes = sorted({c for c in header if header.count(c) > 1})
-        if missing or unknown or dupes:
-            msg = []
-            if missing:
-                msg.append(f"missing column(s) {', '.join(missing)}")
-            if unknown:
-                msg.append(f"unknown column(s) {', '.join(unknown)}")
-            if dupes:
-                msg.append(f"repeated column(s) {', '.join(dupes)}")
-            log.report("; ".join(msg) + f" (header must be {','.join(KINEMATICS_COLUMNS)}[,jaw])", at_line(path, 1))
-            return table
-        col = {c: header.index(c) for c in header}
-        i_t, i_arm, i_type, i_part = (col[c] for c in ("timestamp_s", "arm", "instrument_type", "part"))
-        i_xyz = [col[c] for c in _FLOAT_COLUMNS]
-        i_jaw = col.get("jaw")
-        last_t = -math.inf
-        for line, row in enumerate(reader, start=2):
-            table.n_rows += 1
-            where = at_line(path, line)
-            if not row or all(not f.strip() for f in row):
-                log.report("empty row", where)
+    header = next(reader, None)
+    if header is None:
+        log.report("empty file; expected the header " + ",".join(KINEMATICS_COLUMNS), path)
+        return table
+    header = [h.strip() for h in header]
+    missing = [c for c in KINEMATICS_COLUMNS if c not in header]
+    unknown = [c for c in header if c not in KINEMATICS_COLUMNS + OPTIONAL_KINEMATICS_COLUMNS]
+    dupes = sorted({c for c in header if header.count(c) > 1})
+    if missing or unknown or dupes:
+        msg = []
+        if missing:
+            msg.append(f"missing column(s) {', '.join(missing)}")
+        if unknown:
+            msg.append(f"unknown column(s) {', '.join(unknown)}")
+        if dupes:
+            msg.append(f"repeated column(s) {', '.join(dupes)}")
+        log.report("; ".join(msg) + f" (header must be {','.join(KINEMATICS_COLUMNS)}[,jaw])", at_line(path, 1))
+        return table
+    col = {c: header.index(c) for c in header}
+    i_t, i_arm, i_type, i_part = (col[c] for c in ("timestamp_s", "arm", "instrument_type", "part"))
+    i_xyz = [col[c] for c in _FLOAT_COLUMNS]
+    i_jaw = col.get("jaw")
+    last_t = -math.inf
+    for line, row in enumerate(reader, start=2):
+        table.n_rows += 1
+        where = at_line(path, line)
+        if not row or all(not f.strip() for f in row):
+            log.report("empty row", where)
+            continue
+        if len(row) == len(header) - 1 and i_jaw == len(header) - 1:
+            row.append("")  # the optional trailing jaw left out entirely
+        if len(row) != len(header):
+            log.report(f"{len(row)} fields, the header has {len(header)}", where)
+            continue
+        bad = []
+        t = _parse_float(row[i_t])
+        if t is None or not math.isfinite(t):
+            bad.append(f"timestamp_s is {row[i_t]!r}, not a finite number")
+        vals = []
+        for c, i in zip(_FLOAT_COLUMNS, i_xyz):
+            v = _parse_float(row[i])
+            if v is None or not math.isfinite(v):
+                bad.append(f"{c} is {row[i]!r}, not a finite number")
+            vals.append(v)
+        jaw = None
+        if i_jaw is not None and row[i_jaw].strip():
+            jaw = _parse_float(row[i_jaw])
+            if jaw is None:
+                bad.append(f"jaw is {row[i_jaw]!r}, not a number")
+                jaw = None
+        arm, itype, part = row[i_arm], row[i_type].strip(), row[i_part].strip()
+        bad += check_row_fields(arm, itype, part, jaw, known)
+        if t is not None and math.isfinite(t):
+            if t < last_t:
+                bad.append(f"timestamps are not sorted: {t:g} s comes after {last_t:g} s")
+            else:
+                last_t = t
+        if not bad:
+            norm = math.sqrt(sum(v * v for v in vals[3:]))
+            if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+                log.report(f"quaternion (qx,qy,qz,qw)={tuple(vals[3:])} has norm {norm:.6f}, not 1 "
+                           f"(tolerance {QUATERNION_NORM_TOLERANCE:g})", where, QuaternionError)
+                tainted.add((arm, t))
                 continue
-            if len(row) == len(header) - 1 and i_jaw == len(header) - 1:
-                row.append("")  # the optional trailing jaw left out entirely
-            if len(row) != len(header):
-                log.report(f"{len(row)} fields, the header has {len(header)}", where)
-                continue
-            bad = []
-            t = _parse_float(row[i_t])
-            if t is None or not math.isfinite(t):
-                bad.append(f"timestamp_s is {row[i_t]!r}, not a finite number")
-            vals = []
-            for c, i in zip(_FLOAT_COLUMNS, i_xyz):
-                v = _parse_float(row[i])
-                if v is None or not math.isfinite(v):
-                    bad.append(f"{c} is {row[i]!r}, not a finite number")
-                vals.append(v)
-            jaw = None
-            if i_jaw is not None and row[i_jaw].strip():
-                jaw = _parse_float(row[i_jaw])
-                if jaw is None:
-                    bad.append(f"jaw is {row[i_jaw]!r}, not a number")
-                    jaw = None
-            arm, itype, part = row[i_arm], row[i_type].strip(), row[i_part].strip()
-            bad += check_row_fields(arm, itype, part, jaw, known)
-            if t is not None and math.isfinite(t):
-                if t < last_t:
-                    bad.append(f"timestamps are not sorted: {t:g} s comes after {last_t:g} s")
-                else:
-                    last_t = t
-            if not bad:
-                norm = math.sqrt(sum(v * v for v in vals[3:]))
-                if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-                    log.report(f"quaternion (qx,qy,qz,qw)={tuple(vals[3:])} has norm {norm:.6f}, not 1 "
-                               f"(tolerance {QUATERNION_NORM_TOLERANCE:g})", where, QuaternionError)
-                    tainted.add((arm, t))
-                    continue
-            if bad:
-                for b in bad:
-                    log.report(b, where)
-                if t is not None:
-                    tainted.add((arm, t))  # its row set is dropped without a second, derived problem
-                continue
-            q = [v / norm for v in vals[3:]]
-            arm_sets = sets.setdefault(arm, [])
-            if not arm_sets or arm_sets[-1][0] != t:
-                arm_sets.append([t, line, {}])
-            rs = arm_sets[-1][2]
-            if part in rs:
-                log.report(f"arm {arm} has a second {part} row at t={t:g} s (first on line {rs[part][4]})", where)
-                continue
-            rs[part] = (vals[:3], q, jaw, itype, line)
+        if bad:
+            for b in bad:
+                log.report(b, where)
+            if t is not None:
+                tainted.add((arm, t))  # its row set is dropped without a second, derived problem
+            continue
+        q = [v / norm for v in vals[3:]]
+        arm_sets = sets.setdefault(arm, [])
+        if not arm_sets or arm_sets[-1][0] != t:
+            arm_sets.append([t, line, {}])
+        rs = arm_sets[-1][2]
+        if part in rs:
+            log.report(f"arm {arm} has a second {part} row at t={t:g} s (first on line {rs[part][4]})", where)
+            continue
+        rs[part] = (vals[:3], q, jaw, itype, line)
     _build_tracks(table, sets, tainted, log)
     return table
 

@@ -182,19 +182,80 @@ def _points(raw, where_shape: str, path, log: ProblemLog) -> np.ndarray | None:
     return pts
 
 
+def _far_outside(pts: np.ndarray, height: int, width: int) -> str | None:
+    """A problem when a point lies more than one image size outside the image (None when all are near it).
+
+    Points a little outside are normal (an annotator drags past the border) and are clipped; points further
+    out are coordinates of another image or a broken export (and near 1e8 px they overflow the fill)."""
+    far = ((pts[:, 0] < -width) | (pts[:, 0] > 2 * width) | (pts[:, 1] < -height) | (pts[:, 1] > 2 * height))
+    if not far.any():
+        return None
+    k = int(np.flatnonzero(far)[0])
+    return (f"point {k} ({pts[k, 0]:.6g}, {pts[k, 1]:.6g}) is far outside the {width}x{height} image (points may lie "
+            f"at most one image size outside it, x in [{-width}, {2 * width}], y in [{-height}, {2 * height}]): "
+            "coordinates of another image size?")
+
+
+def _label_hint(name) -> str:
+    if isinstance(name, str):
+        near = name.strip().lower()
+        if near in LABEL_IDS:
+            return (f"; did you mean {near!r}? (labels are matched exactly: other case or surrounding spaces "
+                    "are not repaired)")
+    return ""
+
+
+def check_image_data(data, json_path, height: int, width: int, log: ProblemLog) -> None:
+    """``imageData`` (optional, base64 of the image file) must decode to an image of the camera's size.
+
+    tipseg reads the frame from frames.csv, never from here, but an ``imageData`` that does not decode or
+    shows an image of another size means the file is broken or belongs to another image."""
+    if data is None:
+        return
+    import base64
+    import binascii
+
+    where = "imageData"
+    if not isinstance(data, str):
+        log.report(f"{where} must be null or a base64 string, got {type(data).__name__}", json_path)
+        return
+    try:
+        raw = base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError) as err:
+        log.report(f"{where} is not valid base64 ({err}); set it to null (tipseg reads the image from frames.csv)",
+                   json_path)
+        return
+    try:
+        img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED) if raw else None
+    except cv2.error:
+        img = None
+    if img is None:
+        log.report(f"{where} ({len(raw)} bytes) does not decode as an image; set it to null (tipseg reads the image "
+                   "from frames.csv)", json_path)
+    elif img.shape[:2] != (height, width):
+        log.report(f"{where} holds a {img.shape[1]}x{img.shape[0]} image, the frame is {width}x{height}: "
+                   "the label file of another image?", json_path)
+
+
 def _fill(mask: np.ndarray, pts: np.ndarray, value: int, origin: tuple[int, int]) -> None:
     fixed = np.round((pts - np.asarray(origin)) * (1 << _SHIFT)).astype(np.int32)
     cv2.fillPoly(mask, [fixed], value, lineType=cv2.LINE_8, shift=_SHIFT)
 
 
 def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, dataset_root: str | Path | None = None,
-                         log: ProblemLog | None = None) -> tuple[np.ndarray, np.ndarray]:
+                         log: ProblemLog | None = None, arms: tuple[str, ...] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Rasterise a LabelMe file or dict into ``(labels uint8 (H, W), instances int64 (H, W))``.
 
     ``instances`` is the shape's ``group_id`` (-1 where unlabelled or ``group_id`` is null). With
-    ``dataset_root`` (and a file ``source``) the ``imagePath`` must stay inside it. Bad shapes raise
-    :class:`DataFormatError` naming the file and the shape index (strict log), or are recorded and
-    skipped (collecting log).
+    ``dataset_root`` (and a file ``source``) the ``imagePath`` must stay inside it. With ``arms`` (the
+    procedure's arm names) every ``group_id`` must index them. Bad shapes raise :class:`DataFormatError`
+    naming the file and the shape index (strict log), or are recorded and skipped (collecting log).
+    The one LabelMe check: loading (render, train) and ``tipseg validate`` both call it.
+
+    Refused: unknown labels (exact match; other case or spaces get a hint, no repair), a polygon with a
+    point more than one image size outside the image, and a polygon that covers no pixel of the image
+    (entirely outside it). Polygons partly outside are clipped to the image.
     """
     log = strict() if log is None else log
     labels = np.zeros((height, width), dtype=np.uint8)
@@ -208,6 +269,7 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
             return labels, instances
         if dataset_root is not None:
             check_image_path(doc.get("imagePath"), path, Path(dataset_root), log)
+    check_image_data(doc.get("imageData"), path, height, width, log)
     for key, want in (("imageHeight", height), ("imageWidth", width)):
         got = doc.get(key)
         if got is not None and got != want:
@@ -216,7 +278,7 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
     if not isinstance(shapes, list):
         log.report("'shapes' must be a list", path)
         return labels, instances
-    groups: list[list] = []  # [label id, group id, outer pts, [hole pts]]
+    groups: list[list] = []  # [label id, group id, outer pts, [hole pts], where]
     for i, s in enumerate(shapes):
         if not isinstance(s, dict):
             log.report(f"shapes[{i}]: must be an object", path)
@@ -224,8 +286,8 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
         name = s.get("label")
         ws = f"shapes[{i}] (label {name!r})"
         ok = True
-        if name not in LABEL_IDS:
-            log.report(f"{ws}: unknown label; expected one of {', '.join(LABEL_IDS)}", path)
+        if not isinstance(name, str) or name not in LABEL_IDS:
+            log.report(f"{ws}: unknown label; expected one of {', '.join(LABEL_IDS)}{_label_hint(name)}", path)
             ok = False
         stype = s.get("shape_type", "polygon")
         if stype not in (None, "polygon"):
@@ -235,12 +297,19 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
         if gid is not None and (isinstance(gid, bool) or not isinstance(gid, int) or gid < 0):
             log.report(f"{ws}: group_id must be null or an arm index >= 0, got {gid!r}", path)
             ok = False
+        elif gid is not None and arms is not None and gid >= len(arms):
+            log.report(f"{ws}: group_id {gid} but the procedure's kinematics have {len(arms)} arm(s) "
+                       f"({', '.join(arms) or 'none'}; group_id = index in this name order)", path)
+            ok = False
         flags = s.get("flags") or {}
         if not isinstance(flags, dict):
             log.report(f"{ws}: flags must be an object", path)
             ok = False
             flags = {}
         pts = _points(s.get("points"), ws, path, log)
+        if pts is not None and (far := _far_outside(pts, height, width)):
+            log.report(f"{ws}: {far}", path)
+            continue
         if not ok or pts is None:
             continue
         lid = LABEL_IDS[name]
@@ -251,15 +320,19 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
                 continue
             owner[3].append(pts)
         else:
-            groups.append([lid, gid, pts, []])
-    for lid, gid, outer, holes in groups:
+            groups.append([lid, gid, pts, [], ws])
+    for lid, gid, outer, holes, ws in groups:
         x0, y0 = (max(math.floor(v) - 1, 0) for v in outer.min(axis=0))
         x1, y1 = (math.ceil(v) + 2 for v in outer.max(axis=0))
         x1, y1 = min(x1, width), min(y1, height)
-        if x1 <= x0 or y1 <= y0:
-            continue  # entirely outside the image
-        m = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
-        _fill(m, outer, 1, (x0, y0))
+        m = np.zeros((max(y1 - y0, 0), max(x1 - x0, 0)), dtype=np.uint8)
+        if m.size:
+            _fill(m, outer, 1, (x0, y0))
+        if not m.any():
+            (xa, ya), (xb, yb) = outer.min(axis=0), outer.max(axis=0)
+            log.report(f"{ws}: the polygon covers no pixel of the {width}x{height} image (x {xa:.6g} to {xb:.6g}, "
+                       f"y {ya:.6g} to {yb:.6g}): entirely outside it?", path)
+            continue
         for h in holes:
             _fill(m, h, 0, (x0, y0))
         sel = m.astype(bool)

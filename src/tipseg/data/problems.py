@@ -7,7 +7,9 @@ problem and lets the reader skip the bad row / shape / file and go on.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import csv
+import io
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,21 +57,71 @@ def at_line(path: str | Path, line: int) -> str:
     return f"{path}:{line}"
 
 
+def decode_text(raw: bytes) -> str:
+    """UTF-8 text, without a leading byte order mark; raises UnicodeDecodeError."""
+    return raw.decode("utf-8-sig")
+
+
+def utf16_hint(raw: bytes) -> str:
+    return "; UTF-16? save it as UTF-8" if raw[:2] in (b"\xff\xfe", b"\xfe\xff") else ""
+
+
 def read_mapping(path: str | Path, parse: Callable[[str], object], parse_errors: tuple[type[Exception], ...],
                  kind: str, log: ProblemLog) -> dict | None:
-    """Read a text file holding one mapping (YAML / JSON); problems are reported, None returned."""
+    """Read a text file holding one mapping (YAML / JSON); problems are reported, None returned.
+
+    The text is UTF-8; a UTF-8 byte order mark (as Windows tools write it) is skipped."""
     try:
-        data = parse(Path(path).read_text())
+        raw = Path(path).read_bytes()
     except FileNotFoundError:
         log.report("file not found", path)
         return None
     except OSError as err:
         log.report(f"cannot read ({err.strerror or err})", path)
         return None
-    except (*parse_errors, UnicodeDecodeError) as err:
-        log.report(f"not valid {kind} ({' '.join(str(err).split())})", path)
+    if not raw.strip():
+        log.report(f"empty file; expected a {kind} mapping", path)
+        return None
+    try:
+        data = parse(decode_text(raw))
+    except UnicodeDecodeError as err:
+        log.report(f"not UTF-8 text ({err.reason} at byte {err.start}){utf16_hint(raw)}", path)
+        return None
+    except (*parse_errors, RecursionError, ValueError) as err:
+        msg = "nested too deeply" if isinstance(err, RecursionError) else " ".join(str(err).split())
+        log.report(f"not valid {kind} ({msg[:300]})", path)
         return None
     if not isinstance(data, dict):
         log.report(f"expected a {kind} mapping at the top level", path)
         return None
     return data
+
+
+def read_csv(path: str | Path, what: str, log: ProblemLog) -> Iterator[list[str]] | None:
+    """The rows of a UTF-8 CSV file (a byte order mark is skipped), or None after a reported problem.
+
+    Text that is not UTF-8, and CSV the csv module cannot parse (e.g. an over-long field), are reported
+    naming the file (and line) instead of raising."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as err:
+        log.report(f"cannot read {what} ({err.strerror or err})", path)
+        return None
+    try:
+        text = decode_text(raw)
+    except UnicodeDecodeError as err:
+        log.report(f"not UTF-8 text ({err.reason} at byte {err.start}){utf16_hint(raw)}", path)
+        return None
+    return _csv_rows(csv.reader(io.StringIO(text, newline="")), path, log)
+
+
+def _csv_rows(reader, path, log: ProblemLog) -> Iterator[list[str]]:
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as err:
+            log.report(f"not valid CSV ({err}); the rest of the file is not read", at_line(path, reader.line_num))
+            return
+        yield row

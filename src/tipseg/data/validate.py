@@ -1,10 +1,12 @@
 """``tipseg validate``: check a whole dataset and collect every problem (file and line / field).
 
 Runs the same readers as training (with a collecting :class:`~tipseg.data.problems.ProblemLog`), plus
-what they only check per frame on load: every image exists and has the camera's size (header only),
-every LabelMe file parses with known labels, >= 3 points, an ``imagePath`` inside the dataset and
-group ids < the number of arms, the optional exact masks are readable, every frame matches the camera
-and every arm within the tolerance, and every instrument model loads (its mesh files exist).
+what they only check per frame on load, with the loader's own functions (``read_image``,
+``labelme_to_label_map``, ``read_mask``, ``KinematicsTable.match``): every image decodes in full as 8-bit
+RGB of the camera's size, every LabelMe file parses with known labels, >= 3 points inside the image, an
+``imagePath`` inside the dataset and group ids < the number of arms, the optional exact masks are
+readable, every frame matches the camera and every arm within the tolerance, and every instrument model
+loads (its mesh files exist).
 """
 
 from __future__ import annotations
@@ -12,16 +14,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from PIL import Image, UnidentifiedImageError
-
 from tipseg.data.format import (
     Dataset,
     Procedure,
     arm_mask_path,
     read_dataset,
+    read_image,
     read_mask,
 )
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S, KinematicsTable, read_kinematics
+from tipseg.data.kinematics_checks import check_kinematics
 from tipseg.data.labelme import labelme_to_label_map
 from tipseg.data.problems import Problem, ProblemLog
 from tipseg.errors import TipsegError
@@ -68,17 +70,11 @@ class ValidationReport:
 
 
 def _check_image(path: Path, size: tuple[int, int] | None, what: str, where: str, log: ProblemLog) -> None:
+    """The loader's own check (:func:`~tipseg.data.format.read_image`): decoded in full, 8-bit RGB, camera size."""
     try:
-        with Image.open(path) as im:
-            got = im.size
-    except FileNotFoundError:
-        log.report(f"{what} image {path} does not exist", where)
-        return
-    except (UnidentifiedImageError, OSError) as err:
-        log.report(f"cannot read {what} image ({err})", path)
-        return
-    if size is not None and got != tuple(size):
-        log.report(f"{what} image is {got[0]}x{got[1]}, camera.yaml says {size[0]}x{size[1]}", path)
+        read_image(path, size, what, where)
+    except TipsegError as err:
+        log.add(err)
 
 
 def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -> None:
@@ -97,18 +93,18 @@ def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
                      builtin_types: frozenset[str] = frozenset()) -> ProcedureSummary:
     # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
+    n_before = len(log)
     kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log,
                                            proc.static_camera) \
         if proc.has_kinematics else KinematicsTable(proc.folder / "kinematics.csv")
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
+    # group ids index the arms only when the kinematics read cleanly (else every label would add a derived line)
+    arms = kin.arm_names if proc.has_kinematics and len(log) == n_before else None
     if proc.has_kinematics:
-        from tipseg.data.kinematics_checks import check_kinematics
-
         check_kinematics(kin, proc.camera_left, log, builtin_types)
     cam, rcam = proc.camera_left, proc.camera_right or proc.camera_left
     size = None if cam is None else (cam.width, cam.height)
     rsize = None if rcam is None else (rcam.width, rcam.height)
-    n_arms = len(kin.arm_names)
     can_match = kin.camera is not None or kin.static_camera is not None
     labelled = 0
     for rec in track(proc.frames, f"validate {proc.name}"):
@@ -121,12 +117,8 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
             if not rec.label.is_file():
                 log.report(f"label file {rec.label} does not exist", where)
             elif cam is not None:
-                n_before = len(log)
-                _, inst = labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log)
-                top = int(inst.max()) if inst.size else -1
-                if len(log) == n_before and top >= n_arms and proc.has_kinematics:
-                    log.report(f"group_id {top} but the procedure's kinematics have {n_arms} arm(s) "
-                              f"({', '.join(kin.arm_names) or 'none'}; group_id = index in this name order)", rec.label)
+                labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log,
+                                     arms=arms)
         if rec.mask is not None:
             for path, top in ((rec.mask, 3), (arm_mask_path(rec.mask), None)):
                 if path == rec.mask or path.exists():
