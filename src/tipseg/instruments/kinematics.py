@@ -37,6 +37,37 @@ from tipseg.geometry import Pose
 
 #: The jaw range of the large needle driver (radians); negative = closed with grip force.
 JAW_RANGE = (np.deg2rad(-40.0), np.deg2rad(80.0))
+#: Joint limits of a dVRK PSM carrying the large needle driver (radians; insertion in metres), in
+#: :class:`PSMJoints` order. Source: jhu-dvrk/sawIntuitiveResearchKit, ``share/kinematic/psm.json`` (outer
+#: yaw +-270 deg, outer pitch +-53 deg, insertion 0-240 mm) and ``share/tool/LARGE_NEEDLE_DRIVER_400006.json``
+#: (roll +-260 deg, wrist pitch and wrist yaw +-80 deg), as ``qmin``/``qmax`` of their DH links.
+JOINT_LIMITS: dict[str, tuple[float, float]] = {
+    "yaw": (-4.71239, 4.71239),
+    "pitch": (-0.925025, 0.925025),
+    "insertion": (0.0, 0.24),
+    "roll": (-4.53786, 4.53786),
+    "wrist_pitch": (-1.39626, 1.39626),
+    "wrist_yaw": (-1.39626, 1.39626),
+}
+JOINT_NAMES: tuple[str, ...] = tuple(JOINT_LIMITS)
+
+
+def wrap_angles(q: np.ndarray) -> np.ndarray:
+    """``q`` (N, 6) with the revolute joints wrapped into (-pi, pi] (an inverse kinematics fit may land a
+    full turn away); the insertion is kept."""
+    q = np.array(q, dtype=np.float64, copy=True)
+    rev = [0, 1, 3, 4, 5]
+    q[:, rev] = np.angle(np.exp(1j * q[:, rev]))
+    return q
+
+
+def outside_joint_limits(q: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """(N, 6) bool: which joint of which row lies outside :data:`JOINT_LIMITS` (NaN counts as outside)."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
+    lo = np.array([v[0] for v in JOINT_LIMITS.values()]) - tol
+    hi = np.array([v[1] for v in JOINT_LIMITS.values()]) + tol
+    with np.errstate(invalid="ignore"):
+        return ~((q >= lo) & (q <= hi))
 ROLL_LINK_D = 0.4162
 INSERTION_OFFSET = -0.4318
 WRIST_LINK_A = 0.0091
