@@ -500,6 +500,9 @@ def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:
             log.report(f"instruments: {bad}", path)
         elif not isinstance(v, str) or not v.startswith(("builtin:", INSTRUMENTS_DIR + "/")):
             log.report(f"instruments.{k}: {v!r} is neither 'builtin:<model>' nor '{INSTRUMENTS_DIR}/<type>'", path)
+        elif not v.startswith("builtin:") and not (path.parent / v).resolve().is_relative_to(
+                (path.parent / INSTRUMENTS_DIR).resolve()):
+            log.report(f"instruments.{k}: {v!r} escapes the dataset's {INSTRUMENTS_DIR}/ folder", path)
         else:
             out[k] = v
     return out
@@ -714,19 +717,43 @@ class DatasetWriter:
     ``instruments``: ``{type: "builtin:<model>" | "instruments/<type>"}`` (see :meth:`add_instrument`).
     ``overwrite``: replace an existing dataset at ``root`` (a non-empty folder that is not a dataset is
     never replaced). ``meta``: free-form mapping stored under ``meta`` in dataset.yaml (e.g. generator seed).
+
+    One writer per ``root`` at a time: inside the ``with`` block ``.<root name>.lock`` beside ``root``
+    names this process (pid, hostname, process start time, :mod:`tipseg.lockfile`); a second writer is
+    refused with a one-line error naming that process, and a lock left by a process that is gone is
+    taken over with a warning.
+
+    ``resume_key`` (a name, e.g. a hash of the generator's config): the temp folder is
+    ``.<root name>.partial-<key>`` and a failure or an interruption keeps the procedures finished in it
+    (:meth:`finish_procedure`); the next writer with the same key reuses them (:meth:`finished`) and
+    removes everything half-written. Without one, the temp folder is unique to this process and is
+    removed on failure. Either way, temp folders of ``root`` left by processes that are gone (another key,
+    an older version) are removed with a warning. ``warn``: where such messages go (default
+    :func:`warnings.warn`).
     """
 
+    PARTIAL = ".partial-"
+    FINISHED_DIR = ".finished"
+
     def __init__(self, root: str | Path, name: str, instruments: Mapping[str, str], overwrite: bool = False,
-                 meta: Mapping | None = None):
+                 meta: Mapping | None = None, resume_key: str | None = None, warn=None):
+        import warnings
+
         self.root = Path(root)
         self.name = name
         self.instruments = dict(instruments)
         self.overwrite = overwrite
         self.meta = dict(meta or {})
+        self.resume_key = resume_key
         self.path: Path | None = None  #: the temp folder being written (valid inside the ``with`` block)
         self._writers: dict[str, ProcedureWriter] = {}
+        self._reused: dict[str, dict] = {}
+        self._lock = None
+        self._warn = warn or (lambda m: warnings.warn(m, stacklevel=3))
         if not name or not isinstance(name, str):
             raise TipsegError("dataset name must be a non-empty string", self.root)
+        if resume_key is not None and check_name(resume_key, "resume key"):
+            raise TipsegError(check_name(resume_key, "resume key"), self.root)
         specs = _instrument_specs(self.instruments, self.root / DATASET_YAML, strict())
         self.instruments = specs
 
@@ -743,11 +770,84 @@ class DatasetWriter:
             raise TipsegError("a dataset already exists here (use overwrite=True / --overwrite to replace it)", self.root)
 
     def __enter__(self) -> Self:
+        from tipseg.lockfile import OwnerLock
+
         self._check_target()
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        self.path = self.root.parent / f".{self.root.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        self.path.mkdir()
+        lock = OwnerLock(self.root.parent / f".{self.root.name}.lock", self.root, self._warn)
+        lock.acquire()
+        try:
+            self._check_target()  # another writer may have finished while we waited for the lock
+            prefix = f".{self.root.name}{self.PARTIAL}"
+            if self.resume_key is None:
+                self.path = self.root.parent / f"{prefix}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            else:
+                self.path = self.root.parent / f"{prefix}{self.resume_key}"
+            self._remove_stale(prefix)
+            if self.path.is_dir():
+                self._resume()
+            else:
+                self.path.mkdir()
+        except BaseException:
+            self.path = None
+            lock.release()
+            raise
+        self._lock = lock
         return self
+
+    def _remove_stale(self, prefix: str) -> None:
+        """Remove the temp folders of ``root`` that no live writer owns (we hold its lock), except ours."""
+        from tipseg.lockfile import pid_exists
+
+        for p in sorted(self.root.parent.iterdir()):
+            if not p.name.startswith(prefix) or p == self.path:
+                continue
+            m = re.fullmatch(r"(\d+)-[0-9a-f]{8}", p.name[len(prefix):])
+            if m and int(m.group(1)) != os.getpid() and pid_exists(int(m.group(1))):
+                continue  # a writer of a version without the lock may still be running
+            shutil.rmtree(p, ignore_errors=True)
+            self._warn(f"{p}: removed a partial dataset left by an interrupted run (another configuration or "
+                       "another tipseg version)")
+
+    def _finished_record(self, name: str) -> dict | None:
+        import json
+
+        try:
+            rec = json.loads((self.path / self.FINISHED_DIR / f"{name}.json").read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(rec, dict) or rec.get("key") != self.resume_key or not isinstance(rec.get("info"), dict):
+            return None
+        return rec["info"] if (self.path / name / COMPLETE_MARKER).is_file() else None
+
+    def _sweep(self) -> dict[str, dict]:
+        """Keep the finished procedures of the temp folder, remove everything else; returns their records."""
+        kept = {}
+        for p in sorted(self.path.iterdir()):
+            if p.name == self.FINISHED_DIR:
+                continue
+            info = self._finished_record(p.name) if p.is_dir() and p.name != INSTRUMENTS_DIR else None
+            if info is not None:
+                kept[p.name] = info
+            elif p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        fin = self.path / self.FINISHED_DIR
+        for f in sorted(fin.iterdir()) if fin.is_dir() else ():
+            if f.name.removesuffix(".json") not in kept or not f.name.endswith(".json"):
+                f.unlink()
+        return kept
+
+    def _resume(self) -> None:
+        self._reused = self._sweep()
+        if self._reused:
+            self._warn(f"{self.root}: resuming an interrupted run: reusing {len(self._reused)} finished "
+                       f"procedure(s) ({', '.join(self._reused)}) from {self.path.name}")
+
+    def finished(self, name: str) -> dict | None:
+        """The record of procedure ``name`` if an interrupted run finished it (reused as it is), else None."""
+        return self._reused.get(name)
 
     def procedure_folder(self, name: str) -> Path:
         """The folder a (worker-process) :class:`ProcedureWriter` writes procedure ``name`` into."""
@@ -762,12 +862,27 @@ class DatasetWriter:
                   T_left_right: Pose | np.ndarray | None = None, image_only: bool = False,
                   kinematics_in_camera_frame: bool = False) -> ProcedureWriter:
         folder = self.procedure_folder(name)
-        if name in self._writers:
-            raise TipsegError(f"procedure {name!r} is written twice", self.root)
+        if name in self._writers or name in self._reused:
+            raise TipsegError(f"procedure {name!r} is written twice" + (" (an interrupted run finished it; see "
+                              "DatasetWriter.finished)" if name in self._reused else ""), self.root)
         pw = ProcedureWriter(folder, camera_left, camera_right, T_left_right, instrument_types=self.instruments,
                              image_only=image_only, kinematics_in_camera_frame=kinematics_in_camera_frame)
         self._writers[name] = pw
         return pw
+
+    def finish_procedure(self, name: str, info: Mapping | None = None) -> None:
+        """Close procedure ``name``'s writer; with a ``resume_key``, record it finished (atomically, after its
+        files and completion marker) with ``info`` (plain JSON types), which :meth:`finished` returns to the
+        next run."""
+        from tipseg.atomic import write_json_atomic
+
+        if name not in self._writers:
+            raise TipsegError(f"procedure {name!r} has no writer", self.root)
+        self._writers[name].close()
+        if self.resume_key is not None:
+            (self.path / self.FINISHED_DIR).mkdir(exist_ok=True)
+            write_json_atomic(self.path / self.FINISHED_DIR / f"{name}.json",
+                              {"key": self.resume_key, "info": dict(info or {})})
 
     def add_instrument(self, instrument_type: str, folder: str | Path) -> None:
         """Copy a user CAD instrument folder (instrument.yaml + part meshes) into ``instruments/<type>``."""
@@ -788,17 +903,20 @@ class DatasetWriter:
         for pw in self._writers.values():
             pw.close()
         names = []
-        for d in sorted(p for p in self.path.iterdir() if p.is_dir() and p.name != INSTRUMENTS_DIR):
+        for d in sorted(p for p in self.path.iterdir()
+                        if p.is_dir() and p.name != INSTRUMENTS_DIR and not p.name.startswith(".")):
             if not (d / COMPLETE_MARKER).is_file():
                 raise TipsegError("procedure folder was not completed (its ProcedureWriter was never closed)", d)
             names.append(d.name)
         if not names:
             raise TipsegError("no procedures were written", self.root)
-        for n in names:  # every procedure must read back
+        for n in names:  # every procedure must read back (those reused from an interrupted run included)
             proc = read_procedure(n, self.path / n, self.path, tuple(self.instruments))
             if proc.has_kinematics:  # (its camera.yaml's static camera included)
                 proc.kinematics  # noqa: B018
+        for n in names:
             (self.path / n / COMPLETE_MARKER).unlink()
+        shutil.rmtree(self.path / self.FINISHED_DIR, ignore_errors=True)
         doc = {"procedures": names, "instruments": self.instruments}
         if self.meta:
             doc["meta"] = self.meta
@@ -818,14 +936,31 @@ class DatasetWriter:
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
 
+    def _keep_finished(self) -> bool:
+        """After a failure: keep the finished procedures for the next run (True if there are any)."""
+        if self.resume_key is None:
+            return False
+        kept = self._sweep()
+        if kept:
+            self._warn(f"{self.root}: stopped; kept {len(kept)} finished procedure(s) ({', '.join(kept)}) in "
+                       f"{self.path}: the same command reuses them (remove that folder to start over)")
+        return bool(kept)
+
     def __exit__(self, exc_type, exc, tb) -> bool:
+        ok = False
         try:
             if exc_type is None:
                 self._finalise()
+                ok = True
         finally:
-            if self.path is not None and self.path.exists():
-                shutil.rmtree(self.path, ignore_errors=True)
-            self.path = None
+            try:
+                if self.path is not None and self.path.exists() and (ok or not self._keep_finished()):
+                    shutil.rmtree(self.path, ignore_errors=True)
+            finally:
+                self.path = None
+                if self._lock is not None:
+                    self._lock.release()
+                    self._lock = None
         return False
 
 

@@ -50,6 +50,19 @@ def _axes_fail(track) -> np.ndarray:
     return dot > np.sin(np.deg2rad(CHAIN_TOL_DEG))
 
 
+_JAW_HINT = ("; jaw is the opening angle between the two jaws: a gripper or grasper angle of a master console "
+             "(JIGSAWS, dVRK MTM) is not the jaw opening, convert or leave the column empty")
+
+
+def _rows_summary(track, bad: np.ndarray, values: np.ndarray, unit: str) -> str:
+    """'273 of 300 row sets (values -120.5 to 95.2 degrees, t=0 to 59.8 s, first at t=0, 0.2, 0.4 s)'."""
+    n_jaw = int(np.isfinite(track.jaw).sum())
+    ts = track.timestamps[bad]
+    first = ", ".join(f"{t:g}" for t in ts[:3]) + (", ..." if len(ts) > 3 else "")
+    return (f"{len(bad)} of {n_jaw} row sets (values {values.min():.4g} to {values.max():.4g}{unit}, "
+            f"t={ts[0]:g} to {ts[-1]:g} s, first at t={first} s)")
+
+
 def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: ProblemLog,
                      builtin_types: set[str] | frozenset[str] = frozenset()) -> None:
     """Report the mistakes of the module docstring in ``table`` (seen by ``camera``) to ``log``."""
@@ -81,14 +94,15 @@ def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: 
         jaw = tr.jaw
         deg = np.flatnonzero(np.abs(np.nan_to_num(jaw)) > np.pi)
         if len(deg):
-            log.report(f"arm {arm}: jaw {jaw[deg[0]]:g} is more than pi: degrees? (jaw is in radians)", where(deg[0]))
+            log.report(f"arm {arm}: {_rows_summary(tr, deg, np.abs(jaw[deg]), '')} have a jaw above pi: degrees? "
+                       f"(jaw is in radians){_JAW_HINT}", where(deg[0]))
         elif itype in builtin_types:
             lo, hi = (np.rad2deg(v) for v in JAW_RANGE)
-            out = np.flatnonzero((np.rad2deg(np.nan_to_num(jaw, nan=0.0)) < lo - JAW_TOL_DEG)
-                                 | (np.rad2deg(np.nan_to_num(jaw, nan=0.0)) > hi + JAW_TOL_DEG))
+            jd = np.rad2deg(np.nan_to_num(jaw, nan=0.0))
+            out = np.flatnonzero((jd < lo - JAW_TOL_DEG) | (jd > hi + JAW_TOL_DEG))
             if len(out):
-                log.report(f"arm {arm}: jaw {np.rad2deg(jaw[out[0]]):.1f} degrees is outside the {itype}'s range "
-                           f"[{lo:.0f}, {hi:.0f}] degrees", where(out[0]))
+                log.report(f"arm {arm}: {_rows_summary(tr, out, jd[out], ' degrees')} have a jaw outside the "
+                           f"{itype}'s range [{lo:.0f}, {hi:.0f}] degrees{_JAW_HINT}", where(out[0]))
         if itype in builtin_types:
             d_bw = np.linalg.norm(tr.positions["wrist"] - tr.positions["base"], axis=1)
             d_wt = np.linalg.norm(tr.positions["tip"] - tr.positions["wrist"], axis=1)

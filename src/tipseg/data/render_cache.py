@@ -26,6 +26,7 @@ import numpy as np
 from tipseg.config import RenderConfig
 from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset, Procedure
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S
+from tipseg.errors import TipsegError
 from tipseg.progress import track
 
 CACHE_DIR_NAME = ".tipseg-cache"
@@ -102,11 +103,18 @@ class RenderCache:
             if r is not None:
                 return r
         r = self._render(procedure, index)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-        if not cv2.imwrite(str(tmp), r):
-            raise OSError(f"could not write {tmp}")
-        os.replace(tmp, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if not cv2.imwrite(str(tmp), r):
+                raise OSError(f"could not write {tmp}")
+            os.replace(tmp, path)
+        except OSError as err:
+            blocker = next((p for p in (self.root, *path.parents) if p.exists() and not p.is_dir()), None)
+            why = (f"{blocker} is a file, not a folder" if blocker is not None else
+                   (err.strerror or str(err)))
+            raise TipsegError(f"cannot write the render cache ({why}); remove it, or give another cache folder "
+                              "(--cache-dir)", blocker or self.root) from None
         return r
 
     def fill(self, items: list[tuple[str, int]], progress: bool | None = None) -> int:

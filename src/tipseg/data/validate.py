@@ -24,7 +24,7 @@ from tipseg.data.format import (
 )
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S, KinematicsTable, read_kinematics
 from tipseg.data.kinematics_checks import check_kinematics
-from tipseg.data.labelme import labelme_to_label_map
+from tipseg.data.labelme import labelme_to_label_map, read_labelme
 from tipseg.data.problems import Problem, ProblemLog
 from tipseg.errors import TipsegError
 from tipseg.progress import track
@@ -119,6 +119,8 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
             elif cam is not None:
                 labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log,
                                      arms=arms)
+            else:  # a broken camera.yaml: the shapes cannot be checked against the image size, the JSON can
+                read_labelme(rec.label, log)
         if rec.mask is not None:
             for path, top in ((rec.mask, 3), (arm_mask_path(rec.mask), None)):
                 if path == rec.mask or path.exists():
