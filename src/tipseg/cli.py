@@ -6,6 +6,7 @@ Bad input is reported as one line naming the file and the problem, with exit cod
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 
@@ -19,11 +20,13 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
 )
-bench_app = typer.Typer(help="Benchmarks; each prints one JSON object with --json.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks; each prints one JSON object with --json.", no_args_is_help=True,
+                        rich_markup_mode=None)
 app.add_typer(bench_app, name="bench")
 import_app = typer.Typer(help="Import real data into our dataset format (one sub-command per source).",
-                         no_args_is_help=True)
+                         no_args_is_help=True, rich_markup_mode=None)
 app.add_typer(import_app, name="import")
 
 _state = {"debug": False}
@@ -72,18 +75,59 @@ class _PipeSafe:
         return getattr(self._stream, name)
 
 
+#: library warnings that say nothing to a tipseg user (``--debug`` shows them): torch_geometric's import of
+#: ``torch.jit.script``, and Lightning's own use of torch's deprecated pytree ``LeafSpec``
+_LIBRARY_WARNINGS = (r"`torch\.jit\.script` is deprecated", r"`isinstance\(treespec, LeafSpec\)` is deprecated")
+
+
+@contextlib.contextmanager
+def _quiet_libraries(debug: bool):
+    """Keep stderr to tipseg's own lines while a verb runs: the known import-time warnings of the libraries
+    and every library log record below WARNING (Lightning's "GPU available: False", "TPU available", the
+    litlogger tip, "`Trainer.fit` stopped") are dropped. Done here, in the entry point only: the library
+    itself filters nothing, and ``--debug`` shows it all."""
+    import logging
+    import warnings
+
+    if debug:
+        yield
+        return
+    with warnings.catch_warnings():
+        for pattern in _LIBRARY_WARNINGS:
+            warnings.filterwarnings("ignore", message=pattern)
+        logging.disable(logging.INFO)
+        try:
+            yield
+        finally:
+            logging.disable(logging.NOTSET)
+
+
+def _internal_error(err: BaseException) -> str:
+    """One line for an exception that is our bug, not the user's input."""
+    text = (str(err).strip().splitlines() or [""])[0]
+    text = text if len(text) <= 200 else text[:197] + "..."
+    return f"internal error ({type(err).__name__}: {text}); rerun with --debug for the traceback"
+
+
 def main() -> None:
-    """Entry point of the ``tipseg`` script."""
+    """Entry point of the ``tipseg`` script: bad input is one line and exit 2, our own bug one line and exit 1
+    (``--debug``: the traceback and every library message)."""
     debug = "--debug" in sys.argv
     if not isinstance(sys.stdout, _PipeSafe) and hasattr(sys.stdout, "fileno"):
         sys.stdout = _PipeSafe(sys.stdout)
     try:
-        app()
+        with _quiet_libraries(debug):
+            app()
     except TipsegError as err:
         if debug:
             raise
         typer.echo(f"error: {err}", err=True)
         sys.exit(2)
+    except Exception as err:  # anything else is our bug: say so in one line
+        if debug:
+            raise
+        typer.echo(f"error: {_internal_error(err)}", err=True)
+        sys.exit(1)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -99,6 +143,7 @@ def import_dvrk_cmd(
 ):
     """dVRK joint logs (rostopic echo -p of measured_js, or plain CSV) -> part poses by our forward kinematics.
 
+    \b
     Example: tipseg import dvrk session.yaml --out data/knot_tying
     """
     from tipseg.data.importers import import_dvrk
@@ -118,6 +163,7 @@ def import_jigsaws_cmd(
 ):
     """JIGSAWS-style Cartesian tool-tip logs -> joints by inverse kinematics from the RCM -> part poses.
 
+    \b
     Example: tipseg import jigsaws knot_tying_B001.yaml --out data/jigsaws_kt
     """
     import_dvrk_cmd(session, out, overwrite)
@@ -134,6 +180,7 @@ def import_endovis_cmd(
 ):
     """EndoVis part masks (shaft 10, wrist 20, claspers 30) -> an image-only dataset (labels base/wrist/tip).
 
+    \b
     Example: tipseg import endovis ~/endovis2017/train --out data/endovis17
     """
     from pathlib import Path
@@ -163,6 +210,7 @@ def validate_cmd(
 ):
     """Check a dataset and list every problem (file and line / field), exit 2; else print a summary.
 
+    \b
     Example: tipseg validate data/synthetic
     """
     from tipseg.data.validate import validate_dataset
@@ -183,9 +231,12 @@ def render_cmd(
     procedure: list[str] = typer.Option(None, "--procedure", "-p", help="Only this procedure (repeatable)."),
     decimation: float = typer.Option(10.0, help="Quadric decimation rate (1 = none)."),
     scale: int = typer.Option(2, help="Render at 1/scale of the image size, then resize (s)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Render into a folder that holds files already "
+                                   "(the procedures' old PNGs are replaced)."),
 ):
     """Render the kinematics of every frame into part masks R (label PNG + colour preview).
 
+    \b
     Example: tipseg render data/synthetic --procedure cadaver_tme --out renders/
     """
     from tipseg.config import RenderConfig, load_config
@@ -193,7 +244,7 @@ def render_cmd(
 
     cfg = load_config(RenderConfig, {"decimation": decimation, "scale": scale})
     pixels: dict[str, int] = {}
-    n = render_dataset(dataset, out, procedure or None, cfg, instrument_pixels=pixels)
+    n = render_dataset(dataset, out, procedure or None, cfg, instrument_pixels=pixels, overwrite=overwrite)
     empty = [p for p, v in pixels.items() if v == 0]
     if pixels and len(empty) == len(pixels):
         raise TipsegError(f"rendered {n} frames into {out}, but no frame shows any instrument pixel: the instruments "
@@ -211,6 +262,7 @@ def bench_render_cmd(
 ):
     """Kinematics rendering speed: fast (decimation 10, s = 2) vs full, and the tip IoU between them.
 
+    \b
     Example: tipseg bench render --json
     """
     from tipseg.bench import bench_render
@@ -234,6 +286,7 @@ def bench_model_cmd(
 ):
     """Parameters and per-frame latency of VKGL (both branches) vs smp U-Net, plus training-step time.
 
+    \b
     Example: tipseg bench model --json --out docs/results/bench_model.json
     """
     from tipseg.bench import bench_model
@@ -277,10 +330,9 @@ def bench_pipeline_cmd(
 ):
     """End-to-end fps, p50/p95 latency and its split (render, network, other) against network-only fps.
 
+    \b
     Example: tipseg bench pipeline --json --out docs/results/bench_pipeline.json
-
-    Example (a trained network on real frames): tipseg bench pipeline --checkpoint runs/a/checkpoints/best.ckpt
-    --dataset data/small --procedure cadaver_tme --json
+    Example (a trained network on real frames): tipseg bench pipeline --checkpoint runs/a/checkpoints/best.ckpt --dataset data/small --procedure cadaver_tme --json
     """
     from tipseg.bench import bench_pipeline
 
@@ -301,6 +353,7 @@ def bench_memory_cmd(
 ):
     """Resident memory over a long prediction stream: growth after the first frames (target < 50 MB / 2,000).
 
+    \b
     Example: tipseg bench memory --json --frames 2000 --out docs/results/bench_memory.json
     """
     from tipseg.bench import bench_memory
@@ -329,6 +382,7 @@ def bench_correction_cmd(
 ):
     """Kinematics correction: corrections per second, p50/p95 latency (fit + re-render), rendered tip IoU before/after.
 
+    \b
     Example: tipseg bench correction --json --out docs/results/bench_correction.json
     """
     from tipseg.bench import bench_correction
@@ -382,6 +436,7 @@ def synth_cmd(
 ):
     """Generate a synthetic multi-procedure visual-kinematics dataset (docs/synthetic-data.md).
 
+    \b
     Example: tipseg synth data/synthetic --preset small --seed 0
     """
     from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config, preset
@@ -415,14 +470,18 @@ def show_cmd(
     out: str = typer.Option(..., "--out", help="PNG file to write the contact sheet to."),
     frame: int = typer.Option(None, "--frame", min=0, help="Frame index to show (default: a frame with a large tip)."),
     width: int = typer.Option(480, "--width", min=64, help="Width of each cell in pixels."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing PNG at --out."),
 ):
     """Contact sheet: per procedure an image, its labels, and the mask rendered from its kinematics.
 
+    A dataset without kinematics (tipseg import endovis) shows images and labels; unlabelled frames show R alone.
+
+    \b
     Example: tipseg show data/synthetic --out sheet.png
     """
     from tipseg.synth.contact_sheet import contact_sheet
 
-    typer.echo(f"wrote {contact_sheet(dataset, out, frame, width)}")
+    typer.echo(f"wrote {contact_sheet(dataset, out, frame, width, overwrite=overwrite)}")
 
 
 @bench_app.command("synth")
@@ -436,6 +495,7 @@ def bench_synth_cmd(
 ):
     """Generation fps, rendered-vs-labelled tip IoU and offset, visible tip area, look statistics.
 
+    \b
     Example: tipseg bench synth --json --out docs/results/bench_synth.json
     """
     from tipseg.bench import bench_synth
@@ -493,6 +553,7 @@ def train_cmd(
 ):
     """Train a network on some procedures of a dataset (Lightning; seeded; CSV + TensorBoard logs).
 
+    \b
     Example: tipseg train data/synthetic -p cadaver_tme -p cadaver_fundoplication --out runs/tme --method vkgl
     """
     from tipseg.engine.train import train
@@ -537,6 +598,7 @@ def evaluate_cmd(
 ):
     """Score a checkpoint on one procedure: Dice / IoU of tip, wrist, base, instrument, with and without test-time BN.
 
+    \b
     Example: tipseg evaluate runs/tme/checkpoints/best.ckpt data/synthetic -p cadaver_tme --correct-kinematics
     """
     from tipseg.engine.evaluate import evaluate_checkpoint
@@ -598,7 +660,8 @@ def cv_cmd(
 ):
     """Leave-one-procedure-out cross-validation; resumable; writes Tables I-III, statistics and figures.
 
-    Example: tipseg cv data/synthetic --methods vkgl unet colleoni --out results/cv
+    \b
+    Example: tipseg cv data/synthetic --methods vkgl --methods unet --methods colleoni --out results/cv
     """
     from tipseg.engine.cross_validation import cross_validate
     from tipseg.errors import TipsegError
@@ -645,6 +708,7 @@ def predict_cmd(
 ):
     """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
+    \b
     Example: tipseg predict runs/a/checkpoints/best.ckpt data/synthetic -p cadaver_tme --out pred/
     """
     from tipseg.errors import TipsegError
@@ -677,6 +741,7 @@ def export_cmd(
 ):
     """Export the network to ONNX (inputs: image and rendered part mask) and check it against PyTorch.
 
+    \b
     Example: tipseg export runs/a/checkpoints/best.ckpt --onnx vkgl.onnx --dataset data/synthetic -p cadaver_tme
     """
     from pathlib import Path
@@ -716,6 +781,7 @@ def demo_cmd(
 ):
     """Synthesise a small dataset, train ours and a U-Net on four procedures, test both on the fifth, write a report.
 
+    \b
     Example: tipseg demo --out demo-out
     """
     from tipseg.demo import run_demo

@@ -44,12 +44,18 @@ def load_config(cls: type[C], data: dict, where: str | Path | None = None) -> C:
 
 def load_yaml_config(cls: type[C], path: str | Path) -> C:
     path = Path(path)
+    if path.is_dir():
+        raise TipsegError("is a folder, not a YAML config file", path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise TipsegError("file not found", path) from None
+    except UnicodeDecodeError as err:
+        raise TipsegError(f"not a YAML text file (byte {err.start} is not UTF-8; a binary file?)", path) from None
+    except OSError as err:
+        raise TipsegError(f"cannot read the file ({err.strerror or err})", path) from None
     except yaml.YAMLError as err:
-        raise TipsegError(f"not valid YAML ({err})", path) from None
+        raise TipsegError(f"not valid YAML ({' '.join(str(err).split())})", path) from None
     if not isinstance(data, dict):
         raise TipsegError("expected a mapping at the top level", path)
     return load_config(cls, data, path)

@@ -16,6 +16,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 DEMO_TEST_PROCEDURE = "cadaver_tme"
+#: written into a demo's folder, so a rerun into it is known to replace only the demo's own files
+DEMO_MARKER = ".tipseg-demo"
+
+
+def _check_out(out: Path) -> None:
+    """The ``--out`` contract of the demo's folder: not a file; new, empty, or an earlier demo's folder (its
+    data/ is regenerated, its cv/ resumed). Any other folder is refused: data/ there would be replaced."""
+    from tipseg.errors import TipsegError
+
+    if out.exists() and not out.is_dir():
+        raise TipsegError("exists and is a file; --out must be a folder for the demo", out)
+    if out.is_dir() and any(out.iterdir()) and not ((out / DEMO_MARKER).exists() or (out / "report.md").is_file()):
+        raise TipsegError("is a folder that holds other files, not an earlier demo's; choose a new --out (the demo "
+                          "writes data/, cv/, sheet.png and report.md there)", out)
 
 
 @dataclass
@@ -38,7 +52,9 @@ def run_demo(out: str | Path, frames: int = 24, seed: int = 0, epochs: int = 15,
     from tipseg.synth.generator import generate
 
     out = Path(out)
+    _check_out(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / DEMO_MARKER).touch()
     log = log or (lambda msg: None)
     cfg = load_config(SynthConfig, SYNTH_PRESETS["small"].model_dump() | {"frames_per_procedure": frames, "seed": seed})
     dataset = out / "data"
@@ -48,7 +64,7 @@ def run_demo(out: str | Path, frames: int = 24, seed: int = 0, epochs: int = 15,
     if not report.ok:
         raise TipsegError(f"the generated dataset does not validate: {report.problems[0]}", dataset)
     log("[demo] 2/4 contact sheet")
-    sheet = Path(contact_sheet(dataset, out / "sheet.png"))
+    sheet = Path(contact_sheet(dataset, out / "sheet.png", overwrite=True))
     log(f"[demo] 3/4 training ours (vkgl) and unet on 4 procedures ({epochs} epochs each), testing on {DEMO_TEST_PROCEDURE}")
     base = train_config(preset, epochs=epochs, seed=seed)
     res = cross_validate(dataset, ["vkgl", "unet"], out / "cv", base, preset, folds=[DEMO_TEST_PROCEDURE],

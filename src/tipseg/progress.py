@@ -6,6 +6,7 @@ import sys
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 T = TypeVar("T")
@@ -24,7 +25,8 @@ def track(items: Iterable[T], description: str, total: int | None = None, enable
     if total is None and hasattr(items, "__len__"):
         total = len(items)  # type: ignore[arg-type]
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, transient=False, redirect_stdout=False) as progress:
+    # on stderr: rich's default console is stdout, where the bar would corrupt `--json` or a redirected result
+    with Progress(*columns, console=Console(stderr=True), transient=False, redirect_stdout=False) as progress:
         task = progress.add_task(description, total=total)
         for item in items:
             yield item

@@ -306,12 +306,16 @@ def projected_hull(camera: PinholeCamera, v_cam: np.ndarray, f: np.ndarray) -> n
 # ---------------------------------------------------------------------------------------------------
 def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config: RenderConfig | None = None,
                    tolerance_s: float | None = None, progress: bool | None = None,
-                   instrument_pixels: dict[str, int] | None = None) -> int:
+                   instrument_pixels: dict[str, int] | None = None, overwrite: bool = False) -> int:
     """Write R for every frame: ``<out>/<procedure>/<frame>.png`` (labels 0-3) and ``<frame>_preview.png``.
 
     The preview is the rendered mask blended over the left image. Each file is written to a temporary
     name and renamed, so an interrupted run leaves only whole files. Returns the number of frames;
     ``instrument_pixels``, if given, receives each procedure's total of rendered instrument pixels.
+
+    ``out`` is a folder: a file there is an error, and so is a folder that holds anything unless
+    ``overwrite`` (then the PNGs of the procedures rendered are replaced, nothing else is touched).
+    Procedures without kinematics (an image-only dataset) are refused: there is nothing to render.
     """
     from pathlib import Path
 
@@ -325,6 +329,13 @@ def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config
     for n in names:
         if n not in ds.procedures:
             raise TipsegError(f"no procedure {n!r}; the dataset has {list(ds.procedures)}", Path(ds.root) / "dataset.yaml")
+    _check_kinematics(ds, names)
+    out = Path(out)
+    _check_out_folder(out, overwrite)
+    if overwrite:
+        for n in names:
+            for old in (out / n).glob("*.png") if (out / n).is_dir() else ():
+                old.unlink()
     instruments = {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}
     renderer = KinematicsRenderer(config)
     tol = DEFAULT_TOLERANCE_S if tolerance_s is None else tolerance_s
@@ -334,11 +345,38 @@ def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config
         res = renderer.render_frame(proc.camera_left, frame.kinematics, instruments)
         if instrument_pixels is not None:
             instrument_pixels[proc.name] = instrument_pixels.get(proc.name, 0) + int(np.count_nonzero(res.labels))
-        folder = Path(out) / proc.name
+        folder = out / proc.name
         folder.mkdir(parents=True, exist_ok=True)
         _write_png_atomic(folder / f"{frame.frame_id}.png", res.labels)
         _write_png_atomic(folder / f"{frame.frame_id}_preview.png", res.preview(frame.left)[..., ::-1])
     return len(jobs)
+
+
+def _check_kinematics(ds, names: Sequence[str]) -> None:
+    """Refuse procedures that have no kinematics.csv (an image-only dataset, e.g. from ``import endovis``)."""
+    from pathlib import Path
+
+    from tipseg.data.format import KINEMATICS_CSV
+    from tipseg.errors import TipsegError
+
+    missing = [n for n in names if not ds.procedures[n].has_kinematics]
+    if not missing:
+        return
+    others = [n for n in ds.procedures if ds.procedures[n].has_kinematics]
+    hint = f"; render the others with -p {' -p '.join(others)}" if others else " (an image-only dataset)"
+    raise TipsegError(f"no kinematics to render: {', '.join(missing)} {'has' if len(missing) == 1 else 'have'} "
+                      f"no {KINEMATICS_CSV}{hint}", Path(ds.root) / missing[0] / KINEMATICS_CSV)
+
+
+def _check_out_folder(out, overwrite: bool) -> None:
+    """The ``--out`` contract of a folder output: not a file; empty or new unless ``overwrite``."""
+    from tipseg.errors import TipsegError
+
+    if out.exists() and not out.is_dir():
+        raise TipsegError("exists and is a file; --out must be a folder for the renders", out)
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise TipsegError("is not empty (renders of an earlier run?); pass --overwrite to render over them, "
+                          "or choose a new --out", out)
 
 
 def _write_png_atomic(path, image: np.ndarray) -> None:

@@ -47,6 +47,14 @@ def load_checkpoint(path: str | Path, expect_method: str | None = None, expect_p
     hp = raw.get("hyper_parameters") if isinstance(raw, dict) else None
     if not isinstance(hp, dict) or hp.get("tipseg") != CHECKPOINT_FORMAT or "state_dict" not in raw:
         raise TipsegError(f"not a tipseg checkpoint (no {CHECKPOINT_FORMAT!r} hyper_parameters and state_dict)", path)
+    weights = raw["state_dict"]
+    if not isinstance(weights, dict):
+        raise TipsegError(f"state_dict is a {type(weights).__name__}, not a mapping of names to tensors", path)
+    for k, v in weights.items():
+        if not isinstance(k, str):
+            raise TipsegError(f"state_dict has a key {k!r} ({type(k).__name__}), not a parameter name", path)
+        if not isinstance(v, torch.Tensor):
+            raise TipsegError(f"state_dict entry {k!r} is a {type(v).__name__}, not a tensor", path)
     from pydantic import ValidationError
 
     try:
@@ -58,7 +66,7 @@ def load_checkpoint(path: str | Path, expect_method: str | None = None, expect_p
         raise TipsegError(f"checkpoint is of method {cfg.method!r}, not {expect_method!r}", path)
     if expect_preset is not None and preset != expect_preset:
         raise TipsegError(f"checkpoint is of preset {preset!r}, not {expect_preset!r}", path)
-    state = {k[4:]: v for k, v in raw["state_dict"].items() if k.startswith("net.")}
+    state = {k[4:]: v for k, v in weights.items() if k.startswith("net.")}
     return Checkpoint(cfg, preset, state, path)
 
 

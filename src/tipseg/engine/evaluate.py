@@ -25,6 +25,7 @@ from tipseg.data.torch_dataset import FrameSet
 from tipseg.engine.metrics import SCORE_KEYS, image_scores, summarise
 from tipseg.engine.test_time import adapt
 from tipseg.errors import TipsegError
+from tipseg.progress import track
 
 ROW_KEYS = ("method", "label", "seed", "fold", "frame_id", *SCORE_KEYS, "tip_empty")
 
@@ -104,7 +105,8 @@ def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
 
     def score(frames, out_dir):
         rows, preds = [], {}
-        for i, pred in predict_procedure(net, frames, batch_size, device, out_dir):
+        for i, pred in track(predict_procedure(net, frames, batch_size, device, out_dir),
+                             f"evaluating {procedure} (test-time {test_time})", total=len(refs)):
             _, labels, _ = inputs_with_labels(dataset, refs[i], frames)
             rows.append({"method": cfg.method, "label": cfg.label, "seed": cfg.seed, "fold": procedure,
                          "frame_id": proc.record(i).frame_id, **image_scores(pred, labels)})

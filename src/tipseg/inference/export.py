@@ -47,9 +47,12 @@ def check_inputs(segmenter, dataset=None, procedure: str | None = None, frames: 
         g = torch.Generator().manual_seed(0)
         return [(torch.randn(1, 3, *hw, generator=g), torch.randint(0, 4, (1, *hw), generator=g))]
     from tipseg.data import read_dataset
+    from tipseg.data.splits import check_procedures
 
     ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
-    proc = ds.procedures[procedure or next(iter(ds.procedures))]
+    if not ds.procedures:
+        raise TipsegError("the dataset has no procedures to check the export on", f"{ds.root}/dataset.yaml")
+    proc = ds.procedures[check_procedures(ds, [procedure])[0] if procedure else next(iter(ds.procedures))]
     out = []
     for i in range(min(frames, len(proc.frames))):
         frame = proc.load_frame(i, load_right=False, load_labels=False)

@@ -48,30 +48,66 @@ def _caption(img: np.ndarray, text: str) -> np.ndarray:
     return out
 
 
-def procedure_row(proc, instruments, renderer, frame: int | None = None, cell_width: int = 480) -> np.ndarray:
-    """Image | labels over it | rendered kinematics over it, for one procedure (RGB uint8)."""
+def _blank(img: np.ndarray, text: str) -> np.ndarray:
+    """A dimmed copy of the image with a caption: the cell of something this frame does not have."""
+    return _caption((img * 0.25).astype(np.uint8), text)
+
+
+def procedure_row(proc, instruments, renderer, frame: int | None = None, cell_width: int = 480,
+                  columns: tuple[bool, bool] = (True, True)) -> np.ndarray:
+    """Image | labels over it | rendered kinematics over it, for one procedure (RGB uint8).
+
+    ``columns`` says whether the sheet has the labels and the kinematics columns; a frame without labels,
+    or a procedure without kinematics (an image-only dataset), gets a dimmed cell that says so."""
     from tipseg.render import colour_labels
 
     i = _pick_frame(proc) if frame is None else frame
     fr = proc.load_frame(i, load_right=False)
-    if fr.labels is None:
-        raise TipsegError(f"frame {fr.frame_id} has no labels", proc.folder)
-    res = renderer.render_frame(proc.camera_left, fr.kinematics, instruments)
-    rendered = colour_labels(res.labels, fr.left)
-    contours, _ = cv2.findContours((fr.labels > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    cv2.drawContours(rendered, contours, -1, (255, 255, 255), max(1, fr.left.shape[1] // 640))
-    cells = [_caption(fr.left, f"{proc.name} #{fr.frame_id}"), _caption(colour_labels(fr.labels, fr.left), "labels"),
-             _caption(rendered, "kinematics rendered (white: label outline)")]
+    cells = [_caption(fr.left, f"{proc.name} #{fr.frame_id}")]
+    if columns[0]:
+        cells.append(_caption(colour_labels(fr.labels, fr.left), "labels") if fr.labels is not None
+                     else _blank(fr.left, "no labels"))
+    if columns[1]:
+        if fr.kinematics is None:
+            cells.append(_blank(fr.left, "no kinematics"))
+        else:
+            res = renderer.render_frame(proc.camera_left, fr.kinematics, instruments)
+            rendered = colour_labels(res.labels, fr.left)
+            if fr.labels is not None:
+                contours, _ = cv2.findContours((fr.labels > 0).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                               cv2.CHAIN_APPROX_NONE)
+                cv2.drawContours(rendered, contours, -1, (255, 255, 255), max(1, fr.left.shape[1] // 640))
+            cells.append(_caption(rendered, "kinematics rendered" + (" (white: label outline)"
+                                                                     if fr.labels is not None else "")))
     h = round(fr.left.shape[0] * cell_width / fr.left.shape[1])
     return np.concatenate([cv2.resize(c, (cell_width, h), interpolation=cv2.INTER_AREA) for c in cells], axis=1)
 
 
-def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width: int = 480) -> Path:
-    """Write the sheet as PNG to ``out``; returns the path."""
+def _check_out_file(out: Path, overwrite: bool) -> None:
+    """The ``--out`` contract of a file output: a .png name, not a folder; an existing file needs ``overwrite``."""
+    if out.is_dir():
+        raise TipsegError("is a folder; --out needs a .png file name (e.g. sheet.png)", out)
+    if out.suffix.lower() != ".png":
+        raise TipsegError("--out needs a .png file name (e.g. sheet.png)", out)
+    if out.exists() and not overwrite:
+        raise TipsegError("exists; pass --overwrite to replace it", out)
+
+
+def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width: int = 480,
+                  overwrite: bool = False) -> Path:
+    """Write the sheet as PNG to ``out`` (temporary file + rename); returns the path.
+
+    Columns: the image; the labels, if any frame shown has them; the mask rendered from the kinematics, if
+    any procedure has kinematics (so an image-only dataset shows its images and labels, and unlabelled data
+    with kinematics shows R alone)."""
+    import os
+
     from tipseg.data import read_dataset
     from tipseg.instruments import load_instrument
     from tipseg.render import KinematicsRenderer
 
+    out = Path(out)
+    _check_out_file(out, overwrite)
     ds = read_dataset(dataset)
     if not ds.procedures:
         raise TipsegError("dataset has no procedures", dataset)
@@ -80,10 +116,18 @@ def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width
     for proc in ds.procedures.values():
         if frame is not None and not 0 <= frame < len(proc.frames):
             raise TipsegError(f"--frame {frame} is out of range: {proc.name} has {len(proc.frames)} frames", dataset)
-    rows = [procedure_row(p, instruments, renderer, frame, cell_width) for p in ds.procedures.values()]
+    picks = {name: _pick_frame(p) if frame is None else frame for name, p in ds.procedures.items()}
+    labelled = any(p.frames[picks[name]].label is not None for name, p in ds.procedures.items())
+    kinematics = any(p.has_kinematics for p in ds.procedures.values())
+    rows = [procedure_row(p, instruments, renderer, picks[name], cell_width, (labelled, kinematics))
+            for name, p in ds.procedures.items()]
     sheet = np.concatenate(rows, axis=0)
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise TipsegError("could not write the contact sheet (a .png path?)", out)
+    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}.png")
+    try:
+        if not cv2.imwrite(str(tmp), sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+            raise TipsegError("could not write the contact sheet", out)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return out
