@@ -153,7 +153,7 @@ def read_joint_log(path: str | Path, n_joints: int = 6, warn=None) -> JointLog:
         differ = [k for k in dup if not np.array_equal(rows_now[k], rows_now[k + 1])]
         if differ:
             k = differ[0]
-            raise DataFormatError(f"timestamp {t[k]!r} repeats with other joint values (lines {ln[k]} and {ln[k + 1]}; "
+            raise DataFormatError(f"timestamp {float(t[k])!r} repeats with other joint values (lines {ln[k]} and {ln[k + 1]}; "
                                   f"{len(differ)} such pair(s)): which one holds?", path)
         keep = np.ones(len(t), bool)
         keep[dup + 1] = False
