@@ -3,9 +3,16 @@
 Per procedure (a profile) the generator draws a tissue field, a robot set-up and its motion, and a
 set of kinematics errors, all from the seed and the procedure's index. Frames are rendered in frame
 *slots* (one every ``1 / frame_fps`` s); a slot whose left image shows no instrument part is left out,
-as in the paper, and the next slot is tried. Slots are rendered in small chunks by a process pool
+as in the paper, and the next slot is tried. Slots are rendered in small chunks by worker processes
 (both cores), the main process writes them in slot order through :class:`tipseg.data.DatasetWriter`,
-so the dataset appears at its path only once it is complete (an interrupted run leaves nothing there).
+so the dataset appears at its path only once it is complete.
+
+Interruptions: the workers ignore SIGINT and SIGTERM (a Ctrl-C or a scheduler's signal to the process
+group reaches only the main process, which then kills them and waits for them); each has its own pipe,
+so no worker can die holding a lock another needs. Each procedure is marked finished as soon as it is
+written; an interrupted run (or a killed one) keeps its finished procedures in
+``.<out>.partial-<config key>`` and a rerun of the same config reuses them and redoes the rest
+(:func:`config_key`). One run per output at a time (the writer's lock file).
 
 Every random draw comes from ``numpy.random.default_rng([seed, procedure, stream, ...])``: the bytes
 written do not depend on the number of workers or on scheduling.
@@ -13,11 +20,17 @@ written do not depend on the number of workers or on scheduling.
 
 from __future__ import annotations
 
+import atexit
+import hashlib
 import json
 import multiprocessing as mp
+import signal
+import sys
 import time
+import traceback
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from multiprocessing.connection import wait as wait_connections
 from pathlib import Path
 
 import numpy as np
@@ -143,20 +156,174 @@ class _Inline:
         def ready(self):
             return True
 
-        def get(self, timeout=None):
+        def get(self):
             return self._v
 
     def apply_async(self, fn, args):
         return self._Done(fn(*args))
 
-    def terminate(self):
-        pass
-
     def close(self):
         pass
 
-    def join(self):
+    def kill(self):
         pass
+
+
+_GROUP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _worker_loop(conn) -> None:
+    """A worker: run ``(fn, args)`` tasks from ``conn`` until ``None`` or until the main process is gone."""
+    for s in _GROUP_SIGNALS:  # ended by the main process alone (blocked since it was started, see _Workers)
+        signal.signal(s, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _GROUP_SIGNALS)
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):
+            return  # the main process is gone
+        if task is None:
+            return
+        fn, args = task
+        try:
+            reply = ("ok", fn(*args), None)
+        except BaseException as e:  # noqa: BLE001 (sent to the main process, which raises it)
+            reply = ("err", e, traceback.format_exc())
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception:  # noqa: BLE001 (an unpicklable result or exception)
+            conn.send(("err", RuntimeError(f"{type(reply[1]).__name__}: {reply[1]}"), reply[2]))
+
+
+class _Task:
+    def __init__(self, workers: _Workers):
+        self._workers = workers
+        self._reply = None
+
+    def ready(self) -> bool:
+        if self._reply is None:
+            self._workers.poll(0)
+        return self._reply is not None
+
+    def get(self):
+        while self._reply is None:
+            self._workers.poll(None)
+        status, value, tb = self._reply
+        if status == "ok":
+            return value
+        if tb and not isinstance(value, TipsegError):
+            raise value from RuntimeError(f"in a synth worker process:\n{tb}")
+        raise value
+
+
+class _Workers:
+    """``n`` spawned worker processes, one pipe each; tasks go to idle workers, replies are matched to tasks.
+
+    Unlike :class:`multiprocessing.pool.Pool`, nothing is shared between workers: a worker that dies
+    (killed, out of memory) cannot leave a queue lock held and hang the main process, and is reported
+    as an error. The workers are started with SIGINT and SIGTERM blocked (inherited through the spawn)
+    and then ignore them, so a signal to the process group ends only the main process, whose
+    :meth:`kill` (SIGKILL) ends them. A worker whose main process is gone exits on its own.
+    """
+
+    def __init__(self, n: int):
+        ctx = mp.get_context("spawn")
+        self._procs: list = []
+        self._conns: list = []
+        self._idle: deque[int] = deque()
+        self._queue: deque = deque()
+        self._busy: dict[int, _Task] = {}
+        atexit.register(self.kill)
+        try:
+            for k in range(n):
+                here, there = ctx.Pipe()
+                p = ctx.Process(target=_worker_loop, args=(there,), name=f"tipseg-synth-{k}", daemon=True)
+                old = signal.pthread_sigmask(signal.SIG_BLOCK, _GROUP_SIGNALS)
+                try:
+                    p.start()
+                finally:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, old)
+                there.close()
+                self._procs.append(p)
+                self._conns.append(here)
+                self._idle.append(k)
+        except BaseException:
+            self.kill()
+            raise
+
+    def apply_async(self, fn, args) -> _Task:
+        task = _Task(self)
+        self._queue.append((task, fn, args))
+        self._dispatch()
+        return task
+
+    def _dispatch(self) -> None:
+        while self._idle and self._queue:
+            k = self._idle.popleft()
+            task, fn, args = self._queue.popleft()
+            self._busy[k] = task
+            self._conns[k].send((fn, args))
+
+    def poll(self, timeout: float | None) -> None:
+        """Take the replies that are there (waiting up to ``timeout`` s, None: until one comes)."""
+        if not self._busy:
+            raise RuntimeError("waiting for a synth task that was never sent")
+        busy = {self._conns[k]: k for k in self._busy}
+        sentinels = {p.sentinel: k for k, p in enumerate(self._procs)}
+        ready = wait_connections([*busy, *sentinels], timeout)
+        for obj in ready:
+            k = busy.get(obj)
+            if k is None:
+                continue
+            try:
+                reply = obj.recv()
+            except (EOFError, OSError):
+                self._died(k)
+            self._busy.pop(k)._reply = reply
+            self._idle.append(k)
+        for obj in ready:
+            if obj in sentinels:
+                self._died(sentinels[obj])
+        self._dispatch()
+
+    def _died(self, k: int):
+        p = self._procs[k]
+        p.join(1)
+        code = p.exitcode
+        why = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+        raise TipsegError(f"a worker process died ({why}; out of memory?); the procedures finished so far are "
+                          "kept for a rerun of the same command")
+
+    def close(self) -> None:
+        """Let the workers exit, then wait for them (killing any that does not end)."""
+        for c in self._conns:
+            try:
+                c.send(None)
+            except OSError:
+                pass
+        for p in self._procs:
+            p.join(10)
+        self.kill()
+
+    def kill(self) -> None:
+        """End every worker now (SIGKILL) and wait for it."""
+        for p in self._procs:
+            if p.exitcode is None:
+                try:
+                    p.kill()
+                except (OSError, ValueError):
+                    pass
+        for p in self._procs:
+            try:
+                p.join()
+            except (OSError, ValueError, AssertionError):
+                pass
+        for c in self._conns:
+            c.close()
+        self._procs, self._conns = [], []
+        atexit.unregister(self.kill)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -208,9 +375,28 @@ def _instrument_types(profiles: list[ProcedureProfile]) -> dict[str, str]:
     return dict(sorted(types.items()))
 
 
+def config_key(config: SynthConfig, profiles: list[ProcedureProfile], instruments: dict[str, str]) -> str:
+    """What the bytes of a dataset depend on, hashed: the config (but the number of workers), the profiles'
+    contents and the tipseg version. Names the partial folder an interrupted run leaves for a rerun."""
+    from tipseg import __version__
+
+    doc = {"config": config.model_dump(mode="json", exclude={"workers"}),
+           "profiles": [p.model_dump(mode="json") for p in profiles], "instruments": instruments,
+           "tipseg": __version__}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _warn_stderr(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
 def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite: bool = False,
-             progress: bool | None = None) -> SynthReport:
-    """Write the dataset to ``root``; ``extra_profiles``: more profile names / YAML paths to add."""
+             progress: bool | None = None, warn=None) -> SynthReport:
+    """Write the dataset to ``root``; ``extra_profiles``: more profile names / YAML paths to add.
+
+    Procedures finished by an interrupted run of the same config are reused (see the module doc);
+    ``warn`` receives the messages about that (default: ``warning: ...`` lines on stderr).
+    """
     from tipseg.data import DatasetWriter
     from tipseg.provenance import provenance
 
@@ -223,32 +409,41 @@ def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite
     meta = json.loads(json.dumps(meta, default=str))  # plain types only (dataset.yaml is safe-dumped)
     camera, T_lr = stereo_cameras(config)
     start = time.perf_counter()
-    with DatasetWriter(root, name="synthetic", instruments=instruments, overwrite=overwrite, meta=meta) as dw:
-        writers = {j.index: dw.procedure(j.profile.name, camera, camera if T_lr else None, T_lr) for j in jobs}
-        reports = {j.index: ProcedureReport(j.profile.name) for j in jobs}
-        n_workers = min(config.workers, max(1, mp.cpu_count()))
-        pool = mp.get_context("spawn").Pool(n_workers) if n_workers > 1 else _Inline()
+    with DatasetWriter(root, name="synthetic", instruments=instruments, overwrite=overwrite, meta=meta,
+                       resume_key=config_key(config, profiles, instruments), warn=warn or _warn_stderr) as dw:
+        reports = {j.index: ProcedureReport(**dw.finished(j.profile.name)) if dw.finished(j.profile.name)
+                   else ProcedureReport(j.profile.name) for j in jobs}
+        todo = [j for j in jobs if dw.finished(j.profile.name) is None]
+        writers = {j.index: dw.procedure(j.profile.name, camera, camera if T_lr else None, T_lr) for j in todo}
+
+        def finish(i: int) -> None:
+            r = reports[i]
+            if r.frames == 0:
+                raise TipsegError(f"no frame slot in {max_slots(config)} showed an instrument", f"procedure {r.name}")
+            dw.finish_procedure(r.name, asdict(r))
+
+        n_workers = min(config.workers, max(1, mp.cpu_count()), max(1, len(todo)))
+        pool = _Workers(n_workers) if n_workers > 1 and todo else _Inline()
         try:
-            total = config.frames_per_procedure * len(jobs)
-            for _ in track(_run(pool, n_workers, jobs, writers, reports), "synth", total=total, enabled=progress):
+            total = config.frames_per_procedure * len(todo)
+            for _ in track(_run(pool, n_workers, todo, writers, reports, finish), "synth", total=total,
+                           enabled=progress):
                 pass
             pool.close()
-        except BaseException:
-            pool.terminate()  # an interrupt must not leave workers writing
-            raise
         finally:
-            pool.join()
-        for j in jobs:
-            if reports[j.index].frames == 0:
-                raise TipsegError(f"no frame slot in {max_slots(config)} showed an instrument", f"procedure {j.profile.name}")
+            pool.kill()  # an interrupt must not leave workers running (a no-op after close)
     report.seconds = time.perf_counter() - start
     report.procedures = {r.name: r for r in reports.values()}
     return report
 
 
-def _run(pool, n_workers: int, jobs: list[ProcedureJob], writers, reports):
-    """Schedule slot chunks, write finished slots in order; yields once per frame written."""
+def _run(pool, n_workers: int, jobs: list[ProcedureJob], writers, reports, finish):
+    """Schedule slot chunks, write finished slots in order, ``finish(index)`` each procedure once its
+    frames and kinematics are written; yields once per frame written."""
+    if not jobs:
+        return
     cfg = jobs[0].config
+    by_index = {j.index: j for j in jobs}
     want, limit = cfg.frames_per_procedure, max_slots(cfg)
     next_slot = {j.index: 0 for j in jobs}
     done_slots: dict[int, dict[int, object]] = {j.index: {} for j in jobs}
@@ -271,6 +466,16 @@ def _run(pool, n_workers: int, jobs: list[ProcedureJob], writers, reports):
             tasks.append((i, pool.apply_async(_task_slots, (j, slots))))
             return True
         return False
+
+    def write_kinematics(block: bool) -> None:  # procedures whose kinematics are computed: write, finish
+        for i in list(kin_tasks):
+            if block or kin_tasks[i].ready():
+                rows, types = kin_tasks.pop(i).get()
+                for t, arm, itype, part, pose, jaw in rows:
+                    writers[i].add_kinematics(t, arm, itype, part, pose, jaw)
+                reports[i].kinematics_rows = len(rows)
+                reports[i].instruments = types
+                finish(i)
 
     while True:
         while len(tasks) < max_in_flight and submit():
@@ -299,13 +504,9 @@ def _run(pool, n_workers: int, jobs: list[ProcedureJob], writers, reports):
             finished.add(i)
             done_slots[i].clear()
             t_end = slot_time(cfg, max(written_upto[i] - 1, 0)) + 1.0
-            kin_tasks[i] = pool.apply_async(_task_kinematics, (jobs[i], t_end))
-    for i, res in kin_tasks.items():
-        rows, types = res.get()
-        for t, arm, itype, part, pose, jaw in rows:
-            writers[i].add_kinematics(t, arm, itype, part, pose, jaw)
-        reports[i].kinematics_rows = len(rows)
-        reports[i].instruments = types
+            kin_tasks[i] = pool.apply_async(_task_kinematics, (by_index[i], t_end))
+        write_kinematics(block=False)
+    write_kinematics(block=True)
 
 
 def _tip_areas(labels: np.ndarray, arms: np.ndarray) -> list[int]:
