@@ -8,10 +8,15 @@ parts:
   wrist: wrist.ply        # or a list; {file: clevis.stl, frame: base} = labelled wrist, posed by base
   tip: tip.obj            # a rigid tip, or a hinged jaw pair:
   # tip: {upper: jaw_upper.stl, lower: jaw_lower.stl, hub: hinge.stl}   (hub optional)
+  # any piece may be {file: ..., origin: {xyz: [x, y, z], rpy: [r, p, y]}}: a mesh drawn in its own link
+  # frame, placed in the part frame as a URDF <visual><origin> does (metres, radians, fixed-axis r-p-y)
 materials: {base: shaft}  # optional, for the synthetic renderer: shaft | metal | dark
+joint_tolerance_mm: 5     # optional: how far a link's end may be from its joint (see tipseg.instruments.joints)
 ```
 Meshes are read with Open3D (MESH_FORMATS). The instrument, all parts together, must span between
 MIN_EXTENT_M and MAX_EXTENT_M once scaled to metres: a few microns or several metres is a units mistake.
+The links must meet at the joints (:func:`tipseg.instruments.joints.joint_gaps`): a mesh left in its own
+link frame (no ``origin``) is an error that gives each gap in millimetres.
 """
 
 from __future__ import annotations
@@ -37,25 +42,45 @@ MESH_FORMATS = (*OPEN3D_FORMATS, ".dae")
 MIN_EXTENT_M, MAX_EXTENT_M = 0.002, 2.0
 
 
-class JawPair(StrictModel):
-    """Two jaws hinged about the tip frame's x axis, and optionally a rigid hub."""
+class Origin(StrictModel):
+    """Where a mesh's own frame lies in the part frame, URDF style: ``T = Trans(xyz) Rz(y) Ry(p) Rx(r)``."""
 
-    upper: str
-    lower: str
-    hub: str | None = None
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: metres, whatever ``units`` says (as in URDF)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)  #: radians, fixed-axis roll, pitch, yaw
+
+    @property
+    def matrix(self) -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+
+        if not np.all(np.isfinite([*self.xyz, *self.rpy])):
+            raise TipsegError(f"origin {{xyz: {list(self.xyz)}, rpy: {list(self.rpy)}}}: not finite")
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", self.rpy).as_matrix()  # extrinsic x, y, z = URDF's rpy
+        T[:3, 3] = self.xyz
+        return T
 
 
 class PosedFile(StrictModel):
-    """A mesh labelled as one part but posed by another part's frame (``frame``)."""
+    """One mesh file with an optional ``origin`` (its frame in the part frame) and an optional ``frame``: a
+    piece labelled as one part but posed by another part's frame."""
 
     file: str
-    frame: Literal["base", "wrist", "tip"]
+    frame: Literal["base", "wrist", "tip"] | None = None
+    origin: Origin | None = None
+
+
+class JawPair(StrictModel):
+    """Two jaws hinged about the tip frame's x axis, and optionally a rigid hub."""
+
+    upper: str | PosedFile
+    lower: str | PosedFile
+    hub: str | PosedFile | None = None
 
 
 class PartFiles(StrictModel):
-    base: str | list[str | PosedFile]
-    wrist: str | list[str | PosedFile]
-    tip: str | JawPair
+    base: str | PosedFile | list[str | PosedFile]
+    wrist: str | PosedFile | list[str | PosedFile]
+    tip: str | PosedFile | JawPair
 
 
 class InstrumentSpec(StrictModel):
@@ -74,6 +99,8 @@ class InstrumentSpec(StrictModel):
         return float(self.units)
     parts: PartFiles
     materials: dict[Literal["base", "wrist", "tip"], Literal["shaft", "metal", "dark"]] = Field(default_factory=dict)
+    #: how far (mm) a link's end may lie from its joint before loading refuses the model
+    joint_tolerance_mm: float = Field(5.0, gt=0)
 
 
 def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
@@ -84,7 +111,10 @@ def read_mesh(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
         raise TipsegError(f"unsupported mesh format {path.suffix!r}; supported: {', '.join(MESH_FORMATS)}", path)
     mesh = _read_collada(path, scale) if path.suffix.lower() == ".dae" else o3d.io.read_triangle_mesh(str(path))
     if len(mesh.triangles) == 0:
-        raise TipsegError("mesh has no triangles (unreadable or empty file)", path)
+        raise TipsegError("mesh has no triangles (unreadable or empty file, or a point cloud)", path)
+    if not np.isfinite(np.asarray(mesh.vertices)).all():
+        raise TipsegError(f"{int((~np.isfinite(np.asarray(mesh.vertices))).any(axis=1).sum())} vertices are NaN or "
+                          "infinite", path)
     mesh.remove_duplicated_vertices()  # STL stores each triangle's corners apart: decimation needs them joined
     mesh.scale(scale, center=np.zeros(3))
     mesh.compute_vertex_normals()
@@ -115,8 +145,25 @@ def _read_collada(path: Path, scale: float) -> o3d.geometry.TriangleMesh:
     return mesh
 
 
-def load_cad_instrument(folder: str | Path) -> InstrumentModel:
-    """Load an instrument folder (``instrument.yaml`` + meshes)."""
+def _read_piece(folder: Path, item: str | PosedFile, scale: float) -> o3d.geometry.TriangleMesh:
+    if isinstance(item, str):
+        return read_mesh(folder / item, scale)
+    mesh = read_mesh(folder / item.file, scale)
+    if item.origin is not None:
+        try:
+            mesh.transform(item.origin.matrix)
+        except TipsegError as err:
+            raise TipsegError(err.problem, folder / "instrument.yaml") from None
+    return mesh
+
+
+def load_cad_instrument(folder: str | Path, check_joints: bool = True) -> InstrumentModel:
+    """Load an instrument folder (``instrument.yaml`` + meshes).
+
+    ``check_joints``: refuse a model whose links do not meet at the joints (``tipseg show --instrument``
+    loads without it, to draw what is wrong)."""
+    from tipseg.instruments.joints import check_joint_gaps
+
     folder = Path(folder)
     spec = load_yaml_config(InstrumentSpec, folder / "instrument.yaml")
     try:
@@ -129,24 +176,29 @@ def load_cad_instrument(folder: str | Path) -> InstrumentModel:
         material = spec.materials.get(part, default_material[part])
         files = getattr(spec.parts, part)
         if isinstance(files, JawPair):
-            pieces.append(MeshPiece(part, read_mesh(folder / files.upper, scale), hinge=+1, material=material))
-            pieces.append(MeshPiece(part, read_mesh(folder / files.lower, scale), hinge=-1, material=material))
-            if files.hub:
-                pieces.append(MeshPiece(part, read_mesh(folder / files.hub, scale), material=material))
+            for item, hinge in ((files.upper, +1), (files.lower, -1), (files.hub, 0)):
+                if item is None:
+                    continue
+                frame = item.frame if isinstance(item, PosedFile) else None
+                if hinge and frame not in (None, "tip"):
+                    raise TipsegError(f"parts.tip: a jaw is posed by the tip frame, not {frame!r}", folder / "instrument.yaml")
+                pieces.append(MeshPiece(part, _read_piece(folder, item, scale), hinge=hinge, material=material,
+                                        frame=None if frame in (None, "tip") else frame))
         else:
             for item in files if isinstance(files, list) else [files]:
-                if isinstance(item, PosedFile):  # e.g. the clevis on the roll link: labelled wrist, posed by base
-                    pieces.append(MeshPiece(part, read_mesh(folder / item.file, scale), material=material,
-                                            frame=item.frame))
-                else:
-                    pieces.append(MeshPiece(part, read_mesh(folder / item, scale), material=material))
+                frame = item.frame if isinstance(item, PosedFile) and item.frame != part else None
+                # e.g. the clevis on the roll link: labelled wrist, posed by base
+                pieces.append(MeshPiece(part, _read_piece(folder, item, scale), material=material, frame=frame))
     points = np.concatenate([np.asarray(pc.mesh.vertices) for pc in pieces])
     extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     if not MIN_EXTENT_M <= extent <= MAX_EXTENT_M:
         raise TipsegError(f"the instrument spans {extent:.3g} m with units {spec.units!r}; an instrument spans "
                           f"{MIN_EXTENT_M * 1000:g} mm to {MAX_EXTENT_M:g} m: are the units right? (units: m, cm, mm, or a "
                           "number of metres per mesh unit)", folder / "instrument.yaml")
-    return InstrumentModel(spec.name, pieces, f"CAD model from {folder}", check_decimation=True)
+    model = InstrumentModel(spec.name, pieces, f"CAD model from {folder}", check_decimation=True)
+    if check_joints:
+        check_joint_gaps(model, spec.joint_tolerance_mm / 1000.0, folder / "instrument.yaml")
+    return model
 
 
 def write_cad_instrument(model: InstrumentModel, folder: str | Path, units: str = "mm") -> Path:
@@ -184,7 +236,7 @@ def _write_merged(path: Path, meshes: list[o3d.geometry.TriangleMesh], scale: fl
     return path.name
 
 
-def load_instrument(spec: str, dataset_root: str | Path | None = None) -> InstrumentModel:
+def load_instrument(spec: str, dataset_root: str | Path | None = None, check_joints: bool = True) -> InstrumentModel:
     """Resolve a ``dataset.yaml`` instrument entry: ``builtin:<model>`` or a folder relative to the dataset."""
     if spec.startswith("builtin:"):
         return builtin_model(spec.split(":", 1)[1])
@@ -197,4 +249,4 @@ def load_instrument(spec: str, dataset_root: str | Path | None = None) -> Instru
     if not (folder / "instrument.yaml").is_file():
         hint = f" (built-ins: {', '.join('builtin:' + n for n in BUILTIN_MODELS)})"
         raise TipsegError(f"instrument {spec!r}: no instrument.yaml in {folder}{hint}", Path(dataset_root) / "dataset.yaml")
-    return load_cad_instrument(folder)
+    return load_cad_instrument(folder, check_joints=check_joints)
