@@ -125,7 +125,7 @@ def test_show_instrument_draws_parts_frames_and_gaps(link_frame_cad, tmp_path, t
     (root / "dataset.yaml").write_text(text.replace("instruments:\n", "instruments:\n  lnd: instruments/lnd\n", 1))
     code, out, err = tipseg_main("show", root, "--instrument", "lnd", "--out", tmp_path / "parts.png")
     assert code == 0, err
-    assert "too far: base's far end" in out  # drawn although it does not load for rendering
+    assert "wrong: base's far end" in out  # drawn although it does not load for rendering
     img = np.asarray(Image.open(tmp_path / "parts.png").convert("RGB")).astype(int)
     assert img.shape[0] > 300 and img.shape[1] > 800
     blue = (img[..., 2] > 150) & (img[..., 0] < 120)
@@ -135,7 +135,7 @@ def test_show_instrument_draws_parts_frames_and_gaps(link_frame_cad, tmp_path, t
     assert code == 2 and "exists (use --overwrite" in err
     (root / "instruments" / "lnd" / "instrument.yaml").write_text(yaml.safe_dump(_with_origins(spec)))
     code, out, err = tipseg_main("show", root, "--instrument", "lnd", "--out", tmp_path / "parts.png", "--overwrite")
-    assert code == 0 and "too far" not in out and "base's far end" in out, out + err
+    assert code == 0 and "wrong" not in out and "base's far end" in out, out + err
     code, out, err = tipseg_main("show", root, "--instrument", "builtin:curved_scissors", "--out", tmp_path / "b.png")
     assert code == 0 and (tmp_path / "b.png").is_file(), err
     code, _, err = tipseg_main("show", root, "--instrument", "laser", "--out", tmp_path / "c.png")
@@ -174,3 +174,13 @@ def test_a_broken_cad_mesh_is_one_error_naming_the_file(tmp_path, case):
     with pytest.raises(TipsegError, match=needle) as err:
         load_cad_instrument(folder)
     assert "\n" not in str(err.value)
+
+
+def test_jaws_turned_in_their_own_frame_are_flagged_by_the_axis_check(tmp_path):
+    """AMBF's raw gripper meshes have their origin at the hinge (every end gap passes) but the jaws along y."""
+    folder = write_cad_instrument(builtin_model("large_needle_driver"), tmp_path / "cad", units="mm")
+    for name in ("tip_upper.ply", "tip_lower.ply"):
+        mesh = o3d.io.read_triangle_mesh(str(folder / name))
+        o3d.io.write_triangle_mesh(str(folder / name), mesh.transform(_matrix([0, 0, 0], [np.pi / 2, 0, 0])))
+    with pytest.raises(TipsegError, match=r"tip reaches 10\.\d mm sideways but \d\.\d mm along its axis \(along tip z\)"):
+        load_cad_instrument(folder)

@@ -5,7 +5,7 @@ world z): the whole instrument from the side, and the wrist from the side and fr
 the joints. Parts are filled in their label colours (base blue, wrist yellow, tip red; painter's order),
 each part frame's axes are drawn (x red, y green, z blue, 5 mm) with its name, and the joint gaps of
 :func:`tipseg.instruments.joints.joint_gaps` are written under the views, those above the tolerance
-flagged. Matplotlib's Agg canvas only: no window, no display needed.
+flagged (WRONG). Matplotlib's Agg canvas only: no window, no display needed.
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ def _view(ax, model: InstrumentModel, poses, jaw, horizontal: int, vertical: int
                         xytext=(o[horizontal], o[vertical]),
                         arrowprops={"arrowstyle": "->", "color": AXIS_COLOURS[k], "lw": 1.4})
         ax.plot(o[horizontal], o[vertical], "ko", ms=3)
-        ax.text(o[horizontal] + 0.6, o[vertical] + 0.6, name, fontsize=7)
+        dx, dy = {"base": (-4.5, -1.8), "wrist": (0.8, 0.8)}.get(name, (0.8, 0.8))
+        ax.text(o[horizontal] + dx, o[vertical] + dy, name, fontsize=7)
     if box is None:
         lo, hi = 1000 * polys.reshape(-1, 2).min(axis=0), 1000 * polys.reshape(-1, 2).max(axis=0)
         pad = 0.05 * (hi - lo).max()
@@ -76,11 +77,11 @@ def draw_instrument(model: InstrumentModel, out: str | Path, tolerance_m: float 
         _view(ax, model, poses, joints.jaw, h, v, d, box=((centre[h] - 15, centre[h] + 15), (centre[v] - 15, centre[v] + 15)))
         ax.set_title(title, fontsize=9)
     gaps = joint_gaps(model)
-    lines = [f"{'TOO FAR: ' if g.gap_m > tolerance_m else ''}{g}" for g in gaps]
+    lines = [f"{'WRONG: ' if g.flagged(tolerance_m) else ''}{g}" for g in gaps]
     fig.suptitle(f"{model.name}: wrist pitch {np.rad2deg(joints.wrist_pitch):.0f}, yaw {np.rad2deg(joints.wrist_yaw):.0f}, "
                  f"jaw {np.rad2deg(joints.jaw):.0f} deg; frames: x red, y green, z blue (5 mm)", fontsize=10)
     fig.text(0.01, 0.01, "joint gaps (tolerance %g mm):\n" % (1000 * tolerance_m) + "\n".join(lines), fontsize=8,
-             family="monospace", va="bottom", color="black" if all(g.gap_m <= tolerance_m for g in gaps) else "#b00000")
+             family="monospace", va="bottom", color="#b00000" if any(g.flagged(tolerance_m) for g in gaps) else "black")
     fig.subplots_adjust(bottom=0.30, top=0.88, wspace=0.3)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp.png")
@@ -126,4 +127,4 @@ def draw_dataset_instrument(dataset: str | Path, instrument_type: str, out: str 
 
         tolerance = load_yaml_config(InstrumentSpec, root / spec / "instrument.yaml").joint_tolerance_mm / 1000.0
     png = draw_instrument(model, out, tolerance)
-    return png, [f"{'too far: ' if g.gap_m > tolerance else ''}{g}" for g in joint_gaps(model)]
+    return png, [f"{'wrong: ' if g.flagged(tolerance) else ''}{g}" for g in joint_gaps(model)]

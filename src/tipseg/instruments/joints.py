@@ -10,7 +10,9 @@ Each rigid link (the pieces posed by one part frame, jaws closed) must reach its
 end (its largest z, the shaft runs along base z towards the tip) at J1; the wrist's near end (smallest
 x) at J1 and its far end (largest x) at J2; the tip's near end (smallest z, the jaws run along tip z) at
 J2. A gap is the distance from the joint to that end of the link's bounding box, measured along the link
-and sideways (a link shifted sideways misses the joint too). The built-in models' largest gap is 4.0 mm
+and sideways (a link shifted sideways misses the joint too). And each link must run along its axis (the
+shaft back along base z, the wrist link along wrist x, the jaws along tip z): a mesh turned in its own
+frame reaches further sideways than along it (AMBF's raw gripper meshes: the jaws along y). The built-in models' largest gap is 4.0 mm
 (the shaft's collar stops 4 mm short of the pitch axis, where the wrist's knuckle, 3.6 mm in radius,
 takes over); the default tolerance is 5 mm. A mesh left in its own link frame misses by centimetres: a
 URDF shaft whose frame is at the tool's base puts the far end 400 mm away.
@@ -37,8 +39,16 @@ class JointGap:
     end: str  #: which end of the link, in words
     joint: str  #: which joint it should reach
     gap_m: float
+    #: for an axis check: how far the link reaches along its axis and sideways (metres); else None
+    reach: tuple[float, float] | None = None
+
+    def flagged(self, tolerance_m: float) -> bool:
+        return self.gap_m > (0.0 if self.reach is not None else tolerance_m)
 
     def __str__(self) -> str:
+        if self.reach is not None:
+            return (f"{self.link} reaches {1000 * self.reach[1]:.1f} mm sideways but {1000 * self.reach[0]:.1f} mm "
+                    f"along its axis ({self.end})")
         return f"{self.link}'s {self.end} is {1000 * self.gap_m:.1f} mm from the {self.joint}"
 
 
@@ -77,12 +87,20 @@ def joint_gaps(model: InstrumentModel) -> list[JointGap]:
     if "tip" in v:
         out.append(JointGap("tip", "near end (smallest z)", "jaw hinge (tip frame origin)",
                             _gap(v["tip"], 2, 0.0, "min", j2)))
+    # each link runs along its axis: the shaft back along base z, the wrist link along wrist x, the jaws along
+    # tip z; a mesh turned in its own frame reaches further sideways than along it
+    for link, axis, sign, words in (("base", 2, -1, "back along base z"), ("wrist", 0, +1, "along wrist x"),
+                                    ("tip", 2, +1, "along tip z")):
+        if link in v:
+            along = float((sign * v[link][:, axis]).max())
+            side = float(np.abs(np.delete(v[link], axis, axis=1)).max())
+            out.append(JointGap(link, words, "", max(0.0, side - along), (along, side)))
     return out
 
 
 def check_joint_gaps(model: InstrumentModel, tolerance_m: float = JOINT_TOLERANCE_M, where: str | Path = "") -> None:
     """Raise one :class:`TipsegError` naming every gap above ``tolerance_m``."""
-    bad = [g for g in joint_gaps(model) if g.gap_m > tolerance_m]
+    bad = [g for g in joint_gaps(model) if g.flagged(tolerance_m)]
     if bad:
         raise TipsegError(f"the pieces do not meet at the joints: {'; '.join(map(str, bad))} (tolerance "
                           f"{1000 * tolerance_m:g} mm). Meshes in their own link frames? Give each piece an origin: "
