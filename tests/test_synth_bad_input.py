@@ -105,13 +105,34 @@ def test_sigterm_during_cli_run_leaves_nothing_validate_accepts(tmp_path):
     out = tmp_path / "ds"
     proc = subprocess.Popen([*TIPSEG, "synth", str(out), "--preset", "tiny", "--frames", "30"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and not list(tmp_path.glob(".ds.partial-*/*/left/*.png")):
-        time.sleep(0.2)
-    assert list(tmp_path.glob(".ds.partial-*/*/left/*.png")), "generation never started writing"
-    os.killpg(proc.pid, signal.SIGTERM)
-    proc.wait(timeout=60)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not list(tmp_path.glob(".ds.partial-*/*/left/*.png")):
+            time.sleep(0.2)
+        assert list(tmp_path.glob(".ds.partial-*/*/left/*.png")), "generation never started writing"
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:  # never hang the suite: whatever is left of the process group goes
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            pytest.fail("tipseg synth still ran 60 s after SIGTERM to its process group (group killed)")
     assert proc.returncode != 0
     assert not out.exists() and not validate_dataset(out).ok
     time.sleep(0.5)
-    assert not _leftovers(tmp_path)
+    # what may stay: the finished procedures of the partial folder, kept for a rerun (none, this early)
+    for name in _leftovers(tmp_path):
+        assert name.startswith(".ds.partial-"), name
+        assert all((p / ".complete").is_file() for p in (tmp_path / name).iterdir() if not p.name.startswith("."))
+    deadline = time.time() + 30  # no worker outlives the main process (the resource tracker ends on its own)
+    while time.time() < deadline and _group_alive(proc.pid):
+        time.sleep(0.2)
+    assert not _group_alive(proc.pid), "a process of the group outlived tipseg synth"
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True

@@ -70,6 +70,16 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
+def _wait_group_gone(pgid: int, timeout: float) -> None:
+    """Every process of the group ends (the workers; multiprocessing's resource tracker, once its pipe closes)."""
+    deadline = time.time() + timeout
+    while _group_alive(pgid) and time.time() < deadline:
+        time.sleep(0.2)
+    if _group_alive(pgid):
+        os.killpg(pgid, signal.SIGKILL)
+        pytest.fail(f"a process of the group outlived its main process by {timeout} s (killed)")
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> str:
     """The fingerprint of an uninterrupted run."""
@@ -113,8 +123,7 @@ def test_sigterm_to_the_group_with_idle_workers_ends_promptly(tmp_path):
     os.killpg(proc.pid, signal.SIGTERM)
     _, err = _end(proc, 30)
     assert proc.returncode != 0 and "KeyboardInterrupt" in err
-    time.sleep(0.5)
-    assert not _group_alive(proc.pid), "a worker outlived the main process"
+    _wait_group_gone(proc.pid, 30)
     assert _hidden(tmp_path) == [] and not (tmp_path / "ds").exists()
 
 
@@ -206,10 +215,7 @@ def test_sigkill_leaves_a_partial_that_the_same_command_resumes(tmp_path, refere
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     _end(proc, 240)
     assert proc.returncode == -signal.SIGKILL
-    deadline = time.time() + 20
-    while _group_alive(proc.pid) and time.time() < deadline:  # the orphaned workers exit on their own
-        time.sleep(0.2)
-    assert not _group_alive(proc.pid), "workers outlived their killed main process"
+    _wait_group_gone(proc.pid, 30)  # the orphaned workers exit on their own
     (partial,) = tmp_path.glob(".ds.partial-*")
     assert sorted(_hidden(tmp_path)) == [".ds.lock", partial.name]
     (done,) = [p.stem for p in (partial / ".finished").glob("*.json")]  # the first to finish (either)
