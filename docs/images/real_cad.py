@@ -1,7 +1,7 @@
 """A real instrument CAD model (AMBF's dVRK PSM tool) as a tipseg instrument, rendered beside the built-in one.
 
     .venv/bin/python docs/images/real_cad.py AMBF_REPO [--out docs/images/real_cad.png]
-        [--json docs/results/real_cad_vs_builtin.json] [--instrument-dir DIR]
+        [--json docs/results/real_cad_vs_builtin.json] [--instrument-dir DIR] [--adf ADF.yaml] [--rev COMMIT]
 
 AMBF_REPO is a checkout of https://github.com/WPI-AIM/ambf. Its ``blender-psm.yaml`` description places
 each body of the PSM at zero joint values (``location``: position + fixed-axis roll/pitch/yaw); the tool's
@@ -14,6 +14,13 @@ axis, the pitch axis point and the yaw axis point), writes each mesh in its part
 large needle driver with the same kinematics. It also measures how far the built-in model is from the real
 one: the per-part IoU of the two renders over random poses.
 
+Both AMBF layouts are read: ``blender-psm.yaml`` (jaws hinged on the tool pitch link) and the newer
+``psm1.yaml`` of the surgical robotics challenge (a ``tool yaw link`` between the pitch link and the
+jaws, drawn as the tip's hub; bodies possibly named ``... simple`` or ``tool gripper left/right link``;
+the model 10x scaled, detected from the 9.1 mm pitch-to-hinge distance). Joints are found by their
+``child:`` field, not by their names; a body or joint that is missing is one line naming the file and
+what it has.
+
 The meshes are not committed (they are AMBF's); the picture and the figures are.
 """
 
@@ -21,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import posixpath
 import subprocess
 from pathlib import Path
 
@@ -32,27 +40,103 @@ from scipy.spatial.transform import Rotation
 from tipseg.config import RenderConfig
 from tipseg.geometry import PinholeCamera, Pose, look_at
 from tipseg.instruments import PSMJoints, builtin_model, forward_kinematics, load_instrument
+from tipseg.instruments.kinematics import WRIST_LINK_A
 from tipseg.render import ArmState, KinematicsRenderer, colour_labels
 
 ADF = "ambf_models/descriptions/multi-bodies/robots/blender-psm.yaml"
 MESHES = "ambf_models/meshes/blender_afmb/psm/high_res"
-BODIES = {"tool roll link": "base", "tool pitch link": "wrist", "tool gripper1 link": "tip", "tool gripper2 link": "tip"}
 
 
-def _body_pose(adf: dict, body: str) -> np.ndarray:
-    loc = adf[f"BODY {body}"]["location"]
-    o = loc["orientation"]
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", [o["r"], o["p"], o["y"]]).as_matrix()  # AMBF: fixed-axis r, p, y
-    T[:3, 3] = [loc["position"][k] for k in "xyz"]
+class Source:
+    """An AMBF description (ADF) and its meshes, in a checkout or a bare git directory (read at ``rev``)."""
+
+    def __init__(self, repo: Path, adf: str = ADF, rev: str = "HEAD"):
+        self.repo, self.adf, self.rev = repo, adf, rev
+        self.bare = not (repo / adf).is_file() and (repo / "HEAD").exists()
+        text = self.read(adf).decode("utf-8")
+        self.doc = yaml.safe_load(text)
+        if not isinstance(self.doc, dict):
+            raise SystemExit(f"{repo / adf}: not an AMBF description (a YAML mapping of BODY/JOINT entries)")
+
+    def read(self, rel: str) -> bytes:
+        rel = posixpath.normpath(rel)
+        if not self.bare:
+            path = self.repo / rel
+            if not path.is_file():
+                raise SystemExit(f"{path}: no such file (AMBF_REPO is a checkout of WPI-AIM/ambf, or give --adf)")
+            return path.read_bytes()
+        res = subprocess.run(["git", "-C", str(self.repo), "show", f"{self.rev}:{rel}"], check=False,
+                             capture_output=True)
+        if res.returncode:
+            raise SystemExit(f"{self.repo} ({self.rev}): no file {rel} ({res.stderr.decode().strip()})")
+        return res.stdout
+
+    def bodies(self) -> list[str]:
+        return [k[len("BODY "):] for k in self.doc if isinstance(k, str) and k.startswith("BODY ")]
+
+    def body(self, words: str, required: bool = True) -> str | None:
+        """The body whose name contains ``words`` (AMBF's layouts: ``tool roll link``, ``tool roll link simple``)."""
+        found = [b for b in self.bodies() if words in b]
+        if len(found) > 1:
+            found = [b for b in found if b == words] or found[:1]
+        if not found and required:
+            raise SystemExit(f"{self.adf}: no body named like {words!r} (bodies: {', '.join(self.bodies())})")
+        return found[0] if found else None
+
+    def grippers(self) -> list[str]:
+        found = sorted(b for b in self.bodies() if "tool gripper" in b)
+        if len(found) != 2:
+            raise SystemExit(f"{self.adf}: expected two 'tool gripper ...' bodies (the jaws), found {found or 'none'}")
+        return found
+
+    def joint_to(self, child: str) -> tuple[str, dict]:
+        """``(parent body, joint)`` of the joint whose child is ``child``, found by its ``child:`` field: joint
+        names differ between layouts (``tool pitch link-tool gripper1 link`` in blender-psm.yaml, ``tool yaw
+        link-tool gripper1 link`` in the newer psm1.yaml, whose bodies may be named ``... simple``)."""
+        for key, j in self.doc.items():
+            if isinstance(key, str) and key.startswith("JOINT ") and isinstance(j, dict) and \
+                    str(j.get("child", "")).removeprefix("BODY ") == child:
+                return str(j.get("parent", "")).removeprefix("BODY "), j
+        raise SystemExit(f"{self.adf}: no JOINT whose child is BODY {child} (joints: "
+                         f"{', '.join(k for k in self.doc if str(k).startswith('JOINT '))})")
+
+    def mesh(self, body: str, scratch: Path) -> Path:
+        """The body's high-resolution mesh file (written to ``scratch`` when read from git)."""
+        b = self.doc[f"BODY {body}"]
+        folder = posixpath.join(posixpath.dirname(self.adf), str(self.doc.get("high resolution path", "")))
+        candidates = [posixpath.join(folder, str(b.get("mesh", ""))), f"{MESHES}/{body}.STL"]
+        for rel in candidates:
+            rel = posixpath.normpath(rel)
+            if not self.bare and (self.repo / rel).is_file():
+                return self.repo / rel
+            if self.bare and subprocess.run(["git", "-C", str(self.repo), "cat-file", "-e", f"{self.rev}:{rel}"],
+                                            check=False, capture_output=True).returncode == 0:
+                path = scratch / ("raw_" + posixpath.basename(rel).replace(" ", "_"))
+                path.write_bytes(self.read(rel))
+                return path
+        raise SystemExit(f"{self.adf}: no mesh file for BODY {body} (tried {', '.join(candidates)})")
+
+
+def _body_pose(src: Source, body: str, scale: float = 1.0) -> np.ndarray:
+    try:
+        loc = src.doc[f"BODY {body}"]["location"]
+        o = loc["orientation"]
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", [o["r"], o["p"], o["y"]]).as_matrix()  # AMBF: fixed-axis r, p, y
+        T[:3, 3] = [scale * float(loc["position"][k]) for k in "xyz"]
+    except (KeyError, TypeError) as err:
+        raise SystemExit(f"{src.adf}: BODY {body}: no location.position/orientation ({err})") from None
     return T
 
 
-def _joint_axis(adf: dict, parent: str, child: str) -> np.ndarray:
-    """The joint axis between two bodies, in AMBF's world at zero joints."""
-    j = adf[f"JOINT {parent}-{child}"]
-    a = np.array([j["parent axis"][k] for k in "xyz"], float)
-    return _body_pose(adf, parent)[:3, :3] @ (a / np.linalg.norm(a))
+def _joint_axis(src: Source, child: str) -> np.ndarray:
+    """The axis of the joint into ``child``, in AMBF's world at zero joints."""
+    parent, j = src.joint_to(child)
+    try:
+        a = np.array([j["parent axis"][k] for k in "xyz"], float)
+    except (KeyError, TypeError):
+        raise SystemExit(f"{src.adf}: the joint into BODY {child} has no 'parent axis'") from None
+    return _body_pose(src, parent)[:3, :3] @ (a / np.linalg.norm(a))
 
 
 def _rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -61,17 +145,27 @@ def _rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def convert(ambf: Path, out: Path) -> Path:
-    """Write ``out/instrument.yaml`` and the four meshes in tipseg's part frames; returns ``out``."""
-    adf = yaml.safe_load(subprocess.run(["git", "-C", str(ambf), "show", f"HEAD:{ADF}"], check=True,
-                                        capture_output=True).stdout) if (ambf / "HEAD").exists() else \
-        yaml.safe_load((ambf / ADF).read_text())
+def convert(ambf: Path, out: Path, adf: str = ADF, rev: str = "HEAD") -> Path:
+    """Write ``out/instrument.yaml`` and the meshes in tipseg's part frames; returns ``out``.
+
+    Both AMBF layouts: blender-psm.yaml (the jaws hinged on the tool pitch link) and the newer psm1.yaml
+    (a tool yaw link between, drawn as the tip's hub; bodies possibly named ``... simple`` or ``gripper
+    left/right``; the model possibly scaled 10x, detected from the 9.1 mm pitch-to-yaw distance)."""
+    src = Source(ambf, adf, rev)
+    roll, pitch, yaw = src.body("tool roll link"), src.body("tool pitch link"), src.body("tool yaw link", required=False)
+    grippers = src.grippers()
+    # AMBF's units: the pitch-axis point (the pitch link's origin) lies 9.1 mm from the jaw hinge (the grippers')
+    span = float(np.linalg.norm(_body_pose(src, pitch)[:3, 3] - _body_pose(src, grippers[0])[:3, 3]))
+    scale = WRIST_LINK_A / span if span > 0 else 1.0
+    scale = 1.0 if abs(np.log10(scale)) < 0.5 else float(10.0 ** round(np.log10(scale)))
+    if scale != 1.0:
+        print(f"{adf}: the pitch-to-hinge distance is {span:.4g} units, so 1 unit = {scale:g} m")
     ours = forward_kinematics(PSMJoints(insertion=0.12))  # tipseg's part frames at zero joints
     # AMBF's zero pose: the shaft runs from the roll link towards the jaws; the pitch axis is the roll ->
     # pitch joint's axis, through the pitch link's origin; the yaw (jaw hinge) axis goes through the jaws'.
-    shaft = _body_pose(adf, "tool pitch link")[:3, 3] - _body_pose(adf, "tool roll link")[:3, 3]
+    shaft = _body_pose(src, pitch, scale)[:3, 3] - _body_pose(src, roll, scale)[:3, 3]
     shaft /= np.linalg.norm(shaft)
-    pitch_axis = _joint_axis(adf, "tool roll link", "tool pitch link")
+    pitch_axis = _joint_axis(src, pitch)
     pitch_axis -= shaft * (pitch_axis @ shaft)
     pitch_axis /= np.linalg.norm(pitch_axis)
     # the rotation taking AMBF's (shaft, pitch axis) to ours (base z, wrist z), and the pitch points together
@@ -79,40 +173,34 @@ def convert(ambf: Path, out: Path) -> Path:
     b_z, w_z = ours["base"].rotation.apply([0, 0, 1]), ours["wrist"].rotation.apply([0, 0, 1])
     B = np.stack([b_z, w_z, np.cross(b_z, w_z)], axis=1)
     Q = B @ A.T
-    to_ours = _rigid(Q, ours["base"].position - Q @ _body_pose(adf, "tool pitch link")[:3, 3])
-    hinge_ambf = to_ours @ _body_pose(adf, "tool gripper1 link")
+    to_ours = _rigid(Q, ours["base"].position - Q @ _body_pose(src, pitch, scale)[:3, 3])
+    hinge_ambf = to_ours @ _body_pose(src, grippers[0], scale)
     offset_mm = 1000 * np.linalg.norm(hinge_ambf[:3, 3] - ours["tip"].position)
     # which gripper is tipseg's upper jaw (hinge +1 opens towards the tip frame's +y)
     tip_y = ours["tip"].rotation.apply([0, 1, 0])
-    opening = {g: Q @ np.cross(_joint_axis(adf, "tool pitch link", g), shaft) for g in ("tool gripper1 link", "tool gripper2 link")}
+    opening = {g: Q @ np.cross(_joint_axis(src, g), shaft) for g in grippers}
     upper = max(opening, key=lambda g: opening[g] @ tip_y)
     out.mkdir(parents=True, exist_ok=True)
+    parts = {roll: "base", pitch: "wrist", **({yaw: "tip"} if yaw else {}), **{g: "tip" for g in grippers}}
     files = {}
-    for body, part in BODIES.items():
-        mesh = o3d.io.read_triangle_mesh(str(_mesh_path(ambf, body, out)))
-        T = ours[part].inverse().matrix @ to_ours @ _body_pose(adf, body)
+    for body, part in parts.items():
+        mesh = o3d.io.read_triangle_mesh(str(src.mesh(body, out)))
+        if len(mesh.triangles) == 0:
+            raise SystemExit(f"{src.adf}: the mesh of BODY {body} has no triangles (an LFS pointer or absent file?)")
+        mesh.scale(scale, center=np.zeros(3))
+        T = ours[part].inverse().matrix @ to_ours @ _body_pose(src, body, scale)
         mesh.transform(T)
         name = body.replace(" ", "_") + ".stl"
         mesh.compute_triangle_normals()
         o3d.io.write_triangle_mesh(str(out / name), mesh)
         files[body] = name
-    lower = next(g for g in opening if g != upper)
+    lower = next(g for g in grippers if g != upper)
+    tip = {"upper": files[upper], "lower": files[lower]} | ({"hub": files[yaw]} if yaw else {})
     spec = {"name": "ambf_psm_tool", "units": "m",
-            "parts": {"base": files["tool roll link"], "wrist": files["tool pitch link"],
-                      "tip": {"upper": files[upper], "lower": files[lower]}},
-            "materials": {"base": "shaft"}}
+            "parts": {"base": files[roll], "wrist": files[pitch], "tip": tip}, "materials": {"base": "shaft"}}
     (out / "instrument.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
     print(f"AMBF's jaw hinge lies {offset_mm:.2f} mm from tipseg's tip frame origin; upper jaw = {upper}")
     return out
-
-
-def _mesh_path(ambf: Path, body: str, scratch: Path) -> Path:
-    rel = f"{MESHES}/{body}.STL"
-    if (ambf / rel).is_file():
-        return ambf / rel
-    path = scratch / ("raw_" + body.replace(" ", "_") + ".STL")  # a bare git directory: read the blob
-    path.write_bytes(subprocess.run(["git", "-C", str(ambf), "show", f"HEAD:{rel}"], check=True, capture_output=True).stdout)
-    return path
 
 
 def _scene(rng: np.random.Generator) -> tuple[PSMJoints, Pose]:
@@ -128,12 +216,15 @@ def _scene(rng: np.random.Generator) -> tuple[PSMJoints, Pose]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("ambf", type=Path)
+    p.add_argument("--adf", default=ADF, help="the description inside AMBF_REPO (default: %(default)s); e.g. "
+                   "ADF/PSMs/LND_420006/psm1.yaml of the surgical robotics challenge")
+    p.add_argument("--rev", default="HEAD", help="the commit to read when AMBF_REPO is a bare git directory")
     p.add_argument("--out", type=Path, default=Path("docs/images/real_cad.png"))
     p.add_argument("--json", type=Path, default=Path("docs/results/real_cad_vs_builtin.json"))
     p.add_argument("--instrument-dir", type=Path, default=Path("/tmp/tipseg-ambf/instruments/ambf_psm_tool"))
     p.add_argument("--poses", type=int, default=200)
     args = p.parse_args()
-    folder = convert(args.ambf, args.instrument_dir)
+    folder = convert(args.ambf, args.instrument_dir, args.adf, args.rev)
     real = load_instrument("instruments/ambf_psm_tool", folder.parent.parent)
     builtin = builtin_model("large_needle_driver")
     camera = PinholeCamera(700.0, 700.0, 320.0, 240.0, 640, 480)
