@@ -248,6 +248,10 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
                 agreement_frames: int | None = None, look_frames: int = 10) -> dict:
     """Generate the ``preset_name`` synthetic dataset (unless ``dataset`` is given) and measure it.
 
+    With ``dataset``, ``preset`` is None and ``provenance`` records the dataset's own generator config and
+    seed (from its dataset.yaml ``meta.provenance``; None for a dataset not made by ``tipseg synth``),
+    beside ``dataset_provenance``, the whole record of when and where it was generated.
+
     ``generation``: wall time and frames per second of ``tipseg synth`` (stereo frames written).
     ``agreement``: per procedure, the mean IoU between the tip mask rendered from the logged
     (deviated) kinematics with the paper's renderer settings and the labelled tip mask, the tip centroid
@@ -278,7 +282,11 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
                                     "width": cfg.width, "height": cfg.height, "stereo": cfg.stereo,
                                     "workers": cfg.workers, "procedures": s["procedures"]}
         else:
-            result["dataset"] = str(root)
+            from tipseg.data import read_dataset
+
+            made = read_dataset(root).meta.get("provenance")
+            made = made if isinstance(made, dict) else {}
+            result.update(preset=None, dataset=str(root), dataset_provenance=made or None)
         agreement = dataset_agreement(root, agreement_frames)
         ious = [v["tip_iou_mean"] for v in agreement.values() if v["tip_iou_mean"] is not None]
         offsets = [v["tip_offset_px_median"] for v in agreement.values() if v["tip_offset_px_median"] is not None]
@@ -288,7 +296,10 @@ def bench_synth(preset_name: str = "small", dataset: str | None = None, seed: in
         result["look"] = dataset_statistics(root, look_frames)
         result["domain_shift"] = leave_one_procedure_out(root)
     result["load_avg_1m_start"] = load_start
-    result["provenance"] = provenance(cfg.model_dump(mode="json"), seed)
+    if dataset is None:
+        result["provenance"] = provenance(cfg.model_dump(mode="json"), seed)
+    else:  # the measured dataset's config, not the preset's (which was not used)
+        result["provenance"] = provenance(made.get("config"), made.get("seed"))
     return result
 
 
