@@ -75,9 +75,16 @@ class FrameSet(TorchDataset):
             self._memo[i] = (image, target, torch.from_numpy(lb.labels(render).astype(np.int64)))
         return self._memo[i]
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Item ``key``: an index, or ``(index, seed)`` from :class:`tipseg.data.sampler.EpochSampler`, whose
+        seed alone then draws the item's augmentation (the global RNG is left as it was)."""
+        i, seed = key if isinstance(key, tuple) else (key, None)
         image, target, render = self._load(i)
-        if self.augment is not None:
+        if self.augment is not None and seed is not None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                image, target, render = self.augment(image, target, render)
+        elif self.augment is not None:
             image, target, render = self.augment(image, target, render)
         item = {"image": normalise(image), "render": render, "index": i}
         if target is not None:

@@ -15,6 +15,7 @@ import lightning as L
 import torch
 
 from tipseg.config import TrainConfig
+from tipseg.data.sampler import mix_seed
 from tipseg.engine.checkpoint import CHECKPOINT_FORMAT
 from tipseg.losses import VKGLLoss
 
@@ -41,6 +42,10 @@ class SegmentationModule(L.LightningModule):
 
     def forward(self, image: torch.Tensor, render: torch.Tensor | None = None):
         return self.net(image, render if self.uses_render else None)
+
+    def on_train_batch_start(self, batch: dict, batch_idx: int) -> None:
+        """The step's own random draws (dropout) come from a seed of (seed, step): a resumed run repeats them."""
+        torch.manual_seed(mix_seed(self.cfg.seed, self.trainer.global_step))
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         out = self(batch["image"], batch["render"])

@@ -2,13 +2,18 @@
 
 The run folder::
 
-    <out>/checkpoints/best.ckpt   highest validation tip Dice (training procedures' last frames)
-    <out>/checkpoints/last.ckpt   end of the latest epoch (``--resume`` continues from it)
+    <out>/checkpoints/best.ckpt   highest validation tip Dice (training procedures' last frames; with no
+                                  validation frames, the latest epoch)
+    <out>/checkpoints/last.ckpt   end of the latest epoch, written every epoch (``--resume`` continues from it)
     <out>/logs/csv/metrics.csv    Lightning's CSV log; <out>/logs/tb/ TensorBoard events
     <out>/curves.csv              per epoch: train loss, its terms, validation tip Dice, learning rate
     <out>/train.json              config, preset, procedures, seed, wall time, provenance
 
-Seeded (``lightning.seed_everything``) and deterministic on CPU (``torch.use_deterministic_algorithms``),
+Seeded (``lightning.seed_everything``) and deterministic on CPU (``torch.use_deterministic_algorithms``);
+every epoch's order and augmentations and every step's dropout are drawn from seeds of (seed, epoch) and
+(seed, step), and both checkpoints are written whole at the end of every epoch
+(:mod:`tipseg.engine.run_checkpoints`), so a run killed at any point and resumed ends with the same weights
+as one that was never interrupted (on CPU; tests/test_resume.py). A finished run is not trained again.
 bf16 autocast on CUDA, and multi-GPU / multi-node through Lightning's DDP (``devices``, ``num_nodes``,
 ``strategy``; docs/training.md says how to launch on a cluster).
 """
@@ -22,6 +27,7 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
+from tipseg.atomic import atomic_open, write_json_atomic
 from tipseg.config import TrainConfig
 from tipseg.errors import TipsegError
 
@@ -33,6 +39,15 @@ class TrainResult(NamedTuple):
     seconds: float
     epochs: int
     best_val_tip_dice: float | None
+    best_epoch: int | None = None  #: the 0-based epoch whose end best.ckpt holds
+    last_epoch: int | None = None  #: the 0-based epoch whose end last.ckpt holds
+
+    def checkpoint_line(self) -> str:
+        """Which epoch each checkpoint holds, in words (the last line of ``tipseg train``)."""
+        def ep(e):
+            return "no epoch" if e is None else f"epoch {e + 1}"
+        score = "" if self.best_val_tip_dice is None else f", validation tip Dice {self.best_val_tip_dice}"
+        return f"best.ckpt holds {ep(self.best_epoch)}{score}; last.ckpt holds {ep(self.last_epoch)} of {self.epochs}"
 
 
 def _precision(accelerator: str) -> str:
@@ -60,12 +75,17 @@ def check_resumable(last: Path, cfg: TrainConfig) -> None:
                           "choose another --out", last)
 
 
-def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress=None):
-    """(train loader, validation loader or None) over letterboxed frames with cached renders."""
+def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress=None, start_epoch: int = 0):
+    """(train loader, validation loader or None) over letterboxed frames with cached renders.
+
+    The training order is :class:`tipseg.data.sampler.EpochSampler`'s, starting at ``start_epoch``
+    (Lightning sets later epochs); workers are not persistent, so each epoch's workers start from seeds
+    of that epoch and a resumed run draws what the uninterrupted one drew."""
     from torch.utils.data import DataLoader
 
     from tipseg.data.augment import JointAugment
     from tipseg.data.render_cache import RenderCache
+    from tipseg.data.sampler import EpochSampler
     from tipseg.data.splits import train_val_split
     from tipseg.data.torch_dataset import FrameSet
     from tipseg.models import uses_kinematics
@@ -78,8 +98,9 @@ def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress
     hw = cfg.model.input_hw
     bs = cfg.model.batch_size
     train_set = FrameSet(dataset, train_refs, hw, renders, JointAugment(cfg.augment))
-    kw = {"num_workers": cfg.num_workers, "persistent_workers": cfg.num_workers > 0}
-    train_loader = DataLoader(train_set, batch_size=bs, shuffle=True, drop_last=len(train_set) > bs, **kw)
+    kw = {"num_workers": cfg.num_workers}
+    sampler = EpochSampler(len(train_set), cfg.seed, start_epoch)
+    train_loader = DataLoader(train_set, batch_size=bs, sampler=sampler, drop_last=len(train_set) > bs, **kw)
     val_loader = None
     if val_refs:
         val_loader = DataLoader(FrameSet(dataset, val_refs, hw, renders), batch_size=bs, shuffle=False, **kw)
@@ -111,7 +132,7 @@ def write_curves(metrics_csv: Path, out: Path) -> Path | None:
                     if row.get(k) not in (None, ""):
                         e[k] = float(row[k])
     path = out / "curves.csv"
-    with path.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["epoch", *[k.replace("/", "_") for k in keys]])
         for e in sorted(epochs):
@@ -124,12 +145,12 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
           cache_dir=None, progress: bool | None = None, limit_train_batches: float | None = None) -> TrainResult:
     """Train ``cfg`` on ``procedures`` of ``dataset`` (a path or a read :class:`tipseg.data.Dataset`)."""
     import lightning as L
-    from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures
     from tipseg.engine.module import SegmentationModule
+    from tipseg.engine.run_checkpoints import RunCheckpoints, saved_epoch
     from tipseg.provenance import provenance
 
     ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
@@ -140,8 +161,13 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
     check_run_folder(out, resume)
     last = out / "checkpoints" / "last.ckpt"
     ckpt_path = None
+    start_epoch = 0
     if resume and last.exists():
         check_resumable(last, cfg)
+        done = saved_epoch(last)
+        if done is not None and done + 1 >= cfg.model.epochs:
+            return finished_result(out, cfg)
+        start_epoch = 0 if done is None else done + 1
         ckpt_path = str(last)
         _keep_csv_log(out / "logs" / "csv")
     from tipseg.models import uses_kinematics
@@ -157,11 +183,9 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
     progress = sys.stderr.isatty() if progress is None else progress
 
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    train_loader, val_loader = make_loaders(ds, procedures, cfg, cache_dir, progress)
+    train_loader, val_loader = make_loaders(ds, procedures, cfg, cache_dir, progress, start_epoch)
     module = SegmentationModule(cfg.model_dump(mode="json"), preset)
-    monitor = "val/tip_dice" if val_loader is not None else None
-    checkpoint = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor=monitor, mode="max",
-                                 save_last=True, save_top_k=1, enable_version_counter=False)
+    checkpoint = RunCheckpoints(out / "checkpoints", "val/tip_dice" if val_loader is not None else None)
     precision = _precision(accelerator)
     trainer = L.Trainer(
         max_epochs=cfg.model.epochs, accelerator=accelerator, devices=devices, num_nodes=num_nodes,
@@ -174,8 +198,8 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
     t0 = time.perf_counter()
     trainer.fit(module, train_loader, val_loader, ckpt_path=ckpt_path)
     seconds = time.perf_counter() - t0
-    best = Path(checkpoint.best_model_path) if checkpoint.best_model_path else last
-    score = checkpoint.best_model_score
+    best = checkpoint.best if checkpoint.best.is_file() else last
+    score = checkpoint.best_score
     best_val = None if score is None else round(float(score), 4)
     if trainer.is_global_zero:
         write_curves(out / "logs" / "csv" / "metrics.csv", out)
@@ -184,7 +208,26 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
             "dataset": str(ds.root), "train_frames": len(train_loader.dataset),
             "val_frames": 0 if val_loader is None else len(val_loader.dataset), "epochs": trainer.current_epoch,
             "seconds": round(seconds, 1), "best_val_tip_dice": best_val, "precision": precision,
+            "best_epoch": checkpoint.best_epoch, "last_epoch": checkpoint.last_epoch, "started_at_epoch": start_epoch,
             "devices": trainer.world_size, "provenance": provenance(cfg.model_dump(mode="json"), cfg.seed),
         }
-        (out / "train.json").write_text(json.dumps(record, indent=2) + "\n")
-    return TrainResult(out, best, last, seconds, trainer.current_epoch, best_val)
+        write_json_atomic(out / "train.json", record)
+    return TrainResult(out, best, last, seconds, trainer.current_epoch, best_val, checkpoint.best_epoch,
+                       checkpoint.last_epoch)
+
+
+def finished_result(out: Path, cfg: TrainConfig) -> TrainResult:
+    """The result of a run whose last.ckpt already holds its final epoch: nothing is trained again."""
+    from tipseg.engine.run_checkpoints import saved_epoch
+
+    ckpts = out / "checkpoints"
+    best, last = ckpts / "best.ckpt", ckpts / "last.ckpt"
+    record = {}
+    if (out / "train.json").is_file():
+        try:
+            record = json.loads((out / "train.json").read_text())
+        except (OSError, ValueError):
+            record = {}
+    best_epoch = saved_epoch(best) if best.is_file() else None
+    return TrainResult(out, best if best.is_file() else last, last, 0.0, cfg.model.epochs,
+                       record.get("best_val_tip_dice"), best_epoch, saved_epoch(last))
