@@ -164,6 +164,8 @@ def convert(ambf: Path, out: Path, adf: str = ADF, rev: str = "HEAD") -> Path:
     # AMBF's zero pose: the shaft runs from the roll link towards the jaws; the pitch axis is the roll ->
     # pitch joint's axis, through the pitch link's origin; the yaw (jaw hinge) axis goes through the jaws'.
     shaft = _body_pose(src, pitch, scale)[:3, 3] - _body_pose(src, roll, scale)[:3, 3]
+    if np.linalg.norm(shaft) < 1e-9:
+        raise SystemExit(f"{adf}: BODY {roll} and BODY {pitch} share their origin: the shaft direction is unknown")
     shaft /= np.linalg.norm(shaft)
     pitch_axis = _joint_axis(src, pitch)
     pitch_axis -= shaft * (pitch_axis @ shaft)
