@@ -184,3 +184,15 @@ def test_jaws_turned_in_their_own_frame_are_flagged_by_the_axis_check(tmp_path):
         o3d.io.write_triangle_mesh(str(folder / name), mesh.transform(_matrix([0, 0, 0], [np.pi / 2, 0, 0])))
     with pytest.raises(TipsegError, match=r"tip reaches 10\.\d mm sideways but \d\.\d mm along its axis \(along tip z\)"):
         load_cad_instrument(folder)
+
+
+@pytest.mark.parametrize("text", ["name: !!python/object/apply:os.system ['touch PWNED']\n", "\x00\xff binary",
+                                  "name: x\nunits: mm\nparts: {base: b.stl}\n"])
+def test_a_bad_instrument_yaml_is_one_line_and_runs_nothing(tmp_path, monkeypatch, text):
+    monkeypatch.chdir(tmp_path)
+    folder = tmp_path / "cad"
+    folder.mkdir()
+    (folder / "instrument.yaml").write_bytes(text.encode("latin-1"))
+    with pytest.raises(TipsegError, match="instrument.yaml") as err:
+        load_cad_instrument(folder)
+    assert "\n" not in str(err.value) and not (tmp_path / "PWNED").exists()
