@@ -113,8 +113,12 @@ def test_predict_writes_labels_overlays_and_json_lines_and_resumes(ckpt, tiny_da
     assert (out / "overlay.mp4").stat().st_size > 1000
     # an interrupted run: the last frame's files are gone; only it is redone
     (out / "labels" / f"{lines[-1]['frame']}.png").unlink()
-    code, stdout, _ = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out)
+    code, stdout, _ = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out,
+                                  "--format", "endovis", "--match", "interpolate")
     assert code == 0 and "wrote 1 frames" in stdout and "(2 already there)" in stdout
+    # a rerun with other settings would mix two kinds of label maps in one folder: refused (issue 17)
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out)
+    assert code == 2 and "was made by another run (format 'endovis' -> 'ours', match 'interpolate' -> 'nearest')" in err
     code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out, "--match", "cubic")
     assert code == 2 and "unknown --match" in err
 
@@ -292,3 +296,76 @@ def csv_rows(path):
 
     with open(path) as fh:
         yield from csv.DictReader(fh)
+
+
+# ---------------------------------------------------------------------------------------------------
+# issue 17: a predict folder knows its checkpoint; an interrupted run resumes
+# ---------------------------------------------------------------------------------------------------
+def _other_checkpoint(path, to):
+    """The same network with one weight changed: another checkpoint file."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    name = next(k for k, v in ck["state_dict"].items() if v.is_floating_point())
+    ck["state_dict"][name] = ck["state_dict"][name] + 0.01
+    torch.save(ck, to)
+    return to
+
+
+def test_predict_into_a_folder_of_another_checkpoint_is_refused_unless_overwrite(ckpt, tiny_dataset, tmp_path,
+                                                                                  tipseg_main):
+    path, procs = ckpt
+    out = tmp_path / "pred"
+    args = (tiny_dataset, "-p", procs[1], "--out", out)
+    code, _, err = tipseg_main("predict", path, *args)
+    assert code == 0, err
+    record = json.loads((out / "predict.json").read_text())
+    assert record["checkpoint"] == str(path.resolve()) and len(record["checkpoint_sha256"]) == 64
+    before = {p.name: p.read_bytes() for p in (out / "labels").iterdir()}
+    other = _other_checkpoint(path, tmp_path / "other.ckpt")
+    code, _, err = tipseg_main("predict", other, *args)
+    assert code == 2 and f"{out}: was made by another run (checkpoint {path.resolve()}" in err
+    assert "pass --overwrite" in err and "Traceback" not in err
+    assert {p.name: p.read_bytes() for p in (out / "labels").iterdir()} == before  # untouched
+    (out / "notes.txt").write_text("the user's own file")
+    code, stdout, err = tipseg_main("predict", other, *args, "--overwrite")
+    assert code == 0 and "wrote 3 frames" in stdout and "(0 already there)" in stdout, err
+    assert json.loads((out / "predict.json").read_text())["checkpoint"] == str(other.resolve())
+    assert len((out / "predictions.jsonl").read_text().splitlines()) == 3 and (out / "notes.txt").is_file()
+    code, stdout, _ = tipseg_main("predict", other, *args)  # the same checkpoint again: resumes
+    assert code == 0 and "wrote 0 frames" in stdout and "(3 already there)" in stdout
+    # predictions of an older tipseg (no predict.json): their checkpoint is unknown, refused
+    (out / "predict.json").unlink()
+    code, _, err = tipseg_main("predict", other, *args)
+    assert code == 2 and "without a readable predict.json" in err
+
+
+def test_predict_killed_midway_resumes_and_drops_a_torn_last_line(ckpt, tiny_dataset, tmp_path, tipseg_main,
+                                                                 monkeypatch):
+    from tipseg.inference.predict import open_source, predict_source
+
+    path, procs = ckpt
+    out = tmp_path / "pred"
+    calls = []
+    real = Segmenter.predict
+
+    def killed_on_the_second_frame(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+    monkeypatch.setattr(Segmenter, "predict", killed_on_the_second_frame)
+    with pytest.raises(KeyboardInterrupt):
+        predict_source(path, open_source(tiny_dataset, procs[1]), out, progress=False)
+    monkeypatch.undo()
+    jsonl = out / "predictions.jsonl"
+    assert len(jsonl.read_text().splitlines()) == 1 and len(list((out / "labels").glob("*.png"))) == 1
+    with jsonl.open("a") as f:
+        f.write('{"frame": "000002", "timestamp_s": 0.1, "ar')  # a kill mid-line
+    first = (out / "labels").iterdir().__next__()
+    first_bytes = first.read_bytes()
+    code, stdout, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out)
+    assert code == 0, err
+    assert "wrote 2 frames" in stdout and "(1 already there)" in stdout
+    assert "dropped a torn last line" in err
+    lines = [json.loads(x) for x in jsonl.read_text().splitlines()]  # every line whole again
+    assert len(lines) == 3 and len({r["frame"] for r in lines}) == 3
+    assert first.read_bytes() == first_bytes and not list(out.rglob(".*tmp*"))

@@ -225,3 +225,28 @@ def test_qualitative_grid_writes_a_png(tmp_path):
         qualitative_grid([[image]], tmp_path / "bad.png", ["a", "b"], ["r"])
     with pytest.raises(ValueError, match="uint8"):
         qualitative_grid([[image.astype(np.float32)]], tmp_path / "bad.png", ["a"], ["r"])
+
+
+def test_two_writers_of_one_report_never_collide(tmp_path):
+    """Two `cv` processes writing the same tables (issue 17): the fixed temporary names made one writer's
+    rename find the other's temporary file gone (FileNotFoundError); each file is now some writer's whole file."""
+    import threading
+
+    rows, info = _toy()
+    errors: list[BaseException] = []
+
+    def writer():
+        try:
+            for _ in range(6):
+                write_tables(rows, info, tmp_path / "report", MADE_BY, n_boot=50)
+                boxplot(rows, tmp_path / "report" / "box.png", made_by=MADE_BY)
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+    threads = [threading.Thread(target=writer) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert sorted(p.name for p in (tmp_path / "report").iterdir() if p.name.startswith(".")) == []
+    assert json.loads((tmp_path / "report" / "table1.json").read_text())["rows"]

@@ -17,6 +17,12 @@ ALL = ("vkgl", "unet", "deeplabv3", "swin", "colleoni")
 VARIANTS = ("vis", "vis+gcn", "vis+kin", "vis+kin+gcn")
 
 
+@pytest.fixture(autouse=True)
+def _dirty_tree_allowed(monkeypatch):
+    """`tipseg cv` refuses a dirty git tree unless told; these tests run on developers' dirty trees too."""
+    monkeypatch.setenv("TIPSEG_ALLOW_DIRTY", "1")
+
+
 def _procs(root: Path) -> list[str]:
     import yaml
 
@@ -178,3 +184,112 @@ def test_cv_closes_the_loop_for_kinematics_methods_and_pairs_each_image(tiny_dat
     code, _, err = tipseg_main(*args)
     assert code == 0, err
     assert rows.stat().st_mtime_ns == before  # not recomputed
+
+
+# ---------------------------------------------------------------------------------------------------
+# issue 17: fold locks, interrupted folds, dirty trees
+# ---------------------------------------------------------------------------------------------------
+def _quiet(_msg):
+    pass
+
+
+def test_cv_respects_a_fold_held_on_another_host_and_exits_2_naming_it(tiny_dataset, tmp_path, tipseg_main):
+    from tipseg.engine.lock import this_process
+
+    out = tmp_path / "cv"
+    a, b = _procs(tiny_dataset)
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", a, "--methods", "unet", *FAST)
+    assert code == 0, err
+    run = next((out / "runs").glob("unet-*"))
+    (run / b).mkdir()
+    (run / b / ".lock").write_text(json.dumps(this_process() | {"hostname": "node17.cluster.example", "pid": 4242}))
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--methods", "unet", *FAST)
+    assert code == 2 and "Traceback" not in err
+    assert "1 fold(s) held by a process of another host are not finished" in err and f"{run.name}/{b}" in err
+    assert "node17.cluster.example" in err and (out / "table1.md").is_file()  # tables of the finished folds
+    assert not (run / b / "metrics.json").exists() and (run / b / ".lock").is_file()  # never taken over
+
+
+def test_cv_waits_for_a_live_holder_on_this_host_and_takes_the_fold_over_when_it_dies(tiny_dataset, tmp_path,
+                                                                                       monkeypatch):
+    from tipseg.config import train_config
+    from tipseg.engine import cross_validation as cv
+    from tipseg.engine.lock import process_start_time, this_process
+
+    base = train_config("tiny", epochs=1)
+    fold = _procs(tiny_dataset)[1]
+    # the run id: from a report-only call, which trains nothing
+    cv.cross_validate(tiny_dataset, ["unet"], tmp_path / "cv", base, "tiny", folds=[fold], report_only=True,
+                      log=_quiet)
+    fdir = next((tmp_path / "cv" / "runs").glob("unet-*")) / fold
+    holder = subprocess.Popen(["sleep", "2"])
+    start, source = process_start_time(holder.pid)
+    fdir.mkdir(parents=True)
+    (fdir / ".lock").write_text(json.dumps(this_process() | {"pid": holder.pid, "start_time": start,
+                                                              "start_time_source": source}))
+    monkeypatch.setattr(cv, "WAIT_POLL_S", 0.2)
+    said: list[str] = []
+    try:
+        res = cv.cross_validate(tiny_dataset, ["unet"], tmp_path / "cv", base, "tiny", folds=[fold],
+                                log=said.append, limit_train_batches=1)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert any("waiting for pid" in m for m in said) and any("taking over a stale lock" in m for m in said)
+    assert res["folds_run"] == 1 and (fdir / "metrics.json").is_file() and not (fdir / ".lock").exists()
+
+
+def test_a_fold_killed_before_its_marker_is_redone_and_a_finished_one_is_not(tiny_dataset, tmp_path, monkeypatch):
+    """metrics.json is written last and whole: a fold killed after its per-image CSVs (or leaving a torn
+    temporary metrics file and the lock of its dead process) is redone; a finished fold never is."""
+    from tipseg.config import train_config
+    from tipseg.engine import cross_validation as cv
+    from tipseg.engine import evaluate
+
+    base = train_config("tiny", epochs=1)
+    a, b = _procs(tiny_dataset)
+    out = tmp_path / "cv"
+    cv.cross_validate(tiny_dataset, ["unet"], out, base, "tiny", folds=[a], log=_quiet, limit_train_batches=1)
+    done = next((out / "runs").glob("unet-*")) / a
+    finished = (done / "metrics.json").read_bytes()
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(evaluate, "measure_fps", killed)
+    with pytest.raises(KeyboardInterrupt):
+        cv.cross_validate(tiny_dataset, ["unet"], out, base, "tiny", log=_quiet, limit_train_batches=1)
+    fdir = done.parent / b
+    assert (fdir / "per_image_tt-bn.csv").is_file() and not (fdir / "metrics.json").exists()
+    assert not (fdir / ".lock").exists()  # released on the way out
+    (fdir / ".metrics.json.tmp-1-deadbeef").write_text('{"label": "un')  # what a SIGKILL mid-write leaves
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (fdir / ".lock").write_text(json.dumps({"pid": dead.pid, "hostname": __import__("socket").gethostname()}))
+    monkeypatch.undo()
+    monkeypatch.setenv("TIPSEG_ALLOW_DIRTY", "1")
+    said: list[str] = []
+    res = cv.cross_validate(tiny_dataset, ["unet"], out, base, "tiny", log=said.append, limit_train_batches=1)
+    assert res["folds_run"] == 1 and res["folds_skipped"] == 1
+    assert (done / "metrics.json").read_bytes() == finished and (fdir / "metrics.json").is_file()
+    assert any("taking over a stale lock" in m and "is gone" in m for m in said)
+
+
+def test_cv_refuses_a_dirty_tree_unless_allowed_and_records_the_diff(tiny_dataset, tmp_path, tipseg_main,
+                                                                   monkeypatch):
+    import tipseg.provenance as prov
+
+    diff = b"diff --git a/src/x.py b/src/x.py\n+changed\n"
+    monkeypatch.setattr(prov, "_git_state_cached", lambda path: ("a" * 40, ("M\tsrc/x.py",), (), diff))
+    monkeypatch.delenv("TIPSEG_ALLOW_DIRTY")
+    out = tmp_path / "cv"
+    fold = _procs(tiny_dataset)[0]
+    args = ("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", "unet", *FAST)
+    code, _, err = tipseg_main(*args)
+    assert code == 2 and "error: tipseg cv: the git work tree has uncommitted changes (src/x.py)" in err
+    assert "--allow-dirty" in err and not list(out.glob("runs/*/*/checkpoints"))
+    code, _, err = tipseg_main(*args, "--allow-dirty")
+    assert code == 0, err
+    mj = next(out.glob("runs/unet-*/*/metrics.json"))
+    git = json.loads(mj.read_text())["provenance"]["git"]
+    assert git["dirty"] and git["changed"] == ["M\tsrc/x.py"] and git["diff_bytes"] == len(diff)
+    assert (mj.parent / git["diff_file"]).read_bytes() == diff

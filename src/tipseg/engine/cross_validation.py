@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from tipseg.atomic import write_json_atomic, write_text_atomic
 from tipseg.config import TrainConfig, load_config
 from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset
 from tipseg.errors import TipsegError
@@ -117,42 +118,31 @@ class Run:
                 "config": self.cfg.model_dump(mode="json")}
 
 
-def _claim(fdir: Path) -> bool:
-    """Take the fold for this process (``fdir/.lock`` holding our pid); False if a live process holds it.
+#: seconds between looks at a fold another process of this host is training (tests make it short)
+WAIT_POLL_S = 10.0
+
+
+def _claim(fdir: Path, log=print):
+    """Take the fold for this process (``fdir/.lock``, see :mod:`tipseg.engine.lock`): None when taken, else
+    the :class:`~tipseg.engine.lock.Holder` that keeps it (a live process of this host, or one of another host).
 
     Lets several ``tipseg cv`` processes (cluster jobs, or two on one machine) share one ``--out``: each
-    fold is trained by one of them; a lock left by a process that died is taken over."""
-    import os
+    fold is trained by one of them; a lock left by a process that died (or whose pid now names another
+    process) is taken over with a message; a lock of another host is respected."""
+    from tipseg.engine.lock import acquire
 
     fdir.mkdir(parents=True, exist_ok=True)
-    lock = fdir / ".lock"
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                pid = int(lock.read_text().strip() or 0)
-                os.kill(pid, 0)
-                return pid == os.getpid()
-            except (ValueError, ProcessLookupError, FileNotFoundError):
-                lock.unlink(missing_ok=True)  # stale: its process is gone
-                continue
-            except PermissionError:
-                return False
-        with os.fdopen(fd, "w") as f:
-            f.write(str(os.getpid()))
-        return True
-    return False
+    return acquire(fdir / ".lock", log)
 
 
 def _release(fdir: Path) -> None:
-    (fdir / ".lock").unlink(missing_ok=True)
+    from tipseg.engine.lock import release
+
+    release(fdir / ".lock")
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
+    write_json_atomic(path, obj)
 
 
 def run_fold(run: Run, ds: Dataset, fold, folder: Path, cache_dir=None, progress=None, log=print,
@@ -184,9 +174,9 @@ def run_fold(run: Run, ds: Dataset, fold, folder: Path, cache_dir=None, progress
         "params_m": round(count_parameters(net) / 1e6, 3), "fps": fps, "input_hw": list(run.cfg.model.input_hw),
         "train_seconds": round(res.seconds, 1), "epochs": res.epochs, "best_val_tip_dice": res.best_val_tip_dice,
         "checkpoint": res.best.name, "wall_seconds": round(time.perf_counter() - t0, 1),
-        "provenance": provenance(run.cfg.model_dump(mode="json"), run.cfg.seed) | {"preset": run.preset},
+        "provenance": provenance(run.cfg.model_dump(mode="json"), run.cfg.seed, diff_dir=folder) | {"preset": run.preset},
     }
-    _write_json(folder / "metrics.json", metrics)
+    _write_json(folder / "metrics.json", metrics)  # last, whole: its presence means "fold done"
     if res.last.is_file() and res.last != res.best:
         res.last.unlink()  # only needed to resume; best.ckpt stays for evaluation and robustness
     return metrics
@@ -374,19 +364,26 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], 
         return []
     _write_json(out / "robustness.json", {"made_by": made_by, "scales": {str(k): v for k, v in scales.items()},
                                           "points": final})
-    (out / "robustness.md").write_text(robustness_table(final, flat, made_by))
+    write_text_atomic(out / "robustness.md", robustness_table(final, flat, made_by))
     return [out / "robustness.json", out / "robustness.md", robustness_plot(final, out / "robustness.png", flat, made_by)]
 
 
 def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: str, seeds=(0,),
                    folds: list[str] | None = None, cache_dir=None, progress: bool | None = None,
                    log=None, limit_train_batches=None, robustness: dict[float, str] | None = None,
-                   report_only: bool = False, correction=None) -> dict:
+                   report_only: bool = False, correction=None, allow_dirty: bool = True) -> dict:
     """Run every (method, seed, fold) not finished yet, then write the tables and figures.
 
     ``report_only``: train nothing; write the tables and figures of the folds already finished.
     ``correction`` (a CorrectionConfig): also score the kinematics methods' fold models with the loop
-    closed (:func:`tipseg.engine.closed_loop.cv_closed_loop`: closed_loop.md / .json)."""
+    closed (:func:`tipseg.engine.closed_loop.cv_closed_loop`: closed_loop.md / .json).
+    ``allow_dirty=False`` (``tipseg cv`` without ``--allow-dirty``): refuse to train from a git work tree
+    with uncommitted changes (:func:`tipseg.provenance.require_clean_tree`); either way the diff is
+    recorded beside each fold's metrics.json.
+
+    Folds another process holds (its ``.lock``) are skipped at first; then a live process of this host is
+    waited for (its fold is taken over if it dies), while a fold held on another host is respected and
+    ends the call with a TipsegError after the tables of the finished folds are written."""
     from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures, lopo_folds
 
@@ -413,6 +410,28 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     key = comparison_key(base, preset, fingerprint)
     made_by = "tipseg " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "tipseg.engine.cross_validation"
     done, ran, busy, missing = 0, 0, 0, 0
+    checked_tree = False
+    pending: list[tuple[Run, object, object]] = []  # folds another process held when we came to them
+
+    def train_fold(run: Run, fold) -> None:
+        nonlocal ran, checked_tree
+        fdir = out / "runs" / run.run_id / fold.test
+        if not checked_tree:  # before the first fold trains (bad input is refused first, even from a dirty tree)
+            from tipseg.provenance import require_clean_tree
+
+            require_clean_tree("tipseg cv", allow_dirty)
+            checked_tree = True
+        log(f"[cv] {run.cfg.label} seed {run.cfg.seed}: train on {len(fold.train)} procedures, test {fold.test}")
+        try:
+            m = run_fold(run, ds, fold, fdir, cache_dir, progress, log, limit_train_batches)
+        finally:
+            _release(fdir)
+        ran += 1
+        s = m["modes"][run.cfg.test_time]
+        log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: tip Dice {100 * s['tip_dice']:.1f} "
+            f"IoU {100 * s['tip_iou']:.1f} ({m['wall_seconds']:.0f} s)")
+        write_report(out, ds, key, base, made_by, cache_dir)
+
     for run in runs:
         folder = out / "runs" / run.run_id
         folder.mkdir(parents=True, exist_ok=True)
@@ -425,20 +444,44 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
             if report_only:
                 missing += 1
                 continue
-            if not _claim(fdir):
-                log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: another process is running it, skipped")
-                busy += 1
+            holder = _claim(fdir, log)
+            if holder is not None:
+                log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: {holder.describe()} is running it "
+                    f"({holder.why}); skipped for now")
+                pending.append((run, fold, holder))
                 continue
-            log(f"[cv] {run.cfg.label} seed {run.cfg.seed}: train on {len(fold.train)} procedures, test {fold.test}")
-            try:
-                m = run_fold(run, ds, fold, fdir, cache_dir, progress, log, limit_train_batches)
-            finally:
+            if (fdir / "metrics.json").is_file():  # finished by another process between our two looks
                 _release(fdir)
-            ran += 1
-            s = m["modes"][run.cfg.test_time]
-            log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: tip Dice {100 * s['tip_dice']:.1f} "
-                f"IoU {100 * s['tip_iou']:.1f} ({m['wall_seconds']:.0f} s)")
-            write_report(out, ds, key, base, made_by, cache_dir)
+                done += 1
+                continue
+            train_fold(run, fold)
+    # folds held by live processes of this host: wait for them (take over if they die); another host's: respected
+    elsewhere: list[str] = []
+    for run, fold, _ in pending:
+        fdir = out / "runs" / run.run_id / fold.test
+        said = False
+        while True:
+            if (fdir / "metrics.json").is_file():
+                busy += 1
+                break
+            holder = _claim(fdir, log)
+            if holder is None:  # released or stale: ours now
+                if (fdir / "metrics.json").is_file():
+                    _release(fdir)
+                    busy += 1
+                else:
+                    train_fold(run, fold)
+                break
+            if holder.state == "remote":
+                log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: left to {holder.describe()} "
+                    "(another host); not finished yet")
+                elsewhere.append(f"{run.run_id}/{fold.test} ({holder.describe()})")
+                break
+            if not said:
+                log(f"[cv] {run.cfg.label} seed {run.cfg.seed} {fold.test}: waiting for {holder.describe()} "
+                    "to finish it")
+                said = True
+            time.sleep(WAIT_POLL_S)
     paths = write_report(out, ds, key, base, made_by, cache_dir)
     if robustness:
         rows, _, _ = collect(out, key)
@@ -447,5 +490,10 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
         from tipseg.engine.closed_loop import cv_closed_loop
 
         paths += cv_closed_loop(out, ds, runs, all_folds, correction, made_by, cache_dir, log)
-    return {"out": str(out), "folds_skipped": done, "folds_run": ran, "folds_busy": busy, "folds_missing": missing, "files": [str(p) for p in paths],
-            "comparison_key": key}
+    if elsewhere:
+        raise TipsegError(f"{len(elsewhere)} fold(s) held by a process of another host are not finished, so the "
+                          f"tables cover only the finished folds: {'; '.join(elsewhere)}. Rerun when that job ends "
+                          "(a lock of another host is never taken over: remove its .lock file if the job is dead)",
+                          out)
+    return {"out": str(out), "folds_skipped": done, "folds_run": ran, "folds_busy": busy, "folds_missing": missing,
+            "files": [str(p) for p in paths], "comparison_key": key}

@@ -6,20 +6,28 @@
 ``<out>/predictions.jsonl``       one JSON object per frame: frame, timestamp, per arm tip pixel count,
                                   centroid and bounding box, latency split (render, network, other)
 
-Resumable: a frame whose label PNG and JSON line are both written is skipped; files are written to a
-temporary name and renamed, and each JSON line is flushed when its frame is done, so an interrupted run
-leaves whole files only.
+``<out>/predict.json``            what made the folder: the checkpoint (path and sha256), ONNX file,
+                                  format, matching, precision, correction config, source name
+
+Resumable: a rerun with the same checkpoint and settings skips every frame whose label PNG and JSON
+line are both written; files are written to a temporary name and renamed, each JSON line is flushed when
+its frame is done, and a last line torn by a kill is dropped (with a warning) before the rerun appends,
+so an interrupted run leaves whole files only. A rerun with another checkpoint or other settings is
+refused unless ``overwrite`` (then the folder's predict outputs are removed first).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from tipseg.atomic import read_jsonl, repair_jsonl, temporary_name, write_json_atomic, write_png_atomic
 from tipseg.errors import TipsegError
 from tipseg.progress import track
 
@@ -28,11 +36,74 @@ ENDOVIS_VALUES = np.array([0, 10, 20, 30], np.uint8)
 UNASSIGNED_MIN_SHARE = 0.0005
 
 
+#: what a rerun must share with the run that made the folder to resume it (predict.json)
+RECORD = "predict.json"
+_SAME = ("checkpoint_sha256", "onnx_sha256", "format", "match", "tolerance_s", "precision", "correction", "source")
+#: the files and folders predict writes (removed by ``overwrite``; nothing else in ``out`` is touched)
+OUTPUTS = ("labels", "overlays", "overlay.mp4", "predictions.jsonl", "corrected_kinematics.csv", "hand_eye.csv",
+           "hand_eye.png", RECORD)
+
+
 def _atomic_png(path: Path, img: np.ndarray, ext: str = ".png") -> None:
-    tmp = path.with_name(f".{path.stem}.tmp{ext}")
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
+    write_png_atomic(path, img)  # encoded by the path's suffix; a failed encode or write raises TipsegError
+
+
+def _sha256(path) -> str | None:
+    if path is None:
+        return None
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise TipsegError(f"cannot read ({e.strerror or e})", path) from e
+    return h.hexdigest()
+
+
+def run_record(checkpoint, src, fmt: str, match: str, tolerance_s: float, precision, onnx, correction) -> dict:
+    """predict.json: what made a predict folder; a rerun resumes only when the fields of ``_SAME`` agree."""
+    return {"checkpoint": str(Path(checkpoint).resolve()), "checkpoint_sha256": _sha256(checkpoint),
+            "onnx": None if onnx is None else str(Path(onnx).resolve()), "onnx_sha256": _sha256(onnx),
+            "format": fmt, "match": match, "tolerance_s": tolerance_s, "precision": precision or "fp32",
+            "correction": None if correction is None else correction.model_dump(mode="json"), "source": src.name}
+
+
+def _has_outputs(out: Path) -> bool:
+    return (out / "predictions.jsonl").is_file() or any((out / "labels").glob("*.png"))
+
+
+def prepare_folder(out: Path, record: dict, overwrite: bool, warn=None) -> None:
+    """Make ``out`` ready for ``record``'s run: resume a run of the same checkpoint and settings, refuse
+    another's (unless ``overwrite``: its outputs are removed), and repair a torn last JSON line."""
+    old = None
+    rec_path = out / RECORD
+    if rec_path.is_file():
+        try:
+            old = json.loads(rec_path.read_text())
+        except (OSError, ValueError):
+            old = {}
+    if not overwrite and (old is not None or _has_outputs(out)):
+        if not isinstance(old, dict) or not old:
+            raise TipsegError(f"holds predictions without a readable {RECORD} (an older tipseg or another tool), "
+                              "so the checkpoint that made them is unknown; pass --overwrite to redo them", out)
+        differ = [k for k in _SAME if old.get(k) != record.get(k)]
+        if differ:
+            what = ", ".join(f"{k} {old.get(k)!r} -> {record.get(k)!r}" if k != "checkpoint_sha256" else
+                             f"checkpoint {old.get('checkpoint')} (sha256 {str(old.get(k))[:12]}) -> "
+                             f"{record['checkpoint']} (sha256 {str(record[k])[:12]})" for k in differ)
+            raise TipsegError(f"was made by another run ({what}); pass --overwrite to replace its predictions, "
+                              "or choose another --out", out)
+    if overwrite:
+        for name in OUTPUTS:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    repair_jsonl(out / "predictions.jsonl", warn)
+    write_json_atomic(rec_path, record)
 
 
 def overlay(image: np.ndarray, labels: np.ndarray, render: np.ndarray | None) -> np.ndarray:
@@ -56,31 +127,29 @@ def write_video(frames: list[Path], timestamps: list[float], path: Path) -> Path
     fps = float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else 1.0
     first = cv2.imread(str(frames[0]))
     h, w = first.shape[:2]
-    tmp = path.with_name(f".{path.stem}.tmp.mp4")
+    tmp = path.with_name(temporary_name(path).name + ".mp4")  # unique; ffmpeg picks the container by the suffix
     writer = imageio_ffmpeg.write_frames(str(tmp), (w + w % 2, h + h % 2), fps=max(fps, 0.1), quality=7,
                                          macro_block_size=2, ffmpeg_log_level="error")
-    writer.send(None)
-    for f in frames:
-        img = cv2.imread(str(f))
-        if img is None or img.shape[:2] != (h, w):
-            continue
-        img = np.pad(img[..., ::-1], ((0, h % 2), (0, w % 2), (0, 0)))
-        writer.send(np.ascontiguousarray(img).tobytes())
-    writer.close()
-    os.replace(tmp, path)
+    try:
+        writer.send(None)
+        for f in frames:
+            img = cv2.imread(str(f))
+            if img is None or img.shape[:2] != (h, w):
+                continue
+            img = np.pad(img[..., ::-1], ((0, h % 2), (0, w % 2), (0, 0)))
+            writer.send(np.ascontiguousarray(img).tobytes())
+        writer.close()
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
-def _done_frames(jsonl: Path) -> set[str]:
+def _done_frames(jsonl: Path, warn=None) -> set[str]:
+    """Frames with a whole JSON line (a torn last line is ignored with a warning; other bad lines raise)."""
     if not jsonl.is_file():
         return set()
-    done = set()
-    for line in jsonl.read_text().splitlines():
-        try:
-            done.add(json.loads(line)["frame"])
-        except (ValueError, KeyError):
-            continue  # a line cut by an interruption: that frame is redone
-    return done
+    return {r["frame"] for r in read_jsonl(jsonl, warn) if isinstance(r, dict) and "frame" in r}
 
 
 def open_source(source, procedure: str | None = None, *, kinematics=None, camera=None, timestamps=None,
@@ -108,10 +177,12 @@ def open_source(source, procedure: str | None = None, *, kinematics=None, camera
 
 def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = 0.15,
                    device: str = "cpu", progress: bool | None = None, onnx=None, warn=None,
-                   precision: str | None = None, compile: bool = False, correction=None) -> dict:
+                   precision: str | None = None, compile: bool = False, correction=None,
+                   overwrite: bool = False) -> dict:
     """Segment every frame of ``src`` (see :func:`open_source`) into ``out``; resumable. ``correction`` (a
     CorrectionConfig) closes the loop; the corrected poses go to ``out/corrected_kinematics.csv`` and the
-    hand-eye estimate to ``out/hand_eye.csv`` / ``hand_eye.png`` (of the frames segmented in this run)."""
+    hand-eye estimate to ``out/hand_eye.csv`` / ``hand_eye.png`` (of the frames segmented in this run).
+    A folder made by another checkpoint or other settings (``predict.json``) is refused unless ``overwrite``."""
     from tipseg.inference.segmenter import Segmenter, tip_per_arm
 
     if fmt not in ("ours", "endovis"):
@@ -127,10 +198,12 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     if correction is not None:
         seg.correct_kinematics(correction)
     corrected: list = []
+    prepare_folder(out, run_record(checkpoint, src, fmt, match, tolerance_s, precision, onnx, correction),
+                   overwrite, warn)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     (out / "overlays").mkdir(exist_ok=True)
     jsonl = out / "predictions.jsonl"
-    done = _done_frames(jsonl)
+    done = _done_frames(jsonl, warn)
     written = skipped = 0
     problems: list[str] = []
     unassigned: list[str] = []  # frames with a predicted tip far from every arm in the kinematics
@@ -180,6 +253,7 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
             log.flush()
             written += 1
             kept.append((overlay_jpg, t))
+        os.fsync(log.fileno())
     if correction is not None and corrected:
         from tipseg.engine.closed_loop import CorrectionRun, kinematics_rows, write_correction_outputs
 
