@@ -405,8 +405,10 @@ def _save_json(obj: dict, path: str | None) -> None:
     if path:
         from pathlib import Path
 
+        from tipseg.atomic import write_json_atomic
+
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(obj, indent=2) + "\n")
+        write_json_atomic(path, obj)  # whole or not at all (temporary file + rename)
 
 
 def _interrupt_on_sigterm() -> None:
@@ -657,6 +659,8 @@ def cv_cmd(
     correct_kinematics: bool = typer.Option(False, "--correct-kinematics", help="Also score the kinematics methods' "
                                             "fold models with the loop closed: closed_loop.md (docs/correction.md)."),
     correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
+    allow_dirty: bool = typer.Option(False, "--allow-dirty", help="Train from a git work tree with uncommitted "
+                                     "changes (also TIPSEG_ALLOW_DIRTY=1); the diff is recorded beside the results."),
 ):
     """Leave-one-procedure-out cross-validation; resumable; writes Tables I-III, statistics and figures.
 
@@ -665,6 +669,7 @@ def cv_cmd(
     """
     from tipseg.engine.cross_validation import cross_validate
     from tipseg.errors import TipsegError
+    from tipseg.provenance import dirty_allowed
 
     if test_time not in ("none", "bn", "tent"):
         raise TipsegError(f"unknown --test-time {test_time!r}; choose none, bn or tent")
@@ -673,7 +678,8 @@ def cv_cmd(
     scales = _parse_scales(robustness or [])
     res = cross_validate(dataset, specs, out, base, preset_name if not config else config, seeds or [0], folds,
                          cache_dir, limit_train_batches=max_batches, robustness=scales, report_only=report_only,
-                         correction=_correction_config(correct_kinematics, correction_config))
+                         correction=_correction_config(correct_kinematics, correction_config),
+                         allow_dirty=dirty_allowed(allow_dirty))
     not_run = f", {res['folds_missing']} not run yet" if res["folds_missing"] else ""
     typer.echo(f"{res['folds_run']} fold(s) trained, {res['folds_skipped']} already done{not_run}; results in {out}")
     for f in res["files"]:
@@ -705,6 +711,8 @@ def predict_cmd(
                                             "kinematics from each prediction, re-render, segment again; writes "
                                             "corrected_kinematics.csv and hand_eye.csv/png (docs/correction.md)."),
     correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of another checkpoint or "
+                                   "other settings in --out (a rerun of the same one resumes)."),
 ):
     """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
@@ -722,7 +730,7 @@ def predict_cmd(
                       start=start, instruments=instruments, tolerance_s=tolerance)
     res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx, precision=precision,
                          compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True),
-                         correction=_correction_config(correct_kinematics, correction_config))
+                         correction=_correction_config(correct_kinematics, correction_config), overwrite=overwrite)
     n_problems = len(res["problems"])
     extra = f", {n_problems} frame(s) skipped with a warning" if n_problems else ""
     if res["unassigned_frames"]:
