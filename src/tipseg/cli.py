@@ -148,7 +148,7 @@ def import_dvrk_cmd(
     """
     from tipseg.data.importers import import_dvrk
 
-    res = import_dvrk(session, out, overwrite=overwrite)
+    res = import_dvrk(session, out, overwrite=overwrite, warn=lambda m: typer.echo(f"warning: {m}", err=True))
     for arm, r in res["ik_residual"].items():
         typer.echo(f"{arm}: inverse kinematics residual at most {r['mm_max']} mm, {r['deg_max']} degrees", err=True)
     typer.echo(f"wrote {out}: procedure {res['procedure']}, {res['frames']} frames, arms {', '.join(res['arms'])}, "
@@ -473,6 +473,8 @@ def show_cmd(
     frame: int = typer.Option(None, "--frame", min=0, help="Frame index to show (default: a frame with a large tip)."),
     width: int = typer.Option(480, "--width", min=64, help="Width of each cell in pixels."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing PNG at --out."),
+    instrument: str = typer.Option(None, "--instrument", help="Instead: draw this instrument type's parts, frames and "
+                                   "joint gaps (a dataset.yaml instruments key, or builtin:<model>)."),
 ):
     """Contact sheet: per procedure an image, its labels, and the mask rendered from its kinematics.
 
@@ -481,6 +483,12 @@ def show_cmd(
     \b
     Example: tipseg show data/synthetic --out sheet.png
     """
+    if instrument is not None:  # tipseg show DATASET --instrument TYPE --out parts.png
+        from tipseg.instruments.draw import draw_dataset_instrument
+
+        png, gaps = draw_dataset_instrument(dataset, instrument, out, overwrite=overwrite)
+        typer.echo("\n".join([f"wrote {png}", *gaps]))
+        return
     from tipseg.synth.contact_sheet import contact_sheet
 
     typer.echo(f"wrote {contact_sheet(dataset, out, frame, width, overwrite=overwrite)}")
