@@ -240,6 +240,7 @@ CASES = [
      "frames.csv:3 (frame 000001): no camera kinematics within 0.15 s of t=0.53 s"),
     ("kinematics-unknown-column", _bytes("kinematics.csv", lambda b: b.replace(b",jaw\n", b",gripper\n", 1)),
      "unknown column(s) gripper"),
+    ("kinematics-open-quote", _bytes("kinematics.csv", lambda b: b'"' + b), "kinematics.csv:1: missing column(s) timestamp_s"),
     ("kinematics-jaw-degrees", lambda r: _kin(r, _jaw_everywhere("30")), "have a jaw above pi: degrees?"),
     # camera.yaml
     ("camera-empty", lambda r: (_proc(r) / "camera.yaml").write_bytes(b""), "camera.yaml: empty file"),
@@ -267,6 +268,8 @@ CASES = [
         b"builtin:large_needle_driver", b"instruments/../../../etc")), "escapes the dataset's instruments/ folder"),
     ("dataset-missing-procedure", _bytes("/dataset.yaml", lambda b: b.replace(b"- cadaver_tme", b"- cadaver_x")),
      "procedures: folder 'cadaver_x' does not exist"),
+    ("dataset-parts-not-a-list", _bytes("/dataset.yaml", lambda b: b.replace(b"[base, wrist, tip]", b"true")),
+     "parts must be [base, wrist, tip], got True"),
     # frames.csv
     ("frames-utf8-bom", _bytes("frames.csv", lambda b: BOM + b), None),
     ("frames-path-dotdot", _bytes("frames.csv", lambda b: b.replace(b"left/000000.png", b"../../../x.png", 1)),
@@ -276,6 +279,8 @@ CASES = [
     ("frames-duplicate", _bytes("frames.csv", lambda b: b.replace(b"000001,0.53", b"000000,0.53", 1)),
      "frame '000000' is listed twice"),
     ("frames-nan-timestamp", _bytes("frames.csv", lambda b: b.replace(b"0.53", b"nan", 1)), "timestamp_s is 'nan'"),
+    ("frames-nul-in-path", _bytes("frames.csv", lambda b: b.replace(b"left/000000.png", b"left/0\x00.png", 1)),
+     "left path 'left/0\\x00.png' escapes the dataset folder"),
     ("frames-latin1", _bytes("frames.csv", lambda b: b + b"\xe9"), "frames.csv: not UTF-8 text"),
 ]
 VALIDATE_ONLY = {"kinematics-jaw-degrees"}  # whole-log plausibility (kinematics_checks): validate only

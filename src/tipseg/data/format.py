@@ -43,7 +43,7 @@ from tipseg.data.labelme import (
     labelme_to_label_map,
     write_labelme,
 )
-from tipseg.data.problems import ProblemLog, at_line, read_csv, read_mapping, strict
+from tipseg.data.problems import ProblemLog, at_line, inside, read_csv, read_mapping, strict
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
 
@@ -418,8 +418,8 @@ def _frame_path(folder: Path, dataset_root: Path, rel: str, column: str, where: 
     if not rel:
         return None
     p = folder / rel
-    if not p.resolve().is_relative_to(dataset_root.resolve()):
-        log.report(f"{column} path {rel!r} escapes the dataset folder {dataset_root}", where)
+    if not inside(p, dataset_root):
+        log.report(f"{column} path {rel!r} escapes the dataset folder {dataset_root} (or is not a valid path)", where)
         return None
     return p
 
@@ -500,8 +500,7 @@ def _instrument_specs(data, path: Path, log: ProblemLog) -> dict[str, str]:
             log.report(f"instruments: {bad}", path)
         elif not isinstance(v, str) or not v.startswith(("builtin:", INSTRUMENTS_DIR + "/")):
             log.report(f"instruments.{k}: {v!r} is neither 'builtin:<model>' nor '{INSTRUMENTS_DIR}/<type>'", path)
-        elif not v.startswith("builtin:") and not (path.parent / v).resolve().is_relative_to(
-                (path.parent / INSTRUMENTS_DIR).resolve()):
+        elif not v.startswith("builtin:") and not inside(path.parent / v, path.parent / INSTRUMENTS_DIR):
             log.report(f"instruments.{k}: {v!r} escapes the dataset's {INSTRUMENTS_DIR}/ folder", path)
         else:
             out[k] = v
@@ -527,7 +526,7 @@ def read_dataset(root: str | Path, log: ProblemLog | None = None) -> Dataset:
         log.report(f"name: expected a non-empty string, got {name!r}", path)
         name = root.name
     parts = data.get("parts", list(PARTS))
-    if list(parts or []) != list(PARTS):
+    if not isinstance(parts, list) or parts != list(PARTS):
         log.report(f"parts must be [{', '.join(PARTS)}], got {parts!r}", path)
     instruments = _instrument_specs(data.get("instruments"), path, log)
     meta = data.get("meta") or {}

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tipseg.data.problems import ProblemLog, read_mapping, strict
+from tipseg.data.problems import ProblemLog, inside, read_mapping, strict
 
 LABEL_NAMES: dict[int, str] = {1: "base", 2: "wrist", 3: "tip"}
 LABEL_IDS: dict[str, int] = {v: k for k, v in LABEL_NAMES.items()}
@@ -155,10 +155,9 @@ def check_image_path(image_path, json_path: Path, dataset_root: Path, log: Probl
     if not isinstance(image_path, str) or not image_path:
         log.report(f"imagePath must be a non-empty string, got {image_path!r}", json_path)
         return
-    target = (json_path.parent / image_path).resolve()
-    root = Path(dataset_root).resolve()
-    if not target.is_relative_to(root):
-        log.report(f"imagePath {image_path!r} escapes the dataset folder {dataset_root}", json_path)
+    if not inside(json_path.parent / image_path, dataset_root):
+        log.report(f"imagePath {image_path!r} escapes the dataset folder {dataset_root} (or is not a valid path)",
+                   json_path)
 
 
 def _points(raw, where_shape: str, path, log: ProblemLog) -> np.ndarray | None:

@@ -34,6 +34,7 @@ class ProblemLog:
 
     def report(self, message: str, where: str | Path, cls: type[TipsegError] = DataFormatError) -> None:
         """Record a problem (collecting) or raise it as ``cls`` (strict)."""
+        message = one_line(message)
         if not self.collect:
             raise cls(message, where)
         self.problems.append(Problem(str(where), message))
@@ -46,6 +47,12 @@ class ProblemLog:
 
     def __len__(self) -> int:
         return len(self.problems)
+
+
+def one_line(text: str, limit: int = 1000) -> str:
+    """A message that stays one line however odd the file content it quotes (newlines escaped, cut at ``limit``)."""
+    text = str(text).replace("\r\n", "\\n").replace("\n", "\\n").replace("\r", "\\r")
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text) - limit} more characters)"
 
 
 def strict() -> ProblemLog:
@@ -125,3 +132,12 @@ def _csv_rows(reader, path, log: ProblemLog) -> Iterator[list[str]]:
             log.report(f"not valid CSV ({err}); the rest of the file is not read", at_line(path, reader.line_num))
             return
         yield row
+
+
+def inside(path: str | Path, root: str | Path) -> bool:
+    """Whether ``path`` (after ``..`` and symbolic links) lies inside ``root``; False for a path the OS
+    cannot even resolve (a NUL byte, a symlink loop)."""
+    try:
+        return Path(path).resolve().is_relative_to(Path(root).resolve())
+    except (OSError, ValueError, RuntimeError):
+        return False
