@@ -222,6 +222,28 @@ def test_a_lock_of_a_dead_process_or_a_previous_boot_is_taken_over(tmp_path):
     assert socket.gethostname()
 
 
+def test_a_lock_of_a_zombie_process_is_taken_over(tmp_path):
+    """A holder that ended but was not reaped still answers kill(pid, 0): it must not be waited for forever."""
+    from tipseg.engine.cross_validation import _claim
+    from tipseg.engine.lock import process_start_time, this_process
+
+    zombie = subprocess.Popen(["true"])
+    start, source = process_start_time(zombie.pid)
+    deadline = time.time() + 10
+    while Path(f"/proc/{zombie.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+        assert time.time() < deadline
+        time.sleep(0.05)
+    fdir = tmp_path / "fold"
+    fdir.mkdir()
+    (fdir / ".lock").write_text(json.dumps(this_process() | {"pid": zombie.pid, "start_time": start,
+                                                              "start_time_source": source}))
+    said: list[str] = []
+    try:
+        assert _claim(fdir, said.append) is None and "is gone" in said[0]
+    finally:
+        zombie.wait()
+
+
 def test_only_one_of_many_processes_takes_a_stale_lock(tmp_path):
     """Take-over is race-free: of 6 processes racing for one stale lock exactly one wins."""
     fdir = tmp_path / "fold"

@@ -66,6 +66,7 @@ def process_start_time(pid: int, source: str | None = None) -> tuple[str | None,
 
 
 def _alive(pid: int) -> bool:
+    """A process with this pid exists and is not a zombie (one that ended but was not reaped yet)."""
     if pid <= 0:
         return False
     try:
@@ -73,10 +74,14 @@ def _alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True  # exists, another user's
+        pass  # exists, another user's
     except OSError:
         return False
-    return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat[stat.rfind(")") + 2:].split()[0] not in ("Z", "X")
+    except (OSError, IndexError):
+        return True
 
 
 def this_process() -> dict:
