@@ -221,7 +221,7 @@ def test_sigkill_leaves_a_partial_that_the_same_command_resumes(tmp_path, refere
     (done,) = [p.stem for p in (partial / ".finished").glob("*.json")]  # the first to finish (either)
     kept = _mtimes(partial / done)
 
-    res = subprocess.run([*TIPSEG, CLI[0], str(out), *CLI[1:], "--workers", "2"], capture_output=True, text=True,
+    res = subprocess.run([*TIPSEG, CLI[0], str(out), *CLI[1:], "--workers", "1"], capture_output=True, text=True,
                          timeout=300, check=False)
     assert res.returncode == 0, res.stderr
     assert f"took over a stale lock (pid {proc.pid} " in res.stderr

@@ -21,6 +21,7 @@ written do not depend on the number of workers or on scheduling.
 from __future__ import annotations
 
 import atexit
+import functools
 import hashlib
 import json
 import multiprocessing as mp
@@ -375,14 +376,32 @@ def _instrument_types(profiles: list[ProcedureProfile]) -> dict[str, str]:
     return dict(sorted(types.items()))
 
 
+@functools.cache
+def _code_fingerprint() -> str:
+    """Hash of tipseg's own source and the versions of the libraries the written bytes depend on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    import tipseg
+
+    h = hashlib.sha256()
+    src = Path(tipseg.__file__).parent
+    for p in sorted(src.rglob("*.py")):
+        h.update(str(p.relative_to(src)).encode() + b"\0" + p.read_bytes())
+    for dist in ("numpy", "scipy", "opencv-python-headless", "open3d-cpu", "open3d", "pillow"):
+        try:
+            h.update(f"{dist}=={version(dist)}".encode())
+        except PackageNotFoundError:
+            pass
+    return h.hexdigest()
+
+
 def config_key(config: SynthConfig, profiles: list[ProcedureProfile], instruments: dict[str, str]) -> str:
     """What the bytes of a dataset depend on, hashed: the config (but the number of workers), the profiles'
-    contents and the tipseg version. Names the partial folder an interrupted run leaves for a rerun."""
-    from tipseg import __version__
-
+    contents, tipseg's code and the numeric libraries' versions. Names the partial folder an interrupted
+    run leaves for a rerun (so a rerun never reuses procedures another config or other code wrote)."""
     doc = {"config": config.model_dump(mode="json", exclude={"workers"}),
            "profiles": [p.model_dump(mode="json") for p in profiles], "instruments": instruments,
-           "tipseg": __version__}
+           "code": _code_fingerprint()}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -411,9 +430,12 @@ def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite
     start = time.perf_counter()
     with DatasetWriter(root, name="synthetic", instruments=instruments, overwrite=overwrite, meta=meta,
                        resume_key=config_key(config, profiles, instruments), warn=warn or _warn_stderr) as dw:
-        reports = {j.index: ProcedureReport(**dw.finished(j.profile.name)) if dw.finished(j.profile.name)
-                   else ProcedureReport(j.profile.name) for j in jobs}
-        todo = [j for j in jobs if dw.finished(j.profile.name) is None]
+        reports, todo = {}, []
+        for j in jobs:  # procedures an interrupted run finished are reused as they are
+            done = dw.finished(j.profile.name)
+            reports[j.index] = ProcedureReport(**done) if done else ProcedureReport(j.profile.name)
+            if not done:
+                todo.append(j)
         writers = {j.index: dw.procedure(j.profile.name, camera, camera if T_lr else None, T_lr) for j in todo}
 
         def finish(i: int) -> None:
@@ -422,7 +444,7 @@ def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite
                 raise TipsegError(f"no frame slot in {max_slots(config)} showed an instrument", f"procedure {r.name}")
             dw.finish_procedure(r.name, asdict(r))
 
-        n_workers = min(config.workers, max(1, mp.cpu_count()), max(1, len(todo)))
+        n_workers = min(config.workers, max(1, mp.cpu_count()))
         pool = _Workers(n_workers) if n_workers > 1 and todo else _Inline()
         try:
             total = config.frames_per_procedure * len(todo)
