@@ -156,6 +156,13 @@ def _partly_outside(doc):
                       "shape_type": "polygon", "flags": {}}]
 
 
+def _symlink_out(root: Path) -> None:  # a link inside the dataset to a file outside it counts as outside
+    outside = root.parent / "outside.png"
+    shutil.copy(_proc(root) / "left/000000.png", outside)
+    (_proc(root) / "left/000000.png").unlink()
+    (_proc(root) / "left/000000.png").symlink_to(outside)
+
+
 def _image_data(raw: bytes):
     return lambda doc: doc.__setitem__("imageData", base64.b64encode(raw).decode())
 
@@ -276,6 +283,7 @@ CASES = [
      "left path '../../../x.png' escapes the dataset folder"),
     ("frames-path-absolute", _bytes("frames.csv", lambda b: b.replace(b"labels/000000.json", b"/etc/passwd", 1)),
      "label path '/etc/passwd' escapes the dataset folder"),
+    ("frames-symlink-outside", _symlink_out, "left path 'left/000000.png' escapes the dataset folder"),
     ("frames-duplicate", _bytes("frames.csv", lambda b: b.replace(b"000001,0.53", b"000000,0.53", 1)),
      "frame '000000' is listed twice"),
     ("frames-nan-timestamp", _bytes("frames.csv", lambda b: b.replace(b"0.53", b"nan", 1)), "timestamp_s is 'nan'"),

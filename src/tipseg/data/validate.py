@@ -11,6 +11,8 @@ loads (its mesh files exist).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,33 +108,41 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
     size = None if cam is None else (cam.width, cam.height)
     rsize = None if rcam is None else (rcam.width, rcam.height)
     can_match = kin.camera is not None or kin.static_camera is not None
-    labelled = 0
-    for rec in track(proc.frames, f"validate {proc.name}"):
+    labelled = sum(rec.label is not None for rec in proc.frames)
+
+    def check_frame(rec) -> list:
+        """Every problem of one frame (its images decoded in full, its labels, masks and matching)."""
+        flog = ProblemLog(collect=True)
         where = f"{proc.folder / 'frames.csv'}:{rec.line} (frame {rec.frame_id})"
-        _check_image(rec.left, size, "left", where, log)
+        _check_image(rec.left, size, "left", where, flog)
         if rec.right is not None:
-            _check_image(rec.right, rsize, "right", where, log)
+            _check_image(rec.right, rsize, "right", where, flog)
         if rec.label is not None:
-            labelled += 1
             if not rec.label.is_file():
-                log.report(f"label file {rec.label} does not exist", where)
+                flog.report(f"label file {rec.label} does not exist", where)
             elif cam is not None:
-                labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=log,
+                labelme_to_label_map(rec.label, cam.height, cam.width, dataset_root=proc.dataset_root, log=flog,
                                      arms=arms)
             else:  # a broken camera.yaml: the shapes cannot be checked against the image size, the JSON can
-                read_labelme(rec.label, log)
+                read_labelme(rec.label, flog)
         if rec.mask is not None:
             for path, top in ((rec.mask, 3), (arm_mask_path(rec.mask), None)):
                 if path == rec.mask or path.exists():
                     try:
                         read_mask(path, size, max_value=top)
                     except TipsegError as err:
-                        log.add(err)
+                        flog.add(err)
         if can_match:
             try:
                 kin.match(rec.timestamp_s, tolerance_s, where)
             except TipsegError as err:
-                log.add(err)
+                flog.add(err)
+        return flog.problems
+
+    # decoding is most of the time and OpenCV releases the GIL: frames are checked in threads, reported in order
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        for problems in track(pool.map(check_frame, proc.frames), f"validate {proc.name}", total=len(proc.frames)):
+            log.problems.extend(problems)
     return ProcedureSummary(proc.name, len(proc.frames), labelled, kin.arm_names, tuple(sorted(kin.instrument_types)),
                             kin.time_range)
 
