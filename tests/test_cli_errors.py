@@ -279,3 +279,59 @@ def test_demo_out_contract(tmp_path, tipseg_main):
     (other / "data" / "mine.txt").write_text("keep")
     _one_line(*tipseg_main("demo", "--out", other)[::2], "not an earlier demo's")
     assert (other / "data" / "mine.txt").read_text() == "keep"
+
+
+# --- the catalogue: one line naming the file and the problem, exit 2, for every verb -------------------------------
+CATALOGUE = {  # name: (args with {DS} dataset, {T} tmp folder, {CK} checkpoint, {F} a file, {D} a folder; needles)
+    "synth bad preset": (["synth", "{T}/s", "--preset", "nope"], ["unknown synth preset 'nope'"]),
+    "synth out is a file": (["synth", "{F}", "--preset", "tiny"], ["{F}", "not a folder"]),
+    "synth existing dataset": (["synth", "{DS}", "--preset", "tiny"], ["a dataset already exists here", "--overwrite"]),
+    "synth unknown procedure": (["synth", "{T}/s", "--preset", "tiny", "-p", "nope"], ["unknown procedure profile"]),
+    "synth profile folder": (["synth", "{T}/s", "--preset", "tiny", "--profile", "{D}"], ["{D}", "is a folder"]),
+    "validate tolerance negative": (["validate", "{DS}", "--tolerance", "-1"], []),
+    "render missing dataset": (["render", "{T}/missing", "--out", "{T}/r"], ["dataset folder does not exist"]),
+    "render unknown procedure": (["render", "{DS}", "--out", "{T}/r", "-p", "nope"], ["no procedure 'nope'"]),
+    "render bad scale": (["render", "{DS}", "--out", "{T}/r", "--scale", "0"], ["invalid RenderConfig", "scale"]),
+    "show missing dataset": (["show", "{T}/missing", "--out", "{T}/x.png"], ["dataset folder does not exist"]),
+    "show frame out of range": (["show", "{DS}", "--out", "{T}/x.png", "--frame", "99"], ["--frame 99 is out of range"]),
+    "evaluate out is a file": (["evaluate", "{CK}", "{DS}", "-p", "cadaver_tme", "--out", "{F}"], ["{F}", "is a file"]),
+    "evaluate bad test-time": (["evaluate", "{CK}", "{DS}", "-p", "cadaver_tme", "--test-time", "x"],
+                               ["unknown --test-time 'x'"]),
+    "evaluate correction-config folder": (["evaluate", "{CK}", "{DS}", "-p", "cadaver_tme", "--correct-kinematics",
+                                           "--correction-config", "{D}"], ["{D}", "is a folder"]),
+    "predict out is a file": (["predict", "{CK}", "{DS}", "-p", "cadaver_tme", "--out", "{F}"], ["{F}", "is a file"]),
+    "predict bad match": (["predict", "{CK}", "{DS}", "-p", "cadaver_tme", "--out", "{T}/p", "--match", "x"],
+                          ["unknown --match 'x'"]),
+    "predict unknown procedure": (["predict", "{CK}", "{DS}", "-p", "nope", "--out", "{T}/p"], ["no procedure 'nope'"]),
+    "export onnx exists": (["export", "{CK}", "--onnx", "{F}"], ["{F}", "--overwrite"]),
+    "export onnx is a folder": (["export", "{CK}", "--onnx", "{D}"], ["{D}", "is a folder"]),
+    "export -p without --dataset": (["export", "{CK}", "--onnx", "{T}/m.onnx", "-p", "cadaver_tme"],
+                                    ["--procedure cadaver_tme needs --dataset"]),
+    "import endovis missing": (["import", "endovis", "{T}/missing", "--out", "{T}/e"], ["is not a folder"]),
+    "import dvrk session folder": (["import", "dvrk", "{D}", "--out", "{T}/d"], ["{D}", "session"]),
+    "bench correction unknown procedure": (["bench", "correction", "--dataset", "{DS}", "-p", "nope"],
+                                           ["no procedure 'nope'"]),
+    "bench model bad preset": (["bench", "model", "-p", "nope"], ["unknown model preset 'nope'"]),
+}
+
+
+@pytest.mark.parametrize("name", list(CATALOGUE))
+def test_catalogue_of_bad_command_lines(name, fresh_ckpt, tiny_dataset, tmp_path, tipseg_main):
+    afile, folder = tmp_path / "afile", tmp_path / "afolder"
+    afile.write_text("x")
+    folder.mkdir()
+    subs = {"{DS}": str(tiny_dataset), "{T}": str(tmp_path), "{CK}": str(fresh_ckpt[0]), "{F}": str(afile),
+            "{D}": str(folder)}
+
+    def fill(text):
+        for k, v in subs.items():
+            text = text.replace(k, v)
+        return text
+
+    args, needles = CATALOGUE[name]
+    code, _, err = tipseg_main(*map(fill, args))
+    if name == "validate tolerance negative":  # click's own range check: usage, then one Error line, exit 2
+        assert code == 2 and "Error: Invalid value for '--tolerance'" in err and "Traceback" not in err, err
+        return
+    _one_line(code, err, *map(fill, needles))
+    assert afile.read_text() == "x"

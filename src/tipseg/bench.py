@@ -563,7 +563,9 @@ def bench_correction(dataset: str | None = None, procedures: tuple[str, ...] | N
         raise TipsegError(f"unknown segmentation {segmentation!r}; choose labels or degraded")
     cfg = config or CorrectionConfig()
     ds = read_dataset(default_dataset() if dataset is None else dataset)
-    names = list(procedures) if procedures else list(ds.procedures)[:3]
+    from tipseg.data.splits import check_procedures
+
+    names = check_procedures(ds, procedures) if procedures else list(ds.procedures)[:3]
     instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
     fast, exact = KinematicsRenderer(RenderConfig()), KinematicsRenderer(RenderConfig(decimation=10, scale=1))
     rng = np.random.default_rng(seed)

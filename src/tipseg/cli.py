@@ -765,6 +765,8 @@ def export_cmd(
     from tipseg.errors import TipsegError
     from tipseg.inference.export import export_onnx
 
+    if procedure is not None and dataset is None:
+        raise TipsegError(f"--procedure {procedure} needs --dataset (the dataset whose frames check the export)")
     if Path(onnx).is_file() and not overwrite:
         raise TipsegError("exists; pass --overwrite to replace it", onnx)
     res = export_onnx(checkpoint, onnx, dataset, procedure)
