@@ -280,3 +280,16 @@ def test_a_live_lock_or_one_of_another_host_is_refused(tmp_path):
         with pytest.raises(TipsegError, match=f"another process is writing it \\({name}, started "):
             OwnerLock(path, tmp_path / "ds").acquire()
         assert json.loads(path.read_text()) == rec  # left as it was
+
+
+def test_a_worker_that_dies_is_a_one_line_error_not_a_hang():
+    workers = generator._Workers(1)
+    try:
+        with pytest.raises(ValueError, match="invalid literal"):  # an exception in a worker is raised here
+            workers.apply_async(int, ("x",)).get()
+        task = workers.apply_async(os._exit, (3,))  # the worker dies (as if killed for memory)
+        with pytest.raises(TipsegError, match=r"^a worker process died \(exit code 3; out of memory\?\)"):
+            task.get()
+    finally:
+        workers.kill()
+    assert workers._procs == []
