@@ -331,3 +331,31 @@ def test_outside_a_git_tree_that_tracks_tipseg_there_is_no_record_and_no_refusal
         assert prov.provenance({}, 0)["git"] is None
     finally:
         prov._git_state_cached.cache_clear()
+
+
+# ---------------------------------------------------------------------------------------------------
+# two `tipseg cv` processes into one output
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.slow  # two processes each import torch and train a tiny fold: ~170 s at a load of 8 on 2 cores
+def test_two_cv_processes_into_one_output_share_the_folds_and_both_end_with_whole_tables(tiny_dataset, tmp_path):
+    """Each fold is trained once, by one of them; no crash, no temporary file left, the same tables."""
+    code = ("import json, sys\nfrom tipseg.config import train_config\n"
+            "from tipseg.engine.cross_validation import cross_validate\n"
+            "res = cross_validate(sys.argv[1], ['unet'], sys.argv[2], train_config('tiny', epochs=1), 'tiny', "
+            "log=lambda m: print(m, file=sys.stderr, flush=True), limit_train_batches=1, progress=False)\n"
+            "print(json.dumps(res))\n")
+    out = tmp_path / "cv"
+    env = os.environ | {"OMP_NUM_THREADS": "1", "TIPSEG_ALLOW_DIRTY": "1"}
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tiny_dataset), str(out)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [e[-3000:] for _, e in outs]
+    results = [json.loads(o.strip().splitlines()[-1]) for o, _ in outs]
+    assert sum(r["folds_run"] for r in results) == 2  # every fold trained exactly once
+    for r in results:
+        assert r["folds_run"] + r["folds_skipped"] + r["folds_busy"] == 2
+    assert all("Traceback" not in e for _, e in outs)
+    assert len(list(out.glob("runs/unet-*/*/metrics.json"))) == 2 and not list(out.glob("runs/*/*/.lock"))
+    assert _leftovers(out) == []
+    rows = json.loads((out / "table1.json").read_text())["rows"]
+    assert [r["label"] for r in rows] == ["unet"]
