@@ -287,6 +287,7 @@ def test_cv_refuses_a_dirty_tree_unless_allowed_and_records_the_diff(tiny_datase
     code, _, err = tipseg_main(*args)
     assert code == 2 and "error: tipseg cv: the git work tree has uncommitted changes (src/x.py)" in err
     assert "--allow-dirty" in err and not list(out.glob("runs/*/*/checkpoints"))
+    assert not list(out.glob("runs/*/*/.lock"))  # the refused call leaves no lock behind
     code, _, err = tipseg_main(*args, "--allow-dirty")
     assert code == 0, err
     mj = next(out.glob("runs/unet-*/*/metrics.json"))

@@ -419,7 +419,11 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
         if not checked_tree:  # before the first fold trains (bad input is refused first, even from a dirty tree)
             from tipseg.provenance import require_clean_tree
 
-            require_clean_tree("tipseg cv", allow_dirty)
+            try:
+                require_clean_tree("tipseg cv", allow_dirty)
+            except TipsegError:
+                _release(fdir)
+                raise
             checked_tree = True
         log(f"[cv] {run.cfg.label} seed {run.cfg.seed}: train on {len(fold.train)} procedures, test {fold.test}")
         try:

@@ -228,7 +228,7 @@ def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str]
         result["modes"][mode] = summary
         if out is not None:
             write_rows(out / f"per_image_tt-{mode}.csv", rows)
-    result["provenance"] = provenance(ckpt.config.model_dump(mode="json"), ckpt.config.seed)
+    result["provenance"] = provenance(ckpt.config.model_dump(mode="json"), ckpt.config.seed, diff_dir=out)
     if out is not None:
         write_json_atomic(out / "evaluation.json", result)
     return result
