@@ -20,7 +20,7 @@ from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
 from tipseg.data import DatasetWriter, validate_dataset
 from tipseg.errors import TipsegError
 from tipseg.geometry import default_endoscope_camera
-from tipseg.lockfile import OwnerLock, owner_record
+from tipseg.lockfile import OwnerLock, owner_record, process_start
 from tipseg.synth import generator
 
 TIPSEG = [str(Path(sys.executable).with_name("tipseg"))]
@@ -258,8 +258,12 @@ def _lock_file(tmp_path: Path, rec) -> Path:
 def test_a_lock_of_a_dead_or_reused_pid_is_stale_and_taken_over(tmp_path):
     dead = subprocess.Popen(["true"])
     dead.wait()
+    zombie = subprocess.Popen(["true"])  # ended, not yet reaped (its pid still exists)
+    while Path(f"/proc/{zombie.pid}/stat").read_text().split(")")[-1].split()[0] != "Z":
+        time.sleep(0.01)
     me = owner_record()
     cases = {"dead pid": me | {"pid": dead.pid},
+             "zombie": me | {"pid": zombie.pid, "process_start": process_start(zombie.pid)},
              "reused pid": me | {"process_start": me["process_start"].rsplit(":", 1)[0] + ":1"},
              "rebooted since": me | {"process_start": "another-boot:" + me["process_start"].rsplit(":", 1)[1]},
              "not a lock entry": "{torn"}
@@ -270,6 +274,7 @@ def test_a_lock_of_a_dead_or_reused_pid_is_stale_and_taken_over(tmp_path):
             assert json.loads(path.read_text()) == lock.record and lock.record["pid"] == os.getpid(), what
             assert len(seen) == 1 and "took over a stale lock" in seen[0], what
         assert not path.exists(), what
+    zombie.wait()
 
 
 def test_a_live_lock_or_one_of_another_host_is_refused(tmp_path):

@@ -3,9 +3,9 @@
 :class:`OwnerLock` creates its file atomically with everything in it (written to a temporary file,
 then hard-linked into place, which fails if the lock exists). A lock whose owner is gone is *stale*
 and taken over with a warning: the owner is on this machine (same hostname) and either this machine
-rebooted since (another boot id), no process has its pid, or the process with its pid started at
-another time (the pid was reused). A lock of another machine (a shared file system) is never taken
-over: its owner cannot be checked from here.
+rebooted since (another boot id), no process has its pid, the process with its pid started at another
+time (the pid was reused), or it has ended and waits to be reaped (a zombie). A lock of another
+machine (a shared file system) is never taken over: its owner cannot be checked from here.
 """
 
 from __future__ import annotations
@@ -30,13 +30,18 @@ def _boot_id() -> str | None:
     return None
 
 
-def process_start(pid: int) -> str | None:
-    """When process ``pid`` started (``<boot id>:<clock ticks since boot>``, Linux), None if unknown or gone."""
+def _stat(pid: int) -> list[str]:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state first); [] if unknown or gone."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
-        return None
-    fields = stat[stat.rfind(")") + 2:].split()  # the command name may hold spaces and parentheses
+        return []
+    return stat[stat.rfind(")") + 2:].split()  # the command name may hold spaces and parentheses
+
+
+def process_start(pid: int) -> str | None:
+    """When process ``pid`` started (``<boot id>:<clock ticks since boot>``, Linux), None if unknown or gone."""
+    fields = _stat(pid)
     return f"{_boot_id()}:{fields[19]}" if len(fields) > 19 else None
 
 
@@ -74,8 +79,8 @@ def owner_is_gone(rec: dict) -> bool:
         return True
     if isinstance(start, str) and start.split(":")[0] not in ("None", _boot_id() or "None"):
         return True  # written before this machine's last reboot
-    if not pid_exists(pid):
-        return True
+    if not pid_exists(pid) or _stat(pid)[:1] in (["Z"], ["X"]):
+        return True  # no such process, or one that ended and was not yet reaped by its parent
     now = process_start(pid)
     return start is not None and now is not None and now != start
 
