@@ -4,8 +4,8 @@
 
 Every ``--every`` seconds the RSS of the process and all its descendants is summed (psutil). The JSON
 holds the command, its exit code and wall time, the peak tree RSS, the peak of any single process, and the
-median tree RSS over the first and last quarter of the run (their difference is the growth: a flat run
-stays near 0), beside the samples; ``/usr/bin/time -v`` gives the single-process peak the same way.
+median tree RSS over each quarter of the run (from the second quarter to the last is the growth after
+start-up: a flat run stays near 0), beside the samples; ``/usr/bin/time -v`` gives the single-process peak.
 """
 
 from __future__ import annotations
@@ -34,6 +34,23 @@ def tree_rss(proc: psutil.Process) -> tuple[int, int]:
     return total, largest
 
 
+def summarise(result: dict) -> dict:
+    """Peak and per-quarter median tree RSS of ``result["trace"]``; growth from the second quarter to the
+    last (after start-up, a flat run stays near 0) and from the first."""
+    tree = [s[1] for s in result["trace"]]
+    q = max(1, len(tree) // 4)
+    quarters = [statistics.median(tree[i * q:(i + 1) * q] or tree[-q:]) for i in range(4)] if tree else []
+    result.update({
+        "peak_tree_rss_mb": max(tree, default=None),
+        "peak_process_rss_mb": max((s[2] for s in result["trace"]), default=None),
+        "median_tree_rss_mb_by_quarter": quarters,
+    })
+    if quarters:
+        result["growth_mb_last_minus_first_quarter"] = round(quarters[3] - quarters[0], 1)
+        result["growth_mb_last_minus_second_quarter"] = round(quarters[3] - quarters[1], 1)
+    return result
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="JSON file to write")
@@ -56,19 +73,11 @@ def main() -> int:
         time.sleep(a.every)
     code = child.wait()
     wall = time.time() - t0
-    tree = [s[1] for s in samples]
-    q = max(1, len(tree) // 4)
-    result = {
-        "command": cmd, "exit_code": code, "wall_s": round(wall, 1), "samples": len(samples),
-        "every_s": a.every, "peak_tree_rss_mb": max(tree, default=None),
-        "peak_process_rss_mb": max((s[2] for s in samples), default=None),
-        "median_tree_rss_mb_first_quarter": statistics.median(tree[:q]) if tree else None,
-        "median_tree_rss_mb_last_quarter": statistics.median(tree[-q:]) if tree else None,
-        "trace": samples,
-    }
-    if tree:
-        result["growth_mb_last_minus_first_quarter"] = round(result["median_tree_rss_mb_last_quarter"]
-                                                             - result["median_tree_rss_mb_first_quarter"], 1)
+    from tipseg.provenance import provenance
+
+    result = summarise({"command": cmd, "exit_code": code, "wall_s": round(wall, 1), "samples": len(samples),
+                        "every_s": a.every, "provenance": provenance({"command": cmd}, 0), "trace": samples})
+    result = {k: result[k] for k in [*(k for k in result if k != "trace"), "trace"]}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "trace"}), file=sys.stderr)
