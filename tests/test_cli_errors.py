@@ -252,9 +252,12 @@ def test_render_out_contract(tiny_dataset, tmp_path, tipseg_main):
     stale.write_bytes((out / "cadaver_tme" / "000000.png").read_bytes())
     _one_line(*tipseg_main("render", tiny_dataset, "-p", "cadaver_tme", "--out", out)[::2], "not empty", "--overwrite")
     assert stale.exists()
+    mine = out / "cadaver_tme" / "notes.png"
+    mine.write_bytes(b"not a render")
     code, _, err = tipseg_main("render", tiny_dataset, "-p", "cadaver_tme", "--out", out, "--overwrite")
     assert code == 0, err
-    assert not stale.exists() and len(list((out / "cadaver_tme").glob("*.png"))) == 6
+    assert not stale.exists() and mine.exists() and len(list((out / "cadaver_tme").glob("*.png"))) == 7
+    _one_line(*tipseg_main("render", tiny_dataset, "--out", tiny_dataset, "--overwrite")[::2], "dataset folder itself")
 
 
 def test_show_out_contract(tiny_dataset, tmp_path, tipseg_main):

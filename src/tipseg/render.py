@@ -314,7 +314,8 @@ def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config
     ``instrument_pixels``, if given, receives each procedure's total of rendered instrument pixels.
 
     ``out`` is a folder: a file there is an error, and so is a folder that holds anything unless
-    ``overwrite`` (then the PNGs of the procedures rendered are replaced, nothing else is touched).
+    ``overwrite`` (then the old renders of the procedures rendered, ``<frame>[_preview].png``, are removed
+    first; nothing else is touched); the dataset folder itself is refused.
     Procedures without kinematics (an image-only dataset) are refused: there is nothing to render.
     """
     from pathlib import Path
@@ -331,11 +332,16 @@ def render_dataset(dataset, out, procedures: Sequence[str] | None = None, config
             raise TipsegError(f"no procedure {n!r}; the dataset has {list(ds.procedures)}", Path(ds.root) / "dataset.yaml")
     _check_kinematics(ds, names)
     out = Path(out)
+    if out.resolve() == Path(ds.root).resolve():
+        raise TipsegError("is the dataset folder itself; choose another --out for the renders", out)
     _check_out_folder(out, overwrite)
-    if overwrite:
+    if overwrite:  # what a render writes, <frame>.png and <frame>_preview.png (frame ids are digits by default)
         for n in names:
+            ids = {r.frame_id for r in ds.procedures[n].frames}
             for old in (out / n).glob("*.png") if (out / n).is_dir() else ():
-                old.unlink()
+                stem = old.stem.removesuffix("_preview")
+                if stem in ids or stem.isdigit():
+                    old.unlink()
     instruments = {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}
     renderer = KinematicsRenderer(config)
     tol = DEFAULT_TOLERANCE_S if tolerance_s is None else tolerance_s
