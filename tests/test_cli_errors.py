@@ -47,6 +47,9 @@ def test_every_example_in_help_parses_as_written():
         examples = [ln.split(": tipseg ", 1)[1] for ln in (cmd.help or "").splitlines()
                     if ln.strip().startswith("Example") and ": tipseg " in ln]
         assert examples, f"tipseg {' '.join(path)} --help has no Example: line"
+        shown = cmd.get_help(cmd.context_class(cmd, info_name=f"tipseg {' '.join(path)}"))
+        for ex in examples:  # printed whole on one line, to copy (a paragraph after a \b line is not rewrapped)
+            assert any(line.rstrip().endswith(f": tipseg {ex}") for line in shown.splitlines()), (path, shown)
         for ex in examples:
             args = shlex.split(ex)
             assert tuple(args[:len(path)]) == path, f"the example of {' '.join(path)} runs another verb: {ex}"
