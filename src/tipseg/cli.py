@@ -578,8 +578,11 @@ def train_cmd(
     res = train(dataset, procedures, out, cfg, preset_name if not config else config, resume=resume, devices=dev,
                 num_nodes=num_nodes, accelerator=accelerator, strategy=strategy, cache_dir=cache_dir,
                 limit_train_batches=max_batches)
-    typer.echo(f"trained {cfg.label} for {res.epochs} epochs in {res.seconds:.0f} s; best checkpoint {res.best} "
-               f"(validation tip Dice {res.best_val_tip_dice})")
+    if res.already_finished:
+        typer.echo(f"{out}: already finished ({res.epochs} epochs); nothing trained. {res.checkpoint_line()}")
+        return
+    typer.echo(f"trained {cfg.label} for {res.epochs} epochs in {res.seconds:.0f} s; best checkpoint {res.best}. "
+               f"{res.checkpoint_line()}")
 
 
 def _check_method(method: str) -> None:

@@ -41,6 +41,7 @@ class TrainResult(NamedTuple):
     best_val_tip_dice: float | None
     best_epoch: int | None = None  #: the 0-based epoch whose end best.ckpt holds
     last_epoch: int | None = None  #: the 0-based epoch whose end last.ckpt holds
+    already_finished: bool = False  #: ``--resume`` of a run that had ended: nothing was trained
 
     def checkpoint_line(self) -> str:
         """Which epoch each checkpoint holds, in words (the last line of ``tipseg train``)."""
@@ -230,4 +231,4 @@ def finished_result(out: Path, cfg: TrainConfig) -> TrainResult:
             record = {}
     best_epoch = saved_epoch(best) if best.is_file() else None
     return TrainResult(out, best if best.is_file() else last, last, 0.0, cfg.model.epochs,
-                       record.get("best_val_tip_dice"), best_epoch, saved_epoch(last))
+                       record.get("best_val_tip_dice"), best_epoch, saved_epoch(last), already_finished=True)
