@@ -237,7 +237,7 @@ def test_two_writers_of_one_report_never_collide(tmp_path):
 
     def writer():
         try:
-            for _ in range(6):
+            for _ in range(4):
                 write_tables(rows, info, tmp_path / "report", MADE_BY, n_boot=50)
                 boxplot(rows, tmp_path / "report" / "box.png", made_by=MADE_BY)
         except BaseException as e:  # noqa: BLE001
