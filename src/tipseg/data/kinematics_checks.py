@@ -12,13 +12,21 @@ Run by ``tipseg validate`` on every procedure with kinematics:
   and 3 degrees, ten times what a log written with 4 decimals in metres and quaternions can lose, and far
   below what a wrong column order, unit or frame gives (centimetres, tens of degrees). When the axes
   fail but pass with each quaternion read as (w, x, y, z), the cause named is w-first quaternions.
-* **view**: an arm whose tip origin is behind the camera or outside the image in every row set never
-  renders; no arm in view at all is a wrong camera pose (or kinematics in another frame than the camera's).
+* **view**: an arm none of whose wrist and tip geometry is in view in any row set never renders; no arm in
+  view at all is a wrong camera pose (or kinematics in another frame than the camera's). The geometry is a
+  3 x 3 x 3 grid over the bounding box of the instrument's wrist and tip pieces in each posing frame (jaws
+  closed and fully open), 27 points per frame (:func:`view_points`); an arm is in view in a row set when one
+  of them lies in front of the camera and projects (pinhole, no distortion) inside the image. Without the
+  instrument model (not loaded), the wrist and tip frame origins stand for it.
 
 Written by hand: these are facts of our format and chain, not of any library.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -27,10 +35,61 @@ from tipseg.data.kinematics import KinematicsTable
 from tipseg.data.problems import ProblemLog, at_line
 from tipseg.geometry import PinholeCamera
 
+if TYPE_CHECKING:
+    from tipseg.instruments.model import InstrumentModel
+
 MAX_CAMERA_DISTANCE_M = 3.0
 CHAIN_TOL_M = 1e-3
 CHAIN_TOL_DEG = 3.0
 JAW_TOL_DEG = 2.0
+
+
+#: the part frames' origins: what stands for an arm whose instrument model is not at hand
+_ORIGINS = {"wrist": np.zeros((1, 3)), "tip": np.zeros((1, 3))}
+
+
+@lru_cache(maxsize=32)
+def view_points(model: InstrumentModel) -> dict[str, np.ndarray]:
+    """``{posing frame: (27, 3) points in that frame}``: a 3 x 3 x 3 grid over the bounding box of the
+    model's wrist and tip pieces posed by that frame, the jaws closed and opened to the top of JAW_RANGE."""
+    from tipseg.instruments.kinematics import JAW_RANGE
+
+    by_frame: dict[str, list[np.ndarray]] = {}
+    for pc in model.pieces:
+        if pc.part not in ("wrist", "tip"):
+            continue
+        v = np.asarray(pc.mesh.vertices, dtype=np.float64)
+        for jaw in ((0.0, JAW_RANGE[1]) if pc.hinge else (0.0,)):
+            T = pc.local_transform(jaw)
+            by_frame.setdefault(pc.frame or pc.part, []).append(v @ T[:3, :3].T + T[:3, 3])
+    out = {}
+    for frame, vs in by_frame.items():
+        v = np.concatenate(vs)
+        if not len(v):
+            continue
+        axes = [np.linspace(lo, hi, 3) for lo, hi in zip(v.min(0), v.max(0))]
+        out[frame] = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return out or dict(_ORIGINS)
+
+
+def _seen(track, points: dict[str, np.ndarray], world_to_cam: Rotation, cam_p: np.ndarray,
+          camera: PinholeCamera) -> bool:
+    """Whether some point of ``points`` (per posing frame) lies in front of the camera and inside its image
+    in some row set of ``track``; ``world_to_cam`` and ``cam_p`` have one entry per row set or one in all."""
+    R_cam = world_to_cam.as_matrix()  # (N or 1, 3, 3)
+    for frame, pts in points.items():
+        if frame not in track.positions:
+            continue
+        R = Rotation.from_quat(track.quaternions[frame]).as_matrix()  # (N, 3, 3)
+        world = pts @ R.transpose(0, 2, 1) + track.positions[frame][:, None]  # (N, P, 3)
+        p = (world - cam_p[:, None]) @ R_cam.transpose(0, 2, 1)
+        z = p[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = camera.fx * p[..., 0] / z + camera.cx
+            v = camera.fy * p[..., 1] / z + camera.cy
+        if np.any((z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)):
+            return True
+    return False
 
 
 def _nearest(times: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -64,8 +123,12 @@ def _rows_summary(track, bad: np.ndarray, values: np.ndarray, unit: str) -> str:
 
 
 def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: ProblemLog,
-                     builtin_types: set[str] | frozenset[str] = frozenset()) -> None:
-    """Report the mistakes of the module docstring in ``table`` (seen by ``camera``) to ``log``."""
+                     builtin_types: set[str] | frozenset[str] = frozenset(),
+                     models: Mapping[str, InstrumentModel] | None = None) -> None:
+    """Report the mistakes of the module docstring in ``table`` (seen by ``camera``) to ``log``.
+
+    ``models`` (instrument type -> model) gives the geometry of the view check; a type without one is
+    judged by its wrist and tip frame origins."""
     from tipseg.instruments.kinematics import JAW_RANGE, WRIST_LINK_A
 
     if (table.camera is None and table.static_camera is None) or not table.arms:
@@ -124,17 +187,14 @@ def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: 
                     log.report(f"arm {arm}: the wrist and base rotations do not follow the {itype}'s chain: {cause}",
                                where(bad[0]))
         if camera is not None:
-            z = tip_cam[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = camera.fx * tip_cam[:, 0] / z + camera.cx
-                v = camera.fy * tip_cam[:, 1] / z + camera.cy
-            in_view[arm] = bool(np.any((z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)))
+            model = (models or {}).get(itype)
+            in_view[arm] = _seen(tr, _ORIGINS if model is None else view_points(model), world_to_cam, cam_p, camera)
     if camera is not None and in_view:
         if not any(in_view.values()):
-            log.report("the camera sees none of the instruments in any row set (every tip is behind it or outside "
-                       "the image): a wrong camera pose? Camera rows are the camera's pose in the world frame; "
+            log.report("the camera sees none of the instruments in any row set (every wrist and tip is behind it or "
+                       "outside the image): a wrong camera pose? Camera rows are the camera's pose in the world frame; "
                        "kinematics already in the camera frame need identity camera rows", table.path)
         else:
             for arm in (a for a, seen in in_view.items() if not seen):
-                log.report(f"arm {arm} is never in view (its tip is behind the camera or outside the image in "
-                           "every row set): a wrong base frame for this arm?", table.path)
+                log.report(f"arm {arm} is never in view (its wrist and tip are behind the camera or outside the image "
+                           "in every row set): a wrong base frame for this arm?", table.path)

@@ -79,21 +79,24 @@ def _check_image(path: Path, size: tuple[int, int] | None, what: str, where: str
         log.add(err)
 
 
-def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -> None:
+def _check_instruments(ds: Dataset, report: ValidationReport, log: ProblemLog) -> dict:
+    """The models that load, by instrument type (the kinematics view check uses their geometry)."""
     try:
         from tipseg.instruments import load_instrument
     except ImportError as err:  # the instruments room is optional for validation
         report.notes.append(f"instrument models not checked ({err})")
-        return
+        return {}
+    models = {}
     for itype, spec in ds.instruments.items():
         try:
-            load_instrument(spec, ds.root)
+            models[itype] = load_instrument(spec, ds.root)
         except TipsegError as err:
             log.report(f"instruments.{itype} ({spec}): {err.problem}", err.where or ds.root / "dataset.yaml")
+    return models
 
 
 def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
-                     builtin_types: frozenset[str] = frozenset()) -> ProcedureSummary:
+                     builtin_types: frozenset[str] = frozenset(), models: dict | None = None) -> ProcedureSummary:
     # no kinematics.csv: an image-only procedure (valid for image-only methods and scoring)
     n_before = len(log)
     kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log,
@@ -103,7 +106,7 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
     # group ids index the arms only when the kinematics read cleanly (else every label would add a derived line)
     arms = kin.arm_names if proc.has_kinematics and len(log) == n_before else None
     if proc.has_kinematics:
-        check_kinematics(kin, proc.camera_left, log, builtin_types)
+        check_kinematics(kin, proc.camera_left, log, builtin_types, models)
     cam, rcam = proc.camera_left, proc.camera_right or proc.camera_left
     size = None if cam is None else (cam.width, cam.height)
     rsize = None if rcam is None else (rcam.width, rcam.height)
@@ -155,15 +158,14 @@ def validate_dataset(root: str | Path, tolerance_s: float = DEFAULT_TOLERANCE_S,
     report = ValidationReport(root)
     ds = read_dataset(root, log)
     report.dataset = ds
-    if check_instruments and ds.instruments:
-        _check_instruments(ds, report, log)
+    models = _check_instruments(ds, report, log) if check_instruments and ds.instruments else {}
     from tipseg.instruments import BUILTIN_MODELS
 
     builtin = frozenset(t for t, spec in ds.instruments.items()  # types whose part frames follow the dVRK chain
                         if spec.startswith("builtin:") and spec.split(":", 1)[1] in BUILTIN_MODELS)
     for proc in ds.procedures.values():
         if proc.folder.is_dir():
-            report.procedures.append(_check_procedure(proc, tolerance_s, log, builtin))
+            report.procedures.append(_check_procedure(proc, tolerance_s, log, builtin, models))
     image_only = [p.name for p in ds.procedures.values() if p.folder.is_dir() and not p.has_kinematics]
     if image_only:
         report.notes.append(f"{len(image_only)} procedure(s) without kinematics.csv ({', '.join(image_only)}): "
