@@ -9,6 +9,13 @@ import pytest
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
 
 
+@pytest.fixture(autouse=True)
+def _allow_dirty_tree(monkeypatch):
+    """Tests run on working trees with uncommitted changes: `tipseg cv` would refuse them (a benchmark must
+    record a clean commit). Tests of that refusal unset this themselves."""
+    monkeypatch.setenv("TIPSEG_ALLOW_DIRTY", "1")
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     from tipseg.synth.generator import generate

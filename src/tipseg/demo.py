@@ -15,6 +15,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from tipseg.atomic import write_text_atomic
+
 DEMO_TEST_PROCEDURE = "cadaver_tme"
 #: written into a demo's folder, so a rerun into it is known to replace only the demo's own files
 DEMO_MARKER = ".tipseg-demo"
@@ -92,5 +94,5 @@ def run_demo(out: str | Path, frames: int = 24, seed: int = 0, epochs: int = 15,
         f"Made by `tipseg demo --out {out}`; tables in `cv/` ({', '.join(Path(f).name for f in res['files'] if f.endswith('.md'))}).",
     ]
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
     return DemoResult(dataset, sheet, path, 5 * frames, scores, report.summary_lines())

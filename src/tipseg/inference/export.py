@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tipseg.atomic import temporary_name
 from tipseg.errors import TipsegError
 
 ONNX_FORMAT = "tipseg-onnx-1"
@@ -85,7 +86,7 @@ def export_onnx(checkpoint, onnx_path, dataset=None, procedure: str | None = Non
     with torch.no_grad():
         model(*example)  # warm caches (the resampled position embedding) outside the trace
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = onnx_path.with_name(f".{onnx_path.name}.tmp")
+    tmp = temporary_name(onnx_path)  # unique: two exports of one file never share it
     import warnings
 
     with warnings.catch_warnings():
