@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 
 import cv2
-import numpy as np
 import pytest
 import yaml
 
@@ -35,21 +34,11 @@ def known(tmp_path_factory):
     t = rec.timestamp_s
     camera_inv = world.plan.camera_pose(t).inverse()
     arms = {a.name: (a.instrument_type, world.plan.joints(i, t), camera_inv @ a.rcm) for i, a in enumerate(world.plan.arms)}
-    labels, inst = labelme_to_label_map(rec.label, proc.camera_left.height, proc.camera_left.width)
-    # the import validates what it writes, and validate refuses an arm whose tip frame origin (the hinge) is
-    # never in view: keep the arms whose hinge projects into the image; the others' pixels, if any, are
-    # background in the comparison below
-    cam = proc.camera_left
-
-    def hinge_in_view(q, rcm):
-        x, y, z = forward_kinematics(q, rcm)["tip"].position
-        return z > 0 and 0 <= cam.fx * x / z + cam.cx < cam.width and 0 <= cam.fy * y / z + cam.cy < cam.height
-
-    names = sorted(arms)
-    keep = [k for k, n in enumerate(names) if hinge_in_view(arms[n][1], arms[n][2])]
-    labels = np.where(np.isin(inst, keep) | (inst < 0), labels, 0).astype(labels.dtype)
-    arms = {names[k]: arms[names[k]] for k in keep}
-    assert arms and (labels == 3).sum() > 100
+    labels = labelme_to_label_map(rec.label, proc.camera_left.height, proc.camera_left.width)[0]
+    # every arm is imported: the import validates what it writes, and validate's view check looks at the wrist
+    # and tip geometry, so psm1 (its hinge at u = 320.5, just right of the 320 px image, 1505 tip pixels in
+    # it) and psm3 (only its wrist in view) pass; an earlier check of the hinge alone refused them
+    assert len(arms) == 3 and (labels == 3).sum() > 100
     session = root / "session"
     (session / "left").mkdir(parents=True)
     image = cv2.imread(str(rec.left))
