@@ -108,28 +108,34 @@ def test_deviation_shifts_rendered_masks_and_scale_zero_removes_it(tiny, tmp_pat
     assert filecmp.cmp(root / "cadaver_tme/left/000001.png", exact / "cadaver_tme/left/000001.png", shallow=False)
 
 
-#: sha256 (first 16 hex digits) over every file of the `tiny` dataset but dataset.yaml (provenance), with
-#: constraints.txt's package versions. It changes when the generator changes, and also when numpy, scipy,
-#: pillow, opencv or open3d change version: on 2026-12-16 a fresh machine's unpinned install gave
-#: `small` another dataset fingerprint than the one the committed benchmark runs were made on, so their
-#: results could no longer be extended. Update it deliberately, and say in the commit that committed
-#: benchmark runs on regenerated data start over.
-TINY_BYTES = "363fe39e559a44e3"
+#: The numeric libraries whose versions fix a seed's bytes (with the CPU: see below), as pinned in
+#: constraints.txt, which `make setup` installs with.
+BYTE_DEFINING = ("numpy", "scipy", "pillow", "opencv-python-headless", "open3d-cpu")
 
 
-def _tree_hash(root) -> str:
-    import hashlib
+def test_the_byte_defining_libraries_are_the_pinned_versions():
+    """On 2026-12-16 a fresh machine's unpinned install gave `small` another dataset fingerprint than the one
+    the committed benchmark runs were made on, so their results could no longer be extended. A recorded hash
+    of the `tiny` bytes used to guard that, but the bytes also depend on the CPU (OpenBLAS picks its kernels
+    per CPU: on 2026-12-17's Intel Xeon with AVX-512, tiny seed 0 hashed fce3b96afd7f5ebd with its own
+    kernels, 9ea6b551735ea5ab with OPENBLAS_CORETYPE=Haswell or Zen, 5a5c6324dc2f2815 with Sandybridge,
+    and none gave the 363fe39e559a44e3 recorded on 2026-12-16's machine; docs/synthetic-data.md), so that
+    test failed on every other CPU. What it guarded is checked here instead: the pinned versions."""
+    from importlib.metadata import PackageNotFoundError, version
+    from pathlib import Path
 
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and p.name != "dataset.yaml":
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def test_tiny_bytes_are_the_recorded_ones(tiny):
-    root, _ = tiny
-    assert _tree_hash(root) == TINY_BYTES, (
-        "the synthetic data are not the recorded bytes: the generator or a numeric library changed "
-        "(install with `make setup`, which applies constraints.txt)")
+    pins = {}
+    for line in (Path(__file__).resolve().parents[1] / "constraints.txt").read_text().splitlines():
+        name, _, ver = line.partition("==")
+        if ver:
+            pins[name.strip().lower()] = ver.strip()
+    wrong = {}
+    for pkg in BYTE_DEFINING:
+        try:
+            have = version(pkg)
+        except PackageNotFoundError:
+            have = None
+        if have != pins.get(pkg):
+            wrong[pkg] = (have, pins.get(pkg))
+    assert not wrong, (f"installed (have, pinned) differ: {wrong}; the synthetic bytes and dataset fingerprints "
+                       "will differ from the committed ones (install with `make setup`, which applies constraints.txt)")
