@@ -46,6 +46,7 @@ JAW_TOL_DEG = 2.0
 
 #: the part frames' origins: what stands for an arm whose instrument model is not at hand
 _ORIGINS = {"wrist": np.zeros((1, 3)), "tip": np.zeros((1, 3))}
+_VIEW_CHUNK = 4096  # row sets projected at once
 
 
 @lru_cache(maxsize=32)
@@ -77,18 +78,22 @@ def _seen(track, points: dict[str, np.ndarray], world_to_cam: Rotation, cam_p: n
     """Whether some point of ``points`` (per posing frame) lies in front of the camera and inside its image
     in some row set of ``track``; ``world_to_cam`` and ``cam_p`` have one entry per row set or one in all."""
     R_cam = world_to_cam.as_matrix()  # (N or 1, 3, 3)
-    for frame, pts in points.items():
-        if frame not in track.positions:
-            continue
-        R = Rotation.from_quat(track.quaternions[frame]).as_matrix()  # (N, 3, 3)
-        world = pts @ R.transpose(0, 2, 1) + track.positions[frame][:, None]  # (N, P, 3)
-        p = (world - cam_p[:, None]) @ R_cam.transpose(0, 2, 1)
-        z = p[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = camera.fx * p[..., 0] / z + camera.cx
-            v = camera.fy * p[..., 1] / z + camera.cy
-        if np.any((z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)):
-            return True
+    n = len(track.timestamps)
+    for start in range(0, n, _VIEW_CHUNK):  # bounded memory on long logs; most arms are seen in the first chunk
+        rows = slice(start, min(start + _VIEW_CHUNK, n))
+        Rc, pc = (R_cam, cam_p) if len(R_cam) == 1 else (R_cam[rows], cam_p[rows])
+        for frame, pts in points.items():
+            if frame not in track.positions:
+                continue
+            R = Rotation.from_quat(track.quaternions[frame][rows]).as_matrix()  # (n, 3, 3)
+            world = pts @ R.transpose(0, 2, 1) + track.positions[frame][rows, None]  # (n, P, 3)
+            p = (world - pc[:, None]) @ Rc.transpose(0, 2, 1)
+            z = p[..., 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = camera.fx * p[..., 0] / z + camera.cx
+                v = camera.fy * p[..., 1] / z + camera.cy
+            if np.any((z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)):
+                return True
     return False
 
 
@@ -188,7 +193,9 @@ def check_kinematics(table: KinematicsTable, camera: PinholeCamera | None, log: 
                                where(bad[0]))
         if camera is not None:
             model = (models or {}).get(itype)
-            in_view[arm] = _seen(tr, _ORIGINS if model is None else view_points(model), world_to_cam, cam_p, camera)
+            # the frame origins first (cheap, and on the instrument), then the geometry
+            in_view[arm] = (_seen(tr, _ORIGINS, world_to_cam, cam_p, camera)
+                            or (model is not None and _seen(tr, view_points(model), world_to_cam, cam_p, camera)))
     if camera is not None and in_view:
         if not any(in_view.values()):
             log.report("the camera sees none of the instruments in any row set (every wrist and tip is behind it or "
