@@ -172,7 +172,7 @@ def test_a_pid_only_lock_whose_pid_now_names_a_younger_process_is_taken_over(tmp
 
 def test_a_lock_with_a_live_pid_but_another_start_time_is_taken_over(tmp_path, sleeper):
     from tipseg.engine.cross_validation import _claim
-    from tipseg.engine.lock import process_start_time, this_process
+    from tipseg.lockfile import process_start_time, this_process
 
     fdir = tmp_path / "fold"
     fdir.mkdir()
@@ -193,7 +193,7 @@ def test_a_lock_with_a_live_pid_but_another_start_time_is_taken_over(tmp_path, s
 
 def test_a_lock_of_another_host_is_respected(tmp_path):
     from tipseg.engine.cross_validation import _claim
-    from tipseg.engine.lock import this_process
+    from tipseg.lockfile import this_process
 
     fdir = tmp_path / "fold"
     fdir.mkdir()
@@ -206,7 +206,7 @@ def test_a_lock_of_another_host_is_respected(tmp_path):
 
 def test_a_lock_of_a_dead_process_or_a_previous_boot_is_taken_over(tmp_path):
     from tipseg.engine.cross_validation import _claim, _release
-    from tipseg.engine.lock import this_process
+    from tipseg.lockfile import this_process
 
     fdir = tmp_path / "fold"
     dead = subprocess.Popen(["true"])
@@ -225,7 +225,7 @@ def test_a_lock_of_a_dead_process_or_a_previous_boot_is_taken_over(tmp_path):
 def test_a_lock_of_a_zombie_process_is_taken_over(tmp_path):
     """A holder that ended but was not reaped still answers kill(pid, 0): it must not be waited for forever."""
     from tipseg.engine.cross_validation import _claim
-    from tipseg.engine.lock import process_start_time, this_process
+    from tipseg.lockfile import process_start_time, this_process
 
     zombie = subprocess.Popen(["true"])
     start, source = process_start_time(zombie.pid)
@@ -244,18 +244,73 @@ def test_a_lock_of_a_zombie_process_is_taken_over(tmp_path):
         zombie.wait()
 
 
+def test_an_empty_or_unreadable_fold_lock_is_taken_over_at_once(tmp_path):
+    """A lock is created whole (hard link), so an empty or torn one is never being written: stale at once
+    (the fold lock waited 60 s for it; the synth's lock took it over at once: one rule now)."""
+    from tipseg.engine.cross_validation import _claim
+
+    fdir = tmp_path / "fold"
+    fdir.mkdir()
+    for text in ("", "{torn", '{"hostname": "x"}'):
+        (fdir / ".lock").write_text(text)
+        said: list[str] = []
+        assert _claim(fdir, said.append) is None, text
+        assert json.loads((fdir / ".lock").read_text())["pid"] == os.getpid()
+        assert "taking over a stale lock (no holder: an unreadable lock)" in said[0]
+        (fdir / ".lock").unlink()
+
+
+def test_a_stale_lock_replaced_after_it_was_judged_is_kept(tmp_path, sleeper, monkeypatch):
+    """Between judging a lock stale and taking it over, another process may take it over and write its own:
+    that fresh lock is compared with the one judged, put back and respected (it was removed, and the fold
+    trained twice, when the take-over re-read the file after judging it)."""
+    from tipseg import lockfile
+
+    path = tmp_path / ".lock"
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    path.write_text(json.dumps(lockfile.this_process() | {"pid": dead.pid}))
+    start, source = lockfile.process_start_time(sleeper.pid)
+    fresh = json.dumps(lockfile.this_process() | {"pid": sleeper.pid, "start_time": start,
+                                                  "start_time_source": source})
+    judge = lockfile.read_holder
+
+    def judged_then_replaced(p):
+        holder = judge(p)
+        if holder is not None and holder.state == "stale":
+            Path(p).unlink()
+            Path(p).write_text(fresh)  # another process took it over meanwhile
+        return holder
+    monkeypatch.setattr(lockfile, "read_holder", judged_then_replaced)
+    holder = lockfile.acquire(path)
+    assert holder is not None and holder.state == "live" and f"pid {sleeper.pid}" in holder.describe()
+    assert path.read_text() == fresh
+
+
+def test_a_folder_without_hard_links_is_a_one_line_error(tmp_path, monkeypatch):
+    """The lock is created by a hard link (never an empty file another process could take for stale)."""
+    import errno
+
+    from tipseg.errors import TipsegError
+    from tipseg.lockfile import acquire
+
+    def no_links(src, dst):
+        raise OSError(errno.EPERM, "Operation not permitted")
+    monkeypatch.setattr(os, "link", no_links)
+    with pytest.raises(TipsegError, match=r"\.lock: cannot write the lock file \(Operation not permitted; it needs "
+                                          r"a folder that allows hard links\)$"):
+        acquire(tmp_path / ".lock")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_only_one_of_many_processes_takes_a_stale_lock(tmp_path):
     """Take-over is race-free: of 6 processes racing for one stale lock exactly one wins."""
     fdir = tmp_path / "fold"
     fdir.mkdir()
     (fdir / ".lock").write_text(json.dumps({"pid": 999_999_9, "hostname": socket.gethostname()}))
-    import tipseg.engine.lock as lock_module
-
-    code = ("import importlib.util, sys, time\nfrom pathlib import Path\n"  # the module alone: no torch import
-            f"spec = importlib.util.spec_from_file_location('lock', {lock_module.__file__!r})\n"
-            "lock = sys.modules['lock'] = importlib.util.module_from_spec(spec)\nspec.loader.exec_module(lock)\nacquire = lock.acquire\n"
+    code = ("import sys, time\nfrom pathlib import Path\nfrom tipseg.lockfile import acquire\n"  # no torch import
             "time.sleep(max(0.0, float(sys.argv[2]) - time.time()))\n"
-            "h = acquire(Path(sys.argv[1]), log=lambda m: None)\nprint('won' if h is None else 'lost', flush=True)\n"
+            "h = acquire(Path(sys.argv[1]))\nprint('won' if h is None else 'lost', flush=True)\n"
             "time.sleep(1.5)\n")
     go = time.time() + 4.0
     procs = [subprocess.Popen([sys.executable, "-c", code, str(fdir / ".lock"), str(go)], stdout=subprocess.PIPE,

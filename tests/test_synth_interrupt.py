@@ -20,7 +20,7 @@ from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
 from tipseg.data import DatasetWriter, validate_dataset
 from tipseg.errors import TipsegError
 from tipseg.geometry import default_endoscope_camera
-from tipseg.lockfile import OwnerLock, owner_record, process_start
+from tipseg.lockfile import OwnerLock, process_start_time, this_process
 from tipseg.synth import generator
 
 TIPSEG = [str(Path(sys.executable).with_name("tipseg"))]
@@ -261,12 +261,18 @@ def test_a_lock_of_a_dead_or_reused_pid_is_stale_and_taken_over(tmp_path):
     zombie = subprocess.Popen(["true"])  # ended, not yet reaped (its pid still exists)
     while Path(f"/proc/{zombie.pid}/stat").read_text().split(")")[-1].split()[0] != "Z":
         time.sleep(0.01)
-    me = owner_record()
+    me = this_process()
+    other_start = "1.5" if me["start_time_source"] == "psutil" else "1"
+    zombie_start, zombie_source = process_start_time(zombie.pid)
     cases = {"dead pid": me | {"pid": dead.pid},
-             "zombie": me | {"pid": zombie.pid, "process_start": process_start(zombie.pid)},
-             "reused pid": me | {"process_start": me["process_start"].rsplit(":", 1)[0] + ":1"},
-             "rebooted since": me | {"process_start": "another-boot:" + me["process_start"].rsplit(":", 1)[1]},
-             "not a lock entry": "{torn"}
+             "zombie": me | {"pid": zombie.pid, "start_time": zombie_start, "start_time_source": zombie_source},
+             "reused pid": me | {"start_time": other_start},
+             "rebooted since": me | {"boot_id": "another-boot"},
+             "not a lock entry": "{torn",
+             "empty": "",
+             "no pid": {"hostname": me["hostname"]},
+             "first synth entry, dead pid": {"pid": dead.pid, "hostname": me["hostname"],
+                                             "process_start": f"{me['boot_id']}:1", "started_utc": "2026-12-17"}}
     for what, rec in cases.items():
         path = _lock_file(tmp_path, rec)
         seen = []
@@ -278,7 +284,7 @@ def test_a_lock_of_a_dead_or_reused_pid_is_stale_and_taken_over(tmp_path):
 
 
 def test_a_live_lock_or_one_of_another_host_is_refused(tmp_path):
-    me = owner_record()
+    me = this_process()
     for rec, name in ((me, f"pid {os.getpid()} on {me['hostname']}"),
                       (me | {"hostname": "other-host", "pid": 1}, "pid 1 on other-host")):
         path = _lock_file(tmp_path, rec)

@@ -194,7 +194,7 @@ def _quiet(_msg):
 
 
 def test_cv_respects_a_fold_held_on_another_host_and_exits_2_naming_it(tiny_dataset, tmp_path, tipseg_main):
-    from tipseg.engine.lock import this_process
+    from tipseg.lockfile import this_process
 
     out = tmp_path / "cv"
     a, b = _procs(tiny_dataset)
@@ -214,7 +214,7 @@ def test_cv_waits_for_a_live_holder_on_this_host_and_takes_the_fold_over_when_it
                                                                                        monkeypatch):
     from tipseg.config import train_config
     from tipseg.engine import cross_validation as cv
-    from tipseg.engine.lock import process_start_time, this_process
+    from tipseg.lockfile import process_start_time, this_process
 
     base = train_config("tiny", epochs=1)
     fold = _procs(tiny_dataset)[1]

@@ -148,19 +148,20 @@ def test_a_fold_is_claimed_by_one_process_and_a_dead_ones_lock_is_taken_over(tmp
 
     from tipseg.engine.cross_validation import _claim, _release
 
-    fdir = tmp_path / "fold"
-    assert _claim(fdir) and (fdir / ".lock").read_text() == str(os.getpid())
-    assert _claim(fdir)  # our own lock
+    fdir = tmp_path / "fold"  # _claim: None when taken, else who holds it (tipseg.lockfile)
+    assert _claim(fdir) is None and f'"pid": {os.getpid()},' in (fdir / ".lock").read_text()
+    assert _claim(fdir) is None  # our own lock
     _release(fdir)
+    assert not (fdir / ".lock").exists()
     live = subprocess.Popen(["sleep", "30"])
     try:
         fdir.mkdir(exist_ok=True)
-        (fdir / ".lock").write_text(str(live.pid))
-        assert not _claim(fdir)  # another live process holds it
+        (fdir / ".lock").write_text(str(live.pid))  # a pid-only lock (older tipseg)
+        assert _claim(fdir) is not None  # another live process holds it
     finally:
         live.kill()
         live.wait()
-    assert _claim(fdir)  # its process is gone: the stale lock is taken over
+    assert _claim(fdir) is None  # its process is gone: the stale lock is taken over
 
 
 def _logits(kind: str, hw: tuple[int, int]) -> torch.Tensor:

@@ -718,7 +718,7 @@ class DatasetWriter:
     never replaced). ``meta``: free-form mapping stored under ``meta`` in dataset.yaml (e.g. generator seed).
 
     One writer per ``root`` at a time: inside the ``with`` block ``.<root name>.lock`` beside ``root``
-    names this process (pid, hostname, process start time, :mod:`tipseg.lockfile`); a second writer is
+    names this process (pid, hostname, boot id, process start time: :mod:`tipseg.lockfile`); a second writer is
     refused with a one-line error naming that process, and a lock left by a process that is gone is
     taken over with a warning.
 

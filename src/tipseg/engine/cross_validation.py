@@ -123,20 +123,24 @@ WAIT_POLL_S = 10.0
 
 
 def _claim(fdir: Path, log=print):
-    """Take the fold for this process (``fdir/.lock``, see :mod:`tipseg.engine.lock`): None when taken, else
-    the :class:`~tipseg.engine.lock.Holder` that keeps it (a live process of this host, or one of another host).
+    """Take the fold for this process (``fdir/.lock``, see :mod:`tipseg.lockfile`): None when taken, else
+    the :class:`~tipseg.lockfile.Holder` that keeps it (a live process of this host, or one of another host).
 
     Lets several ``tipseg cv`` processes (cluster jobs, or two on one machine) share one ``--out``: each
     fold is trained by one of them; a lock left by a process that died (or whose pid now names another
     process) is taken over with a message; a lock of another host is respected."""
-    from tipseg.engine.lock import acquire
+    from tipseg.lockfile import acquire
+
+    def told(stale) -> None:
+        log(f"[lock] {fdir / '.lock'}: taking over a stale lock ({stale.describe() if stale.record else 'no holder'}: "
+            f"{stale.why})")
 
     fdir.mkdir(parents=True, exist_ok=True)
-    return acquire(fdir / ".lock", log)
+    return acquire(fdir / ".lock", told, reentrant=True)
 
 
 def _release(fdir: Path) -> None:
-    from tipseg.engine.lock import release
+    from tipseg.lockfile import release
 
     release(fdir / ".lock")
 
