@@ -272,7 +272,8 @@ class OwnerLock:
 
         holder = acquire(self.path, told)
         if holder is None:
-            self.record = read_holder(self.path).record
+            mine = read_holder(self.path)  # the entry just written (released, it is not ours to remove)
+            self.record = mine.record if mine is not None and mine.state == "ours" else None
         elif holder.state == "contended":
             raise TipsegError(f"could not take the lock {self.path} (other processes keep taking it)", self.target)
         else:
