@@ -60,10 +60,12 @@ def video_with_kinematics(proc: Path, work: Path, frames: int, fps: float) -> tu
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("work", type=Path)
+    ap.add_argument("work", type=Path, help="a scratch folder outside the repository (data, run, video, predictions)")
     ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--out", default="docs/results/load_predict.json")
+    ap.add_argument("--out", type=Path, default=HERE.parent / "docs" / "results" / "load_predict.json")
     a = ap.parse_args()
+    if a.work.resolve().is_relative_to(HERE.parent):
+        ap.error(f"{a.work}: choose a scratch folder outside the repository ({HERE.parent})")
     a.work.mkdir(parents=True, exist_ok=True)
     data, run_dir = a.work / "tiny", a.work / "run"
     if not (data / "dataset.yaml").is_file():

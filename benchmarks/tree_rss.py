@@ -60,6 +60,11 @@ def main() -> int:
     cmd = a.command[1:] if a.command[:1] == ["--"] else a.command
     if not cmd:
         ap.error("no command given")
+    from tipseg.provenance import provenance
+
+    # the tree the command runs from, taken before it starts (and its diff beside the result when dirty)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    prov = provenance({"command": cmd}, 0, diff_dir=Path(a.out).resolve().parent)
     t0 = time.time()
     child = subprocess.Popen(cmd)
     proc = psutil.Process(child.pid)
@@ -73,12 +78,9 @@ def main() -> int:
         time.sleep(a.every)
     code = child.wait()
     wall = time.time() - t0
-    from tipseg.provenance import provenance
-
     result = summarise({"command": cmd, "exit_code": code, "wall_s": round(wall, 1), "samples": len(samples),
-                        "every_s": a.every, "provenance": provenance({"command": cmd}, 0), "trace": samples})
+                        "every_s": a.every, "provenance": prov, "trace": samples})
     result = {k: result[k] for k in [*(k for k in result if k != "trace"), "trace"]}
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "trace"}), file=sys.stderr)
     return code

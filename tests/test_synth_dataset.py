@@ -139,3 +139,46 @@ def test_the_byte_defining_libraries_are_the_pinned_versions():
             wrong[pkg] = (have, pins.get(pkg))
     assert not wrong, (f"installed (have, pinned) differ: {wrong}; the synthetic bytes and dataset fingerprints "
                        "will differ from the committed ones (install with `make setup`, which applies constraints.txt)")
+
+
+#: The `tiny` bytes (seed 0; sha256, first 16 hex digits, of every file but dataset.yaml) by the kernels
+#: OpenBLAS picked (threadpoolctl's ``architecture``), with constraints.txt's versions. Update an entry
+#: deliberately, and say in the commit that committed benchmark runs on regenerated data start over.
+TINY_BYTES_BY_BLAS = {
+    "SkylakeX": "fce3b96afd7f5ebd",  # Intel Xeon with AVX-512, 2026-12-17
+}
+#: Recorded on 2026-12-16's machine (the CI machine of that day), whose OpenBLAS kernels were not recorded.
+TINY_BYTES_UNKNOWN_KERNELS = "363fe39e559a44e3"
+
+
+def _blas_architecture() -> str | None:
+    from threadpoolctl import threadpool_info
+
+    archs = {i.get("architecture") for i in threadpool_info() if i.get("internal_api") == "openblas"}
+    return archs.pop() if len(archs) == 1 else None
+
+
+def _tree_hash(root) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != "dataset.yaml":
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def test_tiny_bytes_are_the_recorded_ones_for_these_kernels(tiny):
+    """A change of the generator that alters a seed's bytes fails here, on every machine whose OpenBLAS
+    kernels have a recorded hash; elsewhere the hash is reported and the test skips (the bytes depend on
+    the CPU: docs/synthetic-data.md, "Determinism")."""
+    root, _ = tiny
+    got, arch = _tree_hash(root), _blas_architecture()
+    if arch in TINY_BYTES_BY_BLAS:
+        assert got == TINY_BYTES_BY_BLAS[arch], (
+            f"the tiny bytes on OpenBLAS {arch} kernels are {got}, recorded {TINY_BYTES_BY_BLAS[arch]}: the generator "
+            "or a numeric library changed (install with `make setup`, which applies constraints.txt)")
+    elif got != TINY_BYTES_UNKNOWN_KERNELS:
+        pytest.skip(f"no recorded tiny hash for OpenBLAS kernels {arch!r} (this machine gives {got}); "
+                    "record it in TINY_BYTES_BY_BLAS")
