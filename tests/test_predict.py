@@ -369,3 +369,43 @@ def test_predict_killed_midway_resumes_and_drops_a_torn_last_line(ckpt, tiny_dat
     lines = [json.loads(x) for x in jsonl.read_text().splitlines()]  # every line whole again
     assert len(lines) == 3 and len({r["frame"] for r in lines}) == 3
     assert first.read_bytes() == first_bytes and not list(out.rglob(".*tmp*"))
+
+
+def test_predict_into_a_folder_of_another_input_is_refused_unless_overwrite(ckpt, tiny_dataset, tmp_path,
+                                                                             tipseg_main):
+    """The same procedure name in another dataset, or a folder whose images changed, is another input: a
+    rerun into the same --out must not resume and keep the first input's frames (issue 17)."""
+    import shutil
+
+    path, procs = ckpt
+    out = tmp_path / "pred"
+    code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", out)
+    assert code == 0, err
+    ident = json.loads((out / "predict.json").read_text())["source_identity"]
+    assert ident["path"] == str(tiny_dataset.resolve()) and ident["procedure"] == procs[1]
+    assert len(ident["frames_csv_sha256"]) == 64 and len(ident["kinematics_csv_sha256"]) == 64
+    before = {p.name: p.read_bytes() for p in (out / "labels").iterdir()}
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset, other)
+    code, _, err = tipseg_main("predict", path, other, "-p", procs[1], "--out", out)
+    assert code == 2 and f"{out}: was made by another run (source procedure {tiny_dataset.resolve()} -p" in err, err
+    assert f"-> procedure {other.resolve()} -p {procs[1]}" in err and "pass --overwrite" in err
+    assert {p.name: p.read_bytes() for p in (out / "labels").iterdir()} == before  # untouched
+    code, stdout, err = tipseg_main("predict", path, other, "-p", procs[1], "--out", out, "--overwrite")
+    assert code == 0 and "(0 already there)" in stdout, err
+    # a folder of images whose files changed since the first run: refused too
+    proc = read_dataset(tiny_dataset).procedures[procs[1]]
+    folder = tmp_path / "live"
+    folder.mkdir()
+    shutil.copy(proc.folder / "camera.yaml", folder)
+    shutil.copy(proc.folder / "kinematics.csv", folder)
+    (folder / "timestamps.csv").write_text("file,timestamp_s\n" + "".join(
+        f"{r.left.name},{r.timestamp_s}\n" for r in proc.frames))
+    for rec in proc.frames:
+        shutil.copy(rec.left, folder / rec.left.name)
+    code, _, err = tipseg_main("predict", path, folder, "--out", tmp_path / "p1")
+    assert code == 0, err
+    first = min(folder.glob("*.png"))
+    cv2.imwrite(str(first), 255 - cv2.imread(str(first)))  # another frame under the same name
+    code, _, err = tipseg_main("predict", path, folder, "--out", tmp_path / "p1")
+    assert code == 2 and "was made by another run (source folder" in err, err

@@ -7,13 +7,16 @@
                                   centroid and bounding box, latency split (render, network, other)
 
 ``<out>/predict.json``            what made the folder: the checkpoint (path and sha256), ONNX file,
-                                  format, matching, precision, correction config, source name
+                                  format, matching, precision, correction config, source name and
+                                  identity (absolute path and sha256 fingerprints of its files)
 
 Resumable: a rerun with the same checkpoint and settings skips every frame whose label PNG and JSON
 line are both written; files are written to a temporary name and renamed, each JSON line is flushed when
 its frame is done, and a last line torn by a kill is dropped (with a warning) before the rerun appends,
 so an interrupted run leaves whole files only. A rerun with another checkpoint or other settings is
-refused unless ``overwrite`` (then the folder's predict outputs are removed first).
+refused unless ``overwrite`` (then the folder's predict outputs are removed first), and so is a rerun on
+another input (another dataset root or procedure, or a changed frames.csv / kinematics.csv; another video
+file or changed bytes; a folder whose files or sizes changed), so one folder never mixes two inputs' frames.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ UNASSIGNED_MIN_SHARE = 0.0005
 
 #: what a rerun must share with the run that made the folder to resume it (predict.json)
 RECORD = "predict.json"
-_SAME = ("checkpoint_sha256", "onnx_sha256", "format", "match", "tolerance_s", "precision", "correction", "source")
+_SAME = ("checkpoint_sha256", "onnx_sha256", "format", "match", "tolerance_s", "precision", "correction", "source",
+         "source_identity")
 #: the files and folders predict writes (removed by ``overwrite``; nothing else in ``out`` is touched)
 OUTPUTS = ("labels", "overlays", "overlay.mp4", "predictions.jsonl", "corrected_kinematics.csv", "hand_eye.csv",
            "hand_eye.png", RECORD)
@@ -66,7 +70,28 @@ def run_record(checkpoint, src, fmt: str, match: str, tolerance_s: float, precis
     return {"checkpoint": str(Path(checkpoint).resolve()), "checkpoint_sha256": _sha256(checkpoint),
             "onnx": None if onnx is None else str(Path(onnx).resolve()), "onnx_sha256": _sha256(onnx),
             "format": fmt, "match": match, "tolerance_s": tolerance_s, "precision": precision or "fp32",
-            "correction": None if correction is None else correction.model_dump(mode="json"), "source": src.name}
+            "correction": None if correction is None else correction.model_dump(mode="json"), "source": src.name,
+            "source_identity": getattr(src, "identity", None)}
+
+
+def _describe_source(identity) -> str:
+    """A source identity of predict.json in a few words, for the refusal message."""
+    if not isinstance(identity, dict):
+        return "unknown (a predict.json of an older tipseg)"
+    where = identity.get("path")
+    if identity.get("kind") == "procedure":
+        where = f"{where} -p {identity.get('procedure')}"
+    fingerprint = next((str(v)[:12] for k, v in identity.items() if k.endswith("sha256") and v), "")
+    return f"{identity.get('kind')} {where}" + (f" (sha256 {fingerprint})" if fingerprint else "")
+
+
+def _difference(old: dict, new: dict, key: str) -> str:
+    if key == "checkpoint_sha256":
+        return (f"checkpoint {old.get('checkpoint')} (sha256 {str(old.get(key))[:12]}) -> "
+                f"{new['checkpoint']} (sha256 {str(new[key])[:12]})")
+    if key == "source_identity":
+        return f"source {_describe_source(old.get(key))} -> {_describe_source(new.get(key))}"
+    return f"{key} {old.get(key)!r} -> {new.get(key)!r}"
 
 
 def _has_outputs(out: Path) -> bool:
@@ -89,9 +114,7 @@ def prepare_folder(out: Path, record: dict, overwrite: bool, warn=None) -> None:
                               "so the checkpoint that made them is unknown; pass --overwrite to redo them", out)
         differ = [k for k in _SAME if old.get(k) != record.get(k)]
         if differ:
-            what = ", ".join(f"{k} {old.get(k)!r} -> {record.get(k)!r}" if k != "checkpoint_sha256" else
-                             f"checkpoint {old.get('checkpoint')} (sha256 {str(old.get(k))[:12]}) -> "
-                             f"{record['checkpoint']} (sha256 {str(record[k])[:12]})" for k in differ)
+            what = ", ".join(_difference(old, record, k) for k in differ)
             raise TipsegError(f"was made by another run ({what}); pass --overwrite to replace its predictions, "
                               "or choose another --out", out)
     if overwrite:

@@ -18,8 +18,9 @@ built-in model of the same name.
 from __future__ import annotations
 
 import csv
+import hashlib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -39,6 +40,27 @@ class Source:
     count: int
     frames: Iterator  #: (frame_id, timestamp_s, image | None, problem | None)
     arms: tuple[str, ...] = ()
+    #: what the frames came from (absolute paths and fingerprints); predict.json keeps it so that a rerun into
+    #: the same --out resumes only on the same input
+    identity: dict | None = field(default=None)
+
+
+def file_sha256(path: Path) -> str:
+    """The sha256 of a file's bytes (read in blocks); an unreadable file raises TipsegError."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise TipsegError(f"cannot read ({e.strerror or e})", path) from e
+    return h.hexdigest()
+
+
+def _listing_sha256(folder: Path) -> str:
+    """The sha256 of a folder's plain files as sorted ``name<TAB>size`` lines (not their bytes: cheap)."""
+    rows = sorted(f"{p.name}\t{p.stat().st_size}" for p in folder.iterdir() if p.is_file())
+    return hashlib.sha256("\n".join(rows).encode()).hexdigest()
 
 
 def _builtin_instruments(types, spec) -> dict:
@@ -126,8 +148,13 @@ def procedure_source(dataset, procedure: str, tolerance_s: float) -> Source:
             yield rec.frame_id, rec.timestamp_s, img, problem
 
     kin = proc.kinematics if proc.has_kinematics else None  # None: image-only (image-only methods only)
+    from tipseg.data.format import FRAMES_CSV, KINEMATICS_CSV
+
+    identity = {"kind": "procedure", "path": str(Path(ds.root).resolve()), "procedure": procedure,
+                "frames_csv_sha256": file_sha256(proc.folder / FRAMES_CSV),
+                "kinematics_csv_sha256": file_sha256(proc.folder / KINEMATICS_CSV) if kin is not None else None}
     return Source(procedure, proc.camera_left, kin, _instruments(ds.root) if ds.instruments else {},
-                  len(proc.frames), frames(), proc.arms if kin is not None else ())
+                  len(proc.frames), frames(), proc.arms if kin is not None else (), identity)
 
 
 def folder_source(folder: Path, fps: float | None, start: float, instruments) -> Source:
@@ -142,8 +169,9 @@ def folder_source(folder: Path, fps: float | None, start: float, instruments) ->
             img, problem = _read(p)
             yield p.stem, t, img, problem
 
+    identity = {"kind": "folder", "path": str(folder.resolve()), "files_sha256": _listing_sha256(folder)}
     return Source(folder.name, _camera(folder / "camera.yaml"), kin, _builtin_instruments(kin.instrument_types, instruments),
-                  len(images), frames(), kin.arm_names)
+                  len(images), frames(), kin.arm_names, identity)
 
 
 def video_source(video: Path, kinematics: Path, camera: Path, timestamps: Path | None, fps: float | None,
@@ -173,5 +201,8 @@ def video_source(video: Path, kinematics: Path, camera: Path, timestamps: Path |
                 continue
             yield name, t, np.frombuffer(buf, np.uint8).reshape(h, w, 3), None
 
+    identity = {"kind": "video", "path": str(video.resolve()), "size": video.stat().st_size,
+                "sha256": file_sha256(video), "kinematics": str(kinematics.resolve()),
+                "kinematics_sha256": file_sha256(kinematics)}
     return Source(video.stem, cam, kin, _builtin_instruments(kin.instrument_types, instruments), n_frames, frames(),
-                  kin.arm_names)
+                  kin.arm_names, identity)
