@@ -74,3 +74,16 @@ def test_yaml_with_a_python_tag_is_refused_and_never_runs(tiny_dataset, tmp_path
     code, _, err = tipseg_main("synth", tmp_path / "syn", "--preset", "tiny", "--profile", prof)
     _one_line(code, err, "profile.yaml")
     assert not marker.exists(), "a YAML tag ran code"
+
+
+def test_the_payloads_are_live(tmp_path):
+    """Positive control: the same payloads do run under unsafe loaders, so the refusals above can fail."""
+    import yaml
+
+    marker = tmp_path / "ran-pickle.txt"
+    torch.save({"hyper_parameters": WritesAFile(marker)}, tmp_path / "evil.ckpt")
+    torch.load(tmp_path / "evil.ckpt", weights_only=False)
+    assert marker.exists()
+    marker = tmp_path / "ran-yaml.txt"
+    yaml.unsafe_load("name: " + _tagged(marker))
+    assert marker.exists()
