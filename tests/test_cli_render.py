@@ -39,3 +39,26 @@ def test_bench_render_json_has_the_figures():
     assert data["exact_culling"] is True and data["width"] == 320
     assert data["speedup"] == round(data["fps"] / data["fps_full"], 2)
     assert data["provenance"]["config"]["fast"]["decimation"] == 10.0
+
+
+def test_a_failed_write_of_a_render_is_one_line_naming_the_file_and_leaves_no_temporary(tmp_path, tipseg_main,
+                                                                                        monkeypatch):
+    """A full disk while a render is written: exit 2, the file named, no temporary file left (issue 17)."""
+    import errno
+    import os
+
+    root = write_example_dataset(tmp_path / "ds", n_frames=2)
+    out = tmp_path / "renders"
+    real = os.replace
+
+    def disk_full(src, dst, *a, **k):
+        if str(dst).endswith(".png"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(src, dst, *a, **k)
+    monkeypatch.setattr(os, "replace", disk_full)
+    code, _, err = tipseg_main("render", root, "--procedure", "cadaver_tme", "--out", out)
+    monkeypatch.undo()
+    lines = [x for x in err.splitlines() if x.startswith("error:")]
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert str(out / "cadaver_tme") in lines[0] and ".png: cannot write (No space left on device)" in lines[0]
+    assert not list(out.rglob(".*tmp*"))

@@ -386,9 +386,7 @@ def _check_out_folder(out, overwrite: bool) -> None:
 
 
 def _write_png_atomic(path, image: np.ndarray) -> None:
-    import os
+    """A unique temporary name, fsync, rename; a failed encode or write is a TipsegError naming ``path``."""
+    from tipseg.atomic import write_png_atomic
 
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    if not cv2.imwrite(str(tmp), image):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
+    write_png_atomic(path, image)

@@ -84,9 +84,17 @@ def draw_instrument(model: InstrumentModel, out: str | Path, tolerance_m: float 
              family="monospace", va="bottom", color="#b00000" if any(g.flagged(tolerance_m) for g in gaps) else "black")
     fig.subplots_adjust(bottom=0.30, top=0.88, wspace=0.3)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    tmp.replace(out)
+    import io
+
+    from tipseg.atomic import write_bytes_atomic
+    from tipseg.errors import TipsegError
+
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=100)  # encoded in memory; written whole or not at all
+    except (OSError, ValueError) as e:
+        raise TipsegError(f"cannot draw the PNG ({e})", out) from e
+    write_bytes_atomic(out, buf.getvalue())  # a failed write raises TipsegError naming ``out``
     return out
 
 

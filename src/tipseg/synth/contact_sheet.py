@@ -100,8 +100,6 @@ def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width
     Columns: the image; the labels, if any frame shown has them; the mask rendered from the kinematics, if
     any procedure has kinematics (so an image-only dataset shows its images and labels, and unlabelled data
     with kinematics shows R alone)."""
-    import os
-
     from tipseg.data import read_dataset
     from tipseg.instruments import load_instrument
     from tipseg.render import KinematicsRenderer
@@ -123,11 +121,8 @@ def contact_sheet(dataset, out: str | Path, frame: int | None = None, cell_width
             for name, p in ds.procedures.items()]
     sheet = np.concatenate(rows, axis=0)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}.png")
-    try:
-        if not cv2.imwrite(str(tmp), sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-            raise TipsegError("could not write the contact sheet", out)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    from tipseg.atomic import write_png_atomic
+
+    # unique temporary name, fsync, rename; a failed encode or write is a TipsegError naming ``out``
+    write_png_atomic(out, sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return out
