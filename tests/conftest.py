@@ -9,6 +9,31 @@ import pytest
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
 
 
+def _untracked_in_repo() -> set[str] | None:
+    """Untracked, not ignored paths of the repository (None outside a git checkout)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=normal"], cwd=root,
+                             capture_output=True, text=True, check=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {line[3:] for line in out.splitlines() if line.startswith("?? ")}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _tests_write_nothing_into_the_repository():
+    """A test that writes a relative path lands in the repository (a stray ``kk/`` appeared once): fail."""
+    before = _untracked_in_repo()
+    yield
+    after = _untracked_in_repo()
+    if before is not None and after is not None:
+        new = sorted(after - before)
+        assert not new, f"the tests left files in the repository: {new}"
+
+
 @pytest.fixture(autouse=True)
 def _allow_dirty_tree(monkeypatch):
     """Tests run on working trees with uncommitted changes: `tipseg cv` would refuse them (a benchmark must
