@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -105,18 +106,23 @@ def test_sigterm_during_cli_run_leaves_nothing_validate_accepts(tmp_path):
     out = tmp_path / "ds"
     proc = subprocess.Popen([*TIPSEG, "synth", str(out), "--preset", "tiny", "--frames", "30"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    stopped = False
     try:
         deadline = time.time() + 120
         while time.time() < deadline and not list(tmp_path.glob(".ds.partial-*/*/left/*.png")):
             time.sleep(0.2)
         assert list(tmp_path.glob(".ds.partial-*/*/left/*.png")), "generation never started writing"
         os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=60)
-    finally:  # never hang the suite: whatever is left of the process group goes
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
             pytest.fail("tipseg synth still ran 60 s after SIGTERM to its process group (group killed)")
+        stopped = True
+    finally:  # never hang the suite: on any error the process group goes; the error itself surfaces unchanged
+        if not stopped:  # (after a clean stop the group is left alone: the check below looks for stray workers)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     assert proc.returncode != 0
     assert not out.exists() and not validate_dataset(out).ok
     time.sleep(0.5)
