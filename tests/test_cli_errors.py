@@ -70,8 +70,8 @@ def test_help_text_keeps_square_brackets_and_examples_on_one_line(tipseg_main):
 def test_docs_examples_of_cv_repeat_the_option():
     root = Path(__file__).resolve().parents[1]
     for page in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
-        for line in page.read_text().splitlines():
-            if "tipseg cv " in line and "--methods" in line:
+        for line in page.read_text().splitlines():  # command lines (code blocks), not prose that quotes one
+            if line.lstrip().startswith("tipseg cv ") and "--methods" in line:
                 args = shlex.split(line.split("tipseg cv ", 1)[1].split("#", 1)[0])
                 i = args.index("--methods")
                 assert i + 2 >= len(args) or args[i + 2].startswith("-"), f"{page.name}: {line}"
