@@ -21,7 +21,6 @@ file or changed bytes; a folder whose files or sizes changed), so one folder nev
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -32,6 +31,7 @@ import numpy as np
 
 from tipseg.atomic import read_jsonl, repair_jsonl, temporary_name, write_json_atomic, write_png_atomic
 from tipseg.errors import TipsegError
+from tipseg.inference.sources import file_sha256
 from tipseg.progress import track
 
 ENDOVIS_VALUES = np.array([0, 10, 20, 30], np.uint8)
@@ -53,16 +53,7 @@ def _atomic_png(path: Path, img: np.ndarray, ext: str = ".png") -> None:
 
 
 def _sha256(path) -> str | None:
-    if path is None:
-        return None
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    except OSError as e:
-        raise TipsegError(f"cannot read ({e.strerror or e})", path) from e
-    return h.hexdigest()
+    return None if path is None else file_sha256(Path(path))
 
 
 def run_record(checkpoint, src, fmt: str, match: str, tolerance_s: float, precision, onnx, correction) -> dict:
