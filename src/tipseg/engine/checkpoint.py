@@ -26,6 +26,7 @@ class Checkpoint(NamedTuple):
     preset: str
     state_dict: dict  #: the network's weights (the ``net.`` prefix removed)
     path: Path
+    epoch: int | None = None  #: the 0-based epoch whose end it holds (Lightning's ``epoch``), if recorded
 
 
 def load_checkpoint(path: str | Path, expect_method: str | None = None, expect_preset: str | None = None) -> Checkpoint:
@@ -67,7 +68,8 @@ def load_checkpoint(path: str | Path, expect_method: str | None = None, expect_p
     if expect_preset is not None and preset != expect_preset:
         raise TipsegError(f"checkpoint is of preset {preset!r}, not {expect_preset!r}", path)
     state = {k[4:]: v for k, v in weights.items() if k.startswith("net.")}
-    return Checkpoint(cfg, preset, state, path)
+    epoch = raw.get("epoch")
+    return Checkpoint(cfg, preset, state, path, epoch if isinstance(epoch, int) else None)
 
 
 def build_from_checkpoint(ckpt: Checkpoint) -> torch.nn.Module:

@@ -65,15 +65,17 @@ def check_run_folder(out: Path, resume: bool) -> None:
         raise TipsegError("already holds a training run; pass --resume to continue it or choose another --out", out)
 
 
-def check_resumable(last: Path, cfg: TrainConfig) -> None:
-    """A run is resumed only with the config it was started with."""
+def check_resumable(last: Path, cfg: TrainConfig):
+    """A run is resumed only with the config it was started with; returns its last checkpoint."""
     from tipseg.engine.checkpoint import load_checkpoint
 
-    old = load_checkpoint(last).config
+    ckpt = load_checkpoint(last)
+    old = ckpt.config
     if old.model_dump(mode="json") != cfg.model_dump(mode="json"):
         diff = sorted(k for k, v in cfg.model_dump(mode="json").items() if old.model_dump(mode="json").get(k) != v)
         raise TipsegError(f"cannot resume: the run was started with another config (differs in {', '.join(diff)}); "
                           "choose another --out", last)
+    return ckpt
 
 
 def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress=None, start_epoch: int = 0):
@@ -151,7 +153,7 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
     from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures
     from tipseg.engine.module import SegmentationModule
-    from tipseg.engine.run_checkpoints import RunCheckpoints, saved_epoch
+    from tipseg.engine.run_checkpoints import RunCheckpoints
     from tipseg.provenance import provenance
 
     ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
@@ -164,10 +166,9 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
     ckpt_path = None
     start_epoch = 0
     if resume and last.exists():
-        check_resumable(last, cfg)
-        done = saved_epoch(last)
+        done = check_resumable(last, cfg).epoch
         if done is not None and done + 1 >= cfg.model.epochs:
-            return finished_result(out, cfg)
+            return finished_result(out, cfg, done)
         start_epoch = 0 if done is None else done + 1
         ckpt_path = str(last)
         _keep_csv_log(out / "logs" / "csv")
@@ -217,8 +218,8 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
                        checkpoint.last_epoch)
 
 
-def finished_result(out: Path, cfg: TrainConfig) -> TrainResult:
-    """The result of a run whose last.ckpt already holds its final epoch: nothing is trained again."""
+def finished_result(out: Path, cfg: TrainConfig, last_epoch: int) -> TrainResult:
+    """The result of a run whose last.ckpt already holds its final epoch ``last_epoch``: nothing is trained again."""
     from tipseg.engine.run_checkpoints import saved_epoch
 
     ckpts = out / "checkpoints"
@@ -231,4 +232,4 @@ def finished_result(out: Path, cfg: TrainConfig) -> TrainResult:
             record = {}
     best_epoch = saved_epoch(best) if best.is_file() else None
     return TrainResult(out, best if best.is_file() else last, last, 0.0, cfg.model.epochs,
-                       record.get("best_val_tip_dice"), best_epoch, saved_epoch(last), already_finished=True)
+                       record.get("best_val_tip_dice"), best_epoch, last_epoch, already_finished=True)
