@@ -7,7 +7,7 @@ import math
 
 from typer.testing import CliRunner
 
-from tipseg.bench import FOLD_TRAIN_FRAMES, bench_model
+from tipseg.bench.model import FOLD_TRAIN_FRAMES, bench_model
 from tipseg.cli import app
 from tipseg.config import MODEL_PRESETS
 
@@ -39,7 +39,7 @@ def test_bench_model_cli_prints_one_json_object_and_rejects_unknown_presets(tmp_
 
 
 def test_simulated_fold_runs_every_epoch_and_the_test_frames():
-    from tipseg.bench import _simulated_fold
+    from tipseg.bench.model import _simulated_fold
 
     cfg = MODEL_PRESETS["tiny"].model_copy(update={"epochs": 2, "batch_size": 40})
     fold = _simulated_fold(cfg, seed=0, test_frames=8)

@@ -23,7 +23,7 @@ def test_no_tracked_symlink_points_outside_the_clone():
 
 
 def test_default_dataset_is_synthesised_once_when_missing(tmp_path):
-    from tipseg.bench import default_dataset
+    from tipseg.bench.correction import default_dataset
 
     path = tmp_path / "data" / "tiny"
     assert default_dataset(path, preset="tiny") == path
@@ -35,7 +35,7 @@ def test_default_dataset_is_synthesised_once_when_missing(tmp_path):
 
 
 def test_default_dataset_refuses_a_foreign_folder(tmp_path):
-    from tipseg.bench import default_dataset
+    from tipseg.bench.correction import default_dataset
     from tipseg.errors import TipsegError
 
     (tmp_path / "notes.txt").write_text("mine")

@@ -34,7 +34,7 @@ def test_bench_synth_dataset_records_the_datasets_own_config(tmp_path, monkeypat
 
 
 def test_bench_synth_dataset_not_made_by_synth_records_no_config(tmp_path, monkeypatch):
-    from tipseg.bench import bench_synth
+    from tipseg.bench.synth import bench_synth
 
     with DatasetWriter(tmp_path / "ds", "images", instruments={}) as dw:
         dw.procedure("p1", default_endoscope_camera(64, 48, 70.0), image_only=True).add_frame(

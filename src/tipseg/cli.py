@@ -240,7 +240,7 @@ def render_cmd(
     Example: tipseg render data/synthetic --procedure cadaver_tme --out renders/
     """
     from tipseg.config import RenderConfig, load_config
-    from tipseg.render import render_dataset
+    from tipseg.data.dataset_renders import render_dataset
 
     cfg = load_config(RenderConfig, {"decimation": decimation, "scale": scale})
     pixels: dict[str, int] = {}
@@ -265,7 +265,7 @@ def bench_render_cmd(
     \b
     Example: tipseg bench render --json
     """
-    from tipseg.bench import bench_render
+    from tipseg.bench.render import bench_render
 
     result = bench_render(width, height, runs)
     if as_json:
@@ -289,7 +289,7 @@ def bench_model_cmd(
     \b
     Example: tipseg bench model --json --out docs/results/bench_model.json
     """
-    from tipseg.bench import bench_model
+    from tipseg.bench.model import bench_model
 
     names = _model_presets(preset_names, ("paper", "cpu"))
     _emit_per_preset(bench_model(names, seed=seed, fold=fold), out, as_json)
@@ -334,7 +334,7 @@ def bench_pipeline_cmd(
     Example: tipseg bench pipeline --json --out docs/results/bench_pipeline.json
     Example (a trained network on real frames): tipseg bench pipeline --checkpoint runs/a/checkpoints/best.ckpt --dataset data/small --procedure cadaver_tme --json
     """
-    from tipseg.bench import bench_pipeline
+    from tipseg.bench.pipeline import bench_pipeline
 
     names = _model_presets(preset_names, ("cpu", "paper"))
     _check_method(method)
@@ -356,7 +356,7 @@ def bench_memory_cmd(
     \b
     Example: tipseg bench memory --json --frames 2000 --out docs/results/bench_memory.json
     """
-    from tipseg.bench import bench_memory
+    from tipseg.bench.memory import bench_memory
 
     result = bench_memory(preset_name, frames, width, height, min(settle, frames))
     _save_json(result, out)
@@ -385,7 +385,7 @@ def bench_correction_cmd(
     \b
     Example: tipseg bench correction --json --out docs/results/bench_correction.json
     """
-    from tipseg.bench import bench_correction
+    from tipseg.bench.correction import bench_correction
 
     result = bench_correction(dataset, tuple(procedures or ()), frames, width, height, segmentation,
                               config=_correction_config(True, correction_config))
@@ -508,7 +508,7 @@ def bench_synth_cmd(
     \b
     Example: tipseg bench synth --json --out docs/results/bench_synth.json
     """
-    from tipseg.bench import bench_synth
+    from tipseg.bench.synth import bench_synth
 
     result = bench_synth(preset_name, dataset, seed, agreement_frames=frames)
     _save_json(result, out)
