@@ -39,9 +39,9 @@ from tipseg.correction.parameters import ArmCorrection, Correction
 from tipseg.geometry import PinholeCamera, Pose
 from tipseg.instruments.model import hinge_opening, logged_jaw
 from tipseg.instruments.shapes import rot_z
+from tipseg.parts import PART_IDS
 from tipseg.render import ArmState, KinematicsRenderer
 
-PART_IDS = {"base": 1, "wrist": 2, "tip": 3}
 #: per-arm parameters: omega (3), tau (3), wrist pitch, wrist yaw, jaw
 ARM_PARAMS = 9
 

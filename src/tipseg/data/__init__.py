@@ -22,7 +22,6 @@ from tipseg.data.kinematics import (
     CAMERA_PART,
     DEFAULT_TOLERANCE_S,
     KINEMATICS_COLUMNS,
-    PARTS,
     ArmKinematics,
     FrameKinematics,
     KinematicsRow,
@@ -31,8 +30,6 @@ from tipseg.data.kinematics import (
     write_kinematics,
 )
 from tipseg.data.labelme import (
-    LABEL_IDS,
-    LABEL_NAMES,
     iou,
     label_map_to_labelme,
     labelme_to_label_map,
@@ -44,7 +41,7 @@ from tipseg.data.validate import ProcedureSummary, ValidationReport, validate_da
 
 __all__ = [
     "CAMERA_ARM", "CAMERA_INSTRUMENT", "CAMERA_PART", "CAMERA_YAML", "DATASET_YAML", "DEFAULT_TOLERANCE_S",
-    "FRAMES_CSV", "KINEMATICS_COLUMNS", "KINEMATICS_CSV", "LABEL_IDS", "LABEL_NAMES", "PARTS", "ArmKinematics",
+    "FRAMES_CSV", "KINEMATICS_COLUMNS", "KINEMATICS_CSV", "ArmKinematics",
     "Dataset", "DatasetWriter", "Frame", "FrameKinematics", "FrameRecord", "KinematicsRow", "KinematicsTable",
     "Problem", "ProblemLog", "Procedure", "ProcedureSummary", "ProcedureWriter", "ValidationReport", "iou",
     "label_map_to_labelme", "labelme_to_label_map", "read_dataset", "read_image", "read_kinematics",

@@ -29,8 +29,8 @@ import numpy as np
 from tipseg.data.problems import ProblemLog, at_line, read_csv, strict
 from tipseg.errors import DataFormatError, QuaternionError
 from tipseg.geometry import QUATERNION_NORM_TOLERANCE, Pose
+from tipseg.parts import PARTS
 
-PARTS: tuple[str, ...] = ("base", "wrist", "tip")
 CAMERA_ARM = "camera"
 CAMERA_PART = "camera"
 CAMERA_INSTRUMENT = "endoscope"

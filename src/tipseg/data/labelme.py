@@ -31,9 +31,8 @@ import cv2
 import numpy as np
 
 from tipseg.data.problems import ProblemLog, inside, read_mapping, strict
+from tipseg.parts import PART_IDS, PART_NAMES
 
-LABEL_NAMES: dict[int, str] = {1: "base", 2: "wrist", 3: "tip"}
-LABEL_IDS: dict[str, int] = {v: k for k, v in LABEL_NAMES.items()}
 LABELME_VERSION = "5.2.1"
 #: Components (and holes) smaller than this many pixels are dropped when writing.
 MIN_AREA_PX = 4
@@ -117,7 +116,7 @@ def label_map_to_labelme(labels: np.ndarray, instances: np.ndarray | None, image
     if instances.shape != labels.shape:
         raise ValueError(f"instances have shape {instances.shape}, labels {labels.shape}")
     shapes = []
-    for lid, name in LABEL_NAMES.items():
+    for lid, name in PART_NAMES.items():
         part = labels == lid
         if not part.any():
             continue
@@ -198,7 +197,7 @@ def _far_outside(pts: np.ndarray, height: int, width: int) -> str | None:
 def _label_hint(name) -> str:
     if isinstance(name, str):
         near = name.strip().lower()
-        if near in LABEL_IDS:
+        if near in PART_IDS:
             return (f"; did you mean {near!r}? (labels are matched exactly: other case or surrounding spaces "
                     "are not repaired)")
     return ""
@@ -285,8 +284,8 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
         name = s.get("label")
         ws = f"shapes[{i}] (label {name!r})"
         ok = True
-        if not isinstance(name, str) or name not in LABEL_IDS:
-            log.report(f"{ws}: unknown label; expected one of {', '.join(LABEL_IDS)}{_label_hint(name)}", path)
+        if not isinstance(name, str) or name not in PART_IDS:
+            log.report(f"{ws}: unknown label; expected one of {', '.join(PART_IDS)}{_label_hint(name)}", path)
             ok = False
         stype = s.get("shape_type", "polygon")
         if stype not in (None, "polygon"):
@@ -311,7 +310,7 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
             continue
         if not ok or pts is None:
             continue
-        lid = LABEL_IDS[name]
+        lid = PART_IDS[name]
         if flags.get("hole") is True:
             owner = next((g for g in reversed(groups) if g[0] == lid and g[1] == gid), None)
             if owner is None:
@@ -347,5 +346,5 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
 
 
-__all__ = ["LABEL_IDS", "LABEL_NAMES", "iou", "label_map_to_labelme", "labelme_to_label_map", "read_labelme",
+__all__ = ["iou", "label_map_to_labelme", "labelme_to_label_map", "read_labelme",
            "write_labelme"]

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-PART_IDS = {"base": 1, "wrist": 2, "tip": 3}
+from tipseg.parts import PART_IDS
+
 SCORE_KEYS = tuple(f"{p}_{m}" for p in ("tip", "wrist", "base", "instrument") for m in ("dice", "iou"))
 
 

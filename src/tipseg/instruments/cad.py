@@ -32,7 +32,8 @@ from pydantic import Field
 from tipseg.config import StrictModel, load_yaml_config
 from tipseg.errors import TipsegError
 from tipseg.instruments.builtin import BUILTIN_MODELS, builtin_model
-from tipseg.instruments.model import PARTS, InstrumentModel, MeshPiece
+from tipseg.instruments.model import InstrumentModel, MeshPiece
+from tipseg.parts import PARTS
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 #: What Open3D reads, plus COLLADA (.dae, the dVRK's meshes), read with trimesh and pycollada.

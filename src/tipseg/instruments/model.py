@@ -14,10 +14,9 @@ import open3d as o3d
 
 from tipseg.geometry import Pose
 from tipseg.instruments.shapes import merge, rot_x
+from tipseg.parts import PART_IDS as PART_LABELS  # noqa: F401 (render.py's name until it imports tipseg.parts)
+from tipseg.parts import PARTS
 
-PARTS: tuple[str, ...] = ("base", "wrist", "tip")
-#: label id of each part in every label map (the contract of DESIGN.md)
-PART_LABELS: dict[str, int] = {"base": 1, "wrist": 2, "tip": 3}
 MATERIALS = ("shaft", "metal", "dark")
 #: jaw opening used when the kinematics carry none (radians)
 DEFAULT_JAW = 0.35

@@ -12,7 +12,8 @@ import numpy as np
 import open3d as o3d
 
 from tipseg.geometry import PinholeCamera, Pose
-from tipseg.instruments import PART_LABELS, InstrumentModel
+from tipseg.instruments import InstrumentModel
+from tipseg.parts import PART_IDS
 from tipseg.synth import artefacts
 from tipseg.synth.motion import MotionPlan
 from tipseg.synth.profiles import ProcedureProfile
@@ -82,7 +83,7 @@ def instrument_surfaces(model: InstrumentModel, part_poses: dict[str, Pose], jaw
     out = []
     for (part, kind), parts in groups.items():
         v, f, n = _merge(parts)
-        out.append(Surface(v, f.astype(np.uint32), n, kind, PART_LABELS[part], arm, part_poses[part]))
+        out.append(Surface(v, f.astype(np.uint32), n, kind, PART_IDS[part], arm, part_poses[part]))
     return out
 
 

@@ -39,6 +39,7 @@ import numpy as np
 from tipseg.config import SynthConfig
 from tipseg.errors import TipsegError
 from tipseg.geometry import PinholeCamera, Pose, default_endoscope_camera
+from tipseg.parts import PARTS
 from tipseg.progress import track
 from tipseg.synth.profiles import ProcedureProfile, load_profiles
 
@@ -48,8 +49,6 @@ _TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT = 0, 1, 2, 3, 4
 T0 = 1.0
 #: Frame slots per pool task.
 CHUNK = 3
-#: Instrument part order of kinematics rows.
-PARTS = ("base", "wrist", "tip")
 
 
 def stereo_cameras(cfg: SynthConfig) -> tuple[PinholeCamera, Pose | None]:

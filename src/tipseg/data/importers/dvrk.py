@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from tipseg.errors import DataFormatError, TipsegError
+from tipseg.parts import PARTS
 
 DVRK_JOINT_NAMES = ("outer_yaw", "outer_pitch", "outer_insertion", "outer_roll", "outer_wrist_pitch",
                     "outer_wrist_yaw")
@@ -434,7 +435,7 @@ def import_dvrk(session_file: str | Path, out: str | Path, overwrite: bool = Fal
                     q = log.joints[k]
                     j = float(jaw[k]) if jaw is not None else None
                     poses = forward_kinematics(PSMJoints(*map(float, q), jaw=j if j is not None else 0.3), rcm)
-                    for part in ("base", "wrist", "tip"):
+                    for part in PARTS:
                         pw.add_kinematics(float(t - shift), arm, inst, part, poses[part], j if part == "tip" else None)
                     n_rows += 1
             if camera_pose is not None:  # a robot-frame log: the static camera as camera rows at every sample

@@ -30,9 +30,10 @@ import numpy as np
 
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera
+from tipseg.parts import PART_IDS
 
 #: EndoVis 2017 part values -> our label ids.
-ENDOVIS_PARTS = {10: 1, 20: 2, 30: 3}
+ENDOVIS_PARTS = {10: PART_IDS["base"], 20: PART_IDS["wrist"], 30: PART_IDS["tip"]}
 FULL_HD = (1920, 1080)
 #: The 1280x1024 content of a 1920x1080 EndoVis 2017 frame: x0, y0, width, height.
 CONTENT_BOX = (320, 28, 1280, 1024)
