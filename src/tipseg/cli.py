@@ -240,7 +240,7 @@ def render_cmd(
     Example: tipseg render data/synthetic --procedure cadaver_tme --out renders/
     """
     from tipseg.config import RenderConfig, load_config
-    from tipseg.render import render_dataset
+    from tipseg.data.dataset_renders import render_dataset
 
     cfg = load_config(RenderConfig, {"decimation": decimation, "scale": scale})
     pixels: dict[str, int] = {}

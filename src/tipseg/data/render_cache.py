@@ -27,7 +27,9 @@ from tipseg.config import RenderConfig
 from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset, Procedure
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S
 from tipseg.errors import TipsegError
+from tipseg.instruments.cad import load_instrument
 from tipseg.progress import track
+from tipseg.render import KinematicsRenderer
 
 CACHE_DIR_NAME = ".tipseg-cache"
 
@@ -86,9 +88,6 @@ class RenderCache:
         return self.folder(procedure) / f"{rec.frame_id}.png"
 
     def _render(self, procedure: str, index: int) -> np.ndarray:
-        from tipseg.instruments import load_instrument
-        from tipseg.render import KinematicsRenderer
-
         if self._renderer is None:
             self._renderer = KinematicsRenderer(self.config)
             self._instruments = {t: load_instrument(s, self.dataset.root) for t, s in self.dataset.instruments.items()}
