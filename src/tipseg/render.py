@@ -28,7 +28,8 @@ import open3d as o3d
 
 from tipseg.config import RenderConfig
 from tipseg.geometry import PinholeCamera, Pose, nearest_index
-from tipseg.instruments.model import PART_LABELS, InstrumentModel
+from tipseg.instruments.model import InstrumentModel
+from tipseg.parts import PART_IDS
 
 #: distance (m) in front of the camera below which geometry is clipped for the culling hulls
 NEAR_PLANE = 1e-3
@@ -171,7 +172,7 @@ class KinematicsRenderer:
                 v_cam = (v @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
                 if np.all(v_cam[:, 2] <= NEAR_PLANE):
                     continue  # wholly behind the camera
-                key_of.append(4 * arm_index + PART_LABELS[piece.part])
+                key_of.append(4 * arm_index + PART_IDS[piece.part])
                 pieces.append((v_cam, f, convex[k]))
         h, w = small.height, small.width
         key_type = np.uint8 if 4 * len(arms) < 256 else np.int32
