@@ -47,7 +47,18 @@ def test_method_names_and_classes():
     classes = {"vkgl": VKGL, "unet": UNet, "deeplabv3": DeepLabV3, "swin": Swin, "colleoni": Colleoni}
     for method in ("vkgl", "unet", "deeplabv3", "colleoni"):
         assert type(build_network(method, "tiny")) is classes[method]
-    assert isinstance(UNet(TINY), UnetBaseline)
+
+
+def test_unet_is_the_bench_unet_with_the_configs_encoder():
+    """UNet(cfg) is UnetBaseline (smp.Unet) built with cfg.backbone, not the bench's default resnet34."""
+    assert TINY.backbone != "resnet34"  # else this test could not tell the two apart
+    unet, same = UNet(TINY), UnetBaseline(TINY.backbone)
+    shapes = {k: v.shape for k, v in unet.state_dict().items()}
+    assert shapes == {k: v.shape for k, v in same.state_dict().items()}
+    same.load_state_dict(unet.state_dict())
+    image, render = inputs(1, 64, 64)
+    with torch.no_grad():
+        assert torch.equal(unet.eval()(image, render).logits, same.eval()(image).logits)
 
 
 def test_uses_kinematics():
