@@ -38,11 +38,31 @@ def test_bench_model_cli_prints_one_json_object_and_rejects_unknown_presets(tmp_
     assert res.exit_code != 0 and "unknown model preset 'huge'" in str(res.exception)
 
 
-def test_simulated_fold_runs_every_epoch_and_the_test_frames():
-    from tipseg.bench.model import _simulated_fold
+def test_simulated_fold_runs_every_epoch_and_the_test_frames(monkeypatch):
+    """The fold trains on every frame of every epoch and predicts the test frames: counted at the trainer."""
+    import tipseg.bench.model as bench_model_module
 
+    trained, predicted = [], []
+    real_trainer = bench_model_module._trainer
+
+    def counting_trainer(cfg, seed, memory_format):
+        train_step, predict = real_trainer(cfg, seed, memory_format)
+
+        def counted_train_step(image, render, target):
+            trained.append(len(image))
+            return train_step(image, render, target)
+
+        def counted_predict(image, render):
+            predicted.append(len(image))
+            return predict(image, render)
+
+        return counted_train_step, counted_predict
+
+    monkeypatch.setattr(bench_model_module, "_trainer", counting_trainer)
     cfg = MODEL_PRESETS["tiny"].model_copy(update={"epochs": 2, "batch_size": 40})
-    fold = _simulated_fold(cfg, seed=0, test_frames=8)
+    fold = bench_model_module._simulated_fold(cfg, seed=0, test_frames=80)
+    assert sum(trained) == 2 * FOLD_TRAIN_FRAMES and len(trained) == 2 * math.ceil(FOLD_TRAIN_FRAMES / 40)
+    assert predicted == [40, 40]
     assert fold["epochs"] == 2 and len(fold["elapsed_s_after_epoch"]) == 2
     assert fold["elapsed_s_after_epoch"][0] <= fold["elapsed_s_after_epoch"][1] <= fold["train_s"] + 0.1
-    assert fold["test_frames"] == 8 and fold["test_s"] >= 0
+    assert fold["test_frames"] == 80 and fold["test_s"] >= 0
