@@ -254,10 +254,49 @@ def test_predict_a_folder_of_images_and_a_video_reporting_bad_frames(ckpt, tiny_
     assert len(list((tmp_path / "p4" / "labels").glob("*.png"))) == 2
 
 
-def test_the_closed_loop_through_evaluate_and_predict(ckpt, tiny_dataset, tmp_path, tipseg_main):
-    """--correct-kinematics: the loop runs, its figures and the robot team's outputs are written, and an
-    image-only checkpoint refuses it in one line (issue 10)."""
+#: How far right of R the stand-in network of the closed-loop test sees the instruments, in network input
+#: pixels (15 frame pixels: the tiny preset's input is 64x48 for the 320x240 frames).
+SEEN_SHIFT_PX = 3
+
+
+def _sees_the_render_shifted_right(self, image, render=None):
+    """A stand-in for VKGL.forward: confident logits of R moved SEEN_SHIFT_PX input pixels to the right."""
+    import torch.nn.functional as F
+
+    from tipseg.models.vkgl import VKGLOutput
+
+    moved = torch.roll(render.long(), shifts=SEEN_SHIFT_PX, dims=-1)
+    return VKGLOutput(10.0 * F.one_hot(moved, 4).permute(0, 3, 1, 2).to(image.dtype))
+
+
+def _rendered_tip_columns(kinematics_csv, proc, instruments) -> np.ndarray:
+    """Mean column of the rendered tip pixels of each frame of ``proc``, with the kinematics of ``kinematics_csv``."""
+    from tipseg.data import read_kinematics
+    from tipseg.render import KinematicsRenderer
+
+    table, renderer = read_kinematics(kinematics_csv), KinematicsRenderer()
+    cols = []
+    for i in range(len(proc.frames)):
+        labels = renderer.render_frame(proc.camera_left, table.match(proc.record(i).timestamp_s), instruments).labels
+        cols.append(np.argwhere(labels == 3)[:, 1].mean())
+    return np.asarray(cols)
+
+
+def test_the_closed_loop_through_evaluate_and_predict(ckpt, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
+    """--correct-kinematics: the loop moves the kinematics towards what the network sees, its figures and the
+    robot team's outputs are written (issue 10). The network is a stand-in that sees the instruments 15 frame
+    pixels right of R (a briefly trained one sees next to nothing, and the loop rightly leaves such kinematics
+    alone): the corrected kinematics must render the tip at least 5 pixels further right, in evaluate and in
+    predict."""
+    from tipseg.instruments import load_instrument
+    from tipseg.models.vkgl import VKGL
+
+    monkeypatch.setattr(VKGL, "forward", _sees_the_render_shifted_right)
     path, procs = ckpt
+    ds = read_dataset(tiny_dataset)
+    proc = ds.procedures[procs[1]]
+    instruments = {t: load_instrument(spec, ds.root) for t, spec in ds.instruments.items()}
+    logged = _rendered_tip_columns(proc.folder / "kinematics.csv", proc, instruments)
     out = tmp_path / "ev"
     code, stdout, err = tipseg_main("evaluate", path, tiny_dataset, "-p", procs[1], "--test-time", "none",
                                     "--correct-kinematics", "--out", out, "--json")
@@ -271,12 +310,15 @@ def test_the_closed_loop_through_evaluate_and_predict(ckpt, tiny_dataset, tmp_pa
     assert kin[0].startswith("timestamp_s,arm,instrument_type,part,x,y,z,qx,qy,qz,qw")
     assert len((out / "correction-none" / "hand_eye.csv").read_text().splitlines()) == 1 + s["images"]
     assert (out / "correction-none" / "hand_eye.png").stat().st_size > 1000
+    moved = _rendered_tip_columns(out / "correction-none" / "corrected_kinematics.csv", proc, instruments) - logged
+    assert moved.mean() > 5.0, moved
     code, _, err = tipseg_main("predict", path, tiny_dataset, "-p", procs[1], "--out", tmp_path / "pred",
                                "--correct-kinematics")
     assert code == 0, err
     lines = [json.loads(x) for x in (tmp_path / "pred" / "predictions.jsonl").read_text().splitlines()]
     assert all("correction" in x["latency_ms"] for x in lines)
-    assert (tmp_path / "pred" / "corrected_kinematics.csv").is_file()
+    moved = _rendered_tip_columns(tmp_path / "pred" / "corrected_kinematics.csv", proc, instruments) - logged
+    assert moved.mean() > 5.0, moved
 
 
 def test_the_closed_loop_refuses_an_image_only_checkpoint(tiny_dataset, tmp_path, tipseg_main):
