@@ -43,10 +43,6 @@ def lopo_folds(dataset: Dataset) -> list[Fold]:
     return [Fold(t, tuple(n for n in names if n != t)) for t in names]
 
 
-def frames_of(dataset: Dataset, procedures) -> list[FrameRef]:
-    return [(p, i) for p in procedures for i in range(len(dataset.procedures[p].frames))]
-
-
 def train_val_split(dataset: Dataset, procedures, val_fraction: float) -> tuple[list[FrameRef], list[FrameRef]]:
     """(training frames, validation frames) of the training procedures."""
     train, val = [], []

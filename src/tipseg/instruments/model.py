@@ -159,14 +159,6 @@ class InstrumentModel:
         """
         return [(pc, v @ T[:3, :3].T + T[:3, 3], f) for pc, v, f, T in self.piece_transforms(part_poses, jaw, decimation)]
 
-    def posed_meshes(self, part_poses: dict[str, Pose], jaw: float | None, decimation: float = 1.0
-                     ) -> dict[str, o3d.geometry.TriangleMesh]:
-        """One world-frame mesh per part (with normals), e.g. to add to a raycasting scene."""
-        grouped: dict[str, list] = {p: [] for p in PARTS}
-        for pc, v, f in self.posed_pieces(part_poses, jaw, decimation):
-            grouped[pc.part].append(_to_mesh(v, f))
-        return {p: merge(ms) for p, ms in grouped.items()}
-
 
 def _to_mesh(v: np.ndarray, f: np.ndarray, T: np.ndarray | None = None) -> o3d.geometry.TriangleMesh:
     if T is not None:

@@ -33,14 +33,6 @@ class Surface:
     arm: int = -1  # arm index, -1 if not a robot instrument
     part_pose: Pose | None = None  # the part's pose (for part-frame texture), if any
 
-    @classmethod
-    def from_legacy(cls, mesh: o3d.geometry.TriangleMesh, kind: int, label: int = 0, arm: int = -1,
-                    part_pose: Pose | None = None) -> Surface:
-        if not mesh.has_vertex_normals():
-            mesh.compute_vertex_normals()
-        return cls(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.triangles, np.uint32),
-                   np.asarray(mesh.vertex_normals, np.float32), kind, label, arm, part_pose)
-
 
 @dataclass
 class Hits:
