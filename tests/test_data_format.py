@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tipseg.data import DatasetWriter, ProcedureWriter, iou, read_dataset
+from tipseg.data import DatasetWriter, ProcedureWriter, read_dataset
 from tipseg.data.example import (
     EXAMPLE_INSTRUMENTS,
     write_example_dataset,
@@ -17,6 +17,7 @@ from tipseg.data.example import (
 )
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
+from tipseg.overlap import iou
 
 CAM = PinholeCamera(100.0, 100.0, 40.0, 30.0, 80, 60)
 INSTR = {"lnd": "builtin:large_needle_driver"}

@@ -10,13 +10,13 @@ import pytest
 
 from tipseg.data import (
     ProblemLog,
-    iou,
     label_map_to_labelme,
     labelme_to_label_map,
     read_labelme,
     write_labelme,
 )
 from tipseg.errors import DataFormatError
+from tipseg.overlap import iou
 
 
 def instrument_scene(H: int, W: int, seed: int, n_arms: int = 2):

@@ -9,7 +9,8 @@ import pytest
 import yaml
 
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
-from tipseg.data import iou, labelme_to_label_map, read_dataset, validate_dataset
+from tipseg.data import labelme_to_label_map, read_dataset, validate_dataset
+from tipseg.overlap import iou
 from tipseg.synth.agreement import dataset_agreement
 from tipseg.synth.generator import generate
 

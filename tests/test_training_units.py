@@ -13,10 +13,11 @@ from tipseg.data.augment import JointAugment
 from tipseg.data.letterbox import Letterbox
 from tipseg.data.render_cache import RenderCache
 from tipseg.data.splits import lopo_folds, train_val_split
-from tipseg.engine.metrics import dice_iou, image_scores, summarise
+from tipseg.engine.metrics import image_scores, summarise
 from tipseg.errors import TipsegError
 from tipseg.losses import VKGLLoss, node_contrastive_loss
 from tipseg.models import build_model
+from tipseg.overlap import dice_iou
 
 
 def test_dice_and_iou_by_hand_and_the_empty_convention():
@@ -28,6 +29,20 @@ def test_dice_and_iou_by_hand_and_the_empty_convention():
     b[0, 1:3] = True  # |A| = 2, |B| = 2, overlap 1
     d, i, _ = dice_iou(a, b)
     assert d == pytest.approx(0.5) and i == pytest.approx(1 / 3)
+
+
+def test_the_validation_tip_dice_is_the_per_image_tip_dice():
+    """batch_tip_dice (torch, a batch at once) scores each image as dice_iou does, empty tips included."""
+    from tipseg.engine.module import batch_tip_dice
+
+    g = torch.Generator().manual_seed(0)
+    logits, target = torch.randn(4, 4, 9, 11, generator=g), torch.randint(0, 4, (4, 9, 11), generator=g)
+    logits[0, 3], logits[1, 3] = -10.0, -10.0  # images 0 and 1 predict no tip ...
+    target[0][target[0] == 3] = 0  # ... and image 0 has none either: it scores 1
+    pred = logits.argmax(1).numpy()
+    expected = [dice_iou(pred[k] == 3, target[k].numpy() == 3)[0] for k in range(4)]
+    assert batch_tip_dice(logits, target).tolist() == pytest.approx(expected, abs=1e-7)
+    assert expected[0] == 1.0 and expected[1] == 0.0
 
 
 def test_image_scores_cover_every_part_and_the_instrument():

@@ -17,5 +17,7 @@ PARTS: tuple[str, ...] = ("base", "wrist", "tip")
 PART_IDS: Mapping[str, int] = MappingProxyType({"base": 1, "wrist": 2, "tip": 3})
 #: Part name of each label id (read-only; the background has none).
 PART_NAMES: Mapping[int, str] = MappingProxyType({i: p for p, i in PART_IDS.items()})
+#: Label id of the tip, the metric's target.
+TIP_ID = PART_IDS["tip"]
 
-__all__ = ["PARTS", "PART_IDS", "PART_NAMES"]
+__all__ = ["PARTS", "PART_IDS", "PART_NAMES", "TIP_ID"]

@@ -30,7 +30,6 @@ from tipseg.data.kinematics import (
     write_kinematics,
 )
 from tipseg.data.labelme import (
-    iou,
     label_map_to_labelme,
     labelme_to_label_map,
     read_labelme,
@@ -38,6 +37,7 @@ from tipseg.data.labelme import (
 )
 from tipseg.data.problems import Problem, ProblemLog
 from tipseg.data.validate import ProcedureSummary, ValidationReport, validate_dataset
+from tipseg.overlap import iou  # re-exported: tipseg.data.iou is public (bench/render.py imports it)
 
 __all__ = [
     "CAMERA_ARM", "CAMERA_INSTRUMENT", "CAMERA_PART", "CAMERA_YAML", "DATASET_YAML", "DEFAULT_TOLERANCE_S",

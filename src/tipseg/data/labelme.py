@@ -339,12 +339,5 @@ def labelme_to_label_map(source: str | Path | dict, height: int, width: int, *, 
     return labels, instances
 
 
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two boolean masks (1.0 when both are empty)."""
-    a, b = np.asarray(a, bool), np.asarray(b, bool)
-    union = np.logical_or(a, b).sum()
-    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
-
-
-__all__ = ["iou", "label_map_to_labelme", "labelme_to_label_map", "read_labelme",
+__all__ = ["label_map_to_labelme", "labelme_to_label_map", "read_labelme",
            "write_labelme"]

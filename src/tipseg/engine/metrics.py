@@ -1,31 +1,20 @@
 """Per-image Dice and IoU of each part and of the whole instrument.
 
-For a part c with predicted pixels A = {pred == c} and labelled pixels B = {label == c}::
-
-    Dice = 2 |A n B| / (|A| + |B|)        IoU = |A n B| / |A u B|
-
-and the whole instrument is A = {pred > 0}, B = {label > 0}. Empty-mask convention (EndoVis 2017
-practice): when both A and B are empty the image scores 1 for that part (a correct "no tip"); when only
-one is empty it scores 0. ``tip_empty`` flags the images scored 1 that way, so the share of such
-images is reported next to every mean (docs/training.md).
+For a part c the masks are A = {pred == c} (predicted) and B = {label == c} (labelled); for the whole
+instrument A = {pred > 0}, B = {label > 0}. Dice, IoU and the empty-mask convention are
+:mod:`tipseg.overlap`'s: when both A and B are empty the image scores 1 for that part (a correct "no
+tip"); when only one is empty it scores 0. ``tip_empty`` flags the images scored 1 that way, so the
+share of such images is reported next to every mean (docs/training.md).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from tipseg.overlap import dice_iou
 from tipseg.parts import PART_IDS
 
 SCORE_KEYS = tuple(f"{p}_{m}" for p in ("tip", "wrist", "base", "instrument") for m in ("dice", "iou"))
-
-
-def dice_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float, bool]:
-    """(Dice, IoU, both empty) of two boolean masks."""
-    inter = int(np.count_nonzero(a & b))
-    sa, sb = int(np.count_nonzero(a)), int(np.count_nonzero(b))
-    if sa + sb == 0:
-        return 1.0, 1.0, True
-    return 2.0 * inter / (sa + sb), inter / (sa + sb - inter), False
 
 
 def image_scores(pred: np.ndarray, label: np.ndarray) -> dict:

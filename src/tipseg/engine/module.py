@@ -18,15 +18,17 @@ from tipseg.config import TrainConfig
 from tipseg.data.sampler import mix_seed
 from tipseg.engine.checkpoint import CHECKPOINT_FORMAT
 from tipseg.losses import VKGLLoss
+from tipseg.overlap import overlap_of_counts
+from tipseg.parts import TIP_ID
 
 
 def batch_tip_dice(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per-image tip Dice (B,), 1 where prediction and label both have no tip (docs/training.md)."""
-    pred = logits.argmax(1) == 3
-    lab = target == 3
+    pred = logits.argmax(1) == TIP_ID
+    lab = target == TIP_ID
     inter = (pred & lab).flatten(1).sum(1).float()
-    total = pred.flatten(1).sum(1).float() + lab.flatten(1).sum(1).float()
-    return torch.where(total > 0, 2 * inter / total.clamp_min(1), torch.ones_like(total))
+    dice, _ = overlap_of_counts(inter, pred.flatten(1).sum(1).float(), lab.flatten(1).sum(1).float())
+    return dice
 
 
 class SegmentationModule(L.LightningModule):

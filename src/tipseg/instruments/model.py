@@ -14,6 +14,7 @@ import open3d as o3d
 
 from tipseg.geometry import Pose
 from tipseg.instruments.shapes import merge, rot_x
+from tipseg.overlap import iou
 from tipseg.parts import PART_IDS as PART_LABELS  # noqa: F401 (render.py's name until it imports tipseg.parts)
 from tipseg.parts import PARTS
 
@@ -237,7 +238,8 @@ def decimation_fidelity(mesh: o3d.geometry.TriangleMesh, rate: float, size: int 
     centre = v.mean(axis=0)
     radius = float(np.linalg.norm(v - centre, axis=1).max()) or 1.0
     full, fast = silhouettes(mesh), silhouettes(decimate(mesh, rate))
-    return float(min((a & b).sum() / max((a | b).sum(), 1) for a, b in zip(full, fast)))
+    # a view in which the full mesh shows nothing counts as lost (0), never as a perfect match
+    return float(min(iou(a, b) if a.any() else 0.0 for a, b in zip(full, fast)))
 
 
 _VIEWS = [np.asarray(d, float) / np.linalg.norm(d) for d in

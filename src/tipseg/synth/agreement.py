@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tipseg.data import iou
+from tipseg.overlap import iou
+from tipseg.parts import TIP_ID
 
-TIP = 3
 #: The paper's image size; figures of smaller datasets are also given scaled to it.
 REF_SIZE = (1280, 960)
 
@@ -25,7 +25,7 @@ def _centroid(mask: np.ndarray):
 def frame_agreement(labels: np.ndarray, arms: np.ndarray | None, rendered_labels: np.ndarray,
                     rendered_arms: np.ndarray) -> dict:
     """Tip IoU, per-arm tip centroid offsets (px) and labelled tip areas of one frame."""
-    tip_l, tip_r = labels == TIP, rendered_labels == TIP
+    tip_l, tip_r = labels == TIP_ID, rendered_labels == TIP_ID
     out = {"tip_iou": float(iou(tip_l, tip_r)) if (tip_l.any() or tip_r.any()) else None,
            "tip_offset_px": [], "tip_area_px": []}
     if arms is not None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tipseg.data import iou
+from tipseg.overlap import iou
 
 BINS = 32
 STRIDE = 3  # every 3rd pixel in each direction (speed)
