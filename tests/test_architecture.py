@@ -27,7 +27,7 @@ PACKAGE = "tipseg"
 #: The layer of ``tipseg.x`` and of everything under ``tipseg/x/`` is ``x``; the root package is ground floor.
 LAYERS: tuple[frozenset[str], ...] = (
     # the ground floor ("" is the root package tipseg)
-    frozenset({"", "errors", "progress", "provenance", "atomic", "lockfile", "parts", "overlap"}),
+    frozenset({"", "errors", "progress", "provenance", "atomic", "lockfile", "parts", "overlap", "matching"}),
     frozenset({"geometry"}),
     frozenset({"config"}),
     frozenset({"instruments"}),

@@ -13,6 +13,7 @@ import sys
 import typer
 
 from tipseg.errors import TipsegError
+from tipseg.matching import DEFAULT_TOLERANCE_S
 
 app = typer.Typer(
     name="tipseg",
@@ -205,7 +206,7 @@ def import_endovis_cmd(
 @app.command("validate")
 def validate_cmd(
     dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
-    tolerance: float = typer.Option(0.15, "--tolerance", min=0.0, help="Max frame-kinematics time gap in seconds."),
+    tolerance: float = typer.Option(DEFAULT_TOLERANCE_S, "--tolerance", min=0.0, help="Max frame-kinematics time gap in seconds."),
     no_instruments: bool = typer.Option(False, "--no-instruments", help="Skip loading the instrument models."),
 ):
     """Check a dataset and list every problem (file and line / field), exit 2; else print a summary.
@@ -712,7 +713,7 @@ def predict_cmd(
     instruments: str = typer.Option(None, "--instruments", help="A dataset folder whose instrument models to use."),
     fmt: str = typer.Option("ours", "--format", help="Label values: ours (0/1/2/3) or endovis (0/10/20/30)."),
     match: str = typer.Option("nearest", "--match", help="Frame-kinematics matching: nearest or interpolate (slerp)."),
-    tolerance: float = typer.Option(0.15, "--tolerance", min=0.0, help="Max age of the kinematics for a frame (s)."),
+    tolerance: float = typer.Option(DEFAULT_TOLERANCE_S, "--tolerance", min=0.0, help="Max age of the kinematics for a frame (s)."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     backend: str = typer.Option("torch", "--backend", help="torch, or onnx (with --onnx FILE from tipseg export)."),
     onnx: str = typer.Option(None, "--onnx", help="The ONNX file exported from this checkpoint (--backend onnx)."),

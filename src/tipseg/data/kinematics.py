@@ -13,7 +13,7 @@ opening in radians, filled on tip rows and empty elsewhere.
 
 A frame at time ``t`` takes, for the camera and for every arm of the procedure, the row set with the
 nearest timestamp (``numpy.searchsorted``; a tie takes the earlier one). A gap larger than the
-tolerance (default 0.15 s) is an error naming the frame.
+tolerance (default :data:`tipseg.matching.DEFAULT_TOLERANCE_S`) is an error naming the frame.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import numpy as np
 from tipseg.data.problems import ProblemLog, at_line, read_csv, strict
 from tipseg.errors import DataFormatError, QuaternionError
 from tipseg.geometry import QUATERNION_NORM_TOLERANCE, Pose
+from tipseg.matching import DEFAULT_TOLERANCE_S
 from tipseg.parts import PARTS
 
 CAMERA_ARM = "camera"
@@ -37,7 +38,6 @@ CAMERA_INSTRUMENT = "endoscope"
 KINEMATICS_COLUMNS: tuple[str, ...] = ("timestamp_s", "arm", "instrument_type", "part",
                                        "x", "y", "z", "qx", "qy", "qz", "qw")
 OPTIONAL_KINEMATICS_COLUMNS: tuple[str, ...] = ("jaw",)
-DEFAULT_TOLERANCE_S = 0.15
 _FLOAT_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 
 

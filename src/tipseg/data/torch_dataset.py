@@ -22,6 +22,7 @@ from tipseg.data.format import Dataset
 from tipseg.data.letterbox import Letterbox
 from tipseg.data.render_cache import RenderCache
 from tipseg.data.splits import FrameRef
+from tipseg.matching import DEFAULT_TOLERANCE_S
 
 IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1)
 IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1)
@@ -42,7 +43,7 @@ class FrameSet(TorchDataset):
         self.renders = renders
         self.augment = augment
         self.labels = labels
-        self.tolerance_s = tolerance_s if tolerance_s is not None else (renders.tolerance_s if renders else 0.15)
+        self.tolerance_s = tolerance_s if tolerance_s is not None else (renders.tolerance_s if renders else DEFAULT_TOLERANCE_S)
         self._memo: dict[int, tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]] = {}
 
     def __len__(self) -> int:
