@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tipseg.config import AugmentConfig, RenderConfig, train_config
+from tipseg.config import AugmentConfig, RenderConfig, override_train_config, train_config
 from tipseg.data import read_dataset
 from tipseg.data.augment import JointAugment
 from tipseg.data.letterbox import Letterbox
@@ -43,6 +43,18 @@ def test_the_validation_tip_dice_is_the_per_image_tip_dice():
     expected = [dice_iou(pred[k] == 3, target[k].numpy() == 3)[0] for k in range(4)]
     assert batch_tip_dice(logits, target).tolist() == pytest.approx(expected, abs=1e-7)
     assert expected[0] == 1.0 and expected[1] == 0.0
+
+
+def test_presets_and_yaml_configs_take_overrides_by_one_rule():
+    """Model fields go to the model, the others to the TrainConfig, None changes nothing, a bad value names where."""
+    cfg = train_config("tiny", epochs=3, seed=2, variant="vis", num_workers=None)
+    assert (cfg.model.epochs, cfg.seed, cfg.model.variant) == (3, 2, "vis")
+    assert cfg.num_workers == train_config("tiny").num_workers
+    again = override_train_config(cfg.model_dump(), "run.yaml", epochs=5, lr=0.01, batch_size=None, seed=None)
+    assert (again.model.epochs, again.lr, again.model.variant, again.seed) == (5, 0.01, "vis", 2)
+    assert again.model.batch_size == cfg.model.batch_size
+    with pytest.raises(TipsegError, match="run.yaml"):
+        override_train_config(cfg.model_dump(), "run.yaml", epochs=0)
 
 
 def test_image_scores_cover_every_part_and_the_instrument():

@@ -525,16 +525,12 @@ def bench_synth_cmd(
 def _train_config(preset_name: str, method: str, variant: str | None, epochs: int | None, batch_size: int | None,
                   seed: int, config: str | None = None, **extra):
     """The TrainConfig of a preset (or of a YAML file) with the command line's overrides."""
-    from tipseg.config import TrainConfig, load_config, load_yaml_config, train_config
+    from tipseg.config import TrainConfig, load_yaml_config, override_train_config, train_config
 
+    over = {"method": method, "variant": variant, "epochs": epochs, "batch_size": batch_size, "seed": seed} | extra
     if config:
-        base = load_yaml_config(TrainConfig, config).model_dump()
-        over = {"method": method, "seed": seed} | {k: v for k, v in extra.items() if v is not None}
-        model = base["model"] | {k: v for k, v in (("variant", variant), ("epochs", epochs),
-                                                   ("batch_size", batch_size)) if v is not None}
-        return load_config(TrainConfig, base | over | {"model": model}, config)
-    return train_config(preset_name, method=method, variant=variant, epochs=epochs, batch_size=batch_size,
-                        seed=seed, **extra)
+        return override_train_config(load_yaml_config(TrainConfig, config).model_dump(), config, **over)
+    return train_config(preset_name, **over)
 
 
 _METHOD_HELP = "vkgl (ours), unet, deeplabv3, swin or colleoni."

@@ -406,10 +406,21 @@ class TrainConfig(StrictModel):
 
 
 def train_config(preset_name: str = "cpu", **overrides) -> TrainConfig:
-    """The training config of a model preset (paper, cpu, realtime, tiny) with top-level field overrides."""
+    """The training config of a model preset (paper, cpu, realtime, tiny) with overrides (see
+    :func:`override_train_config`)."""
     model = preset(MODEL_PRESETS, preset_name, "preset")
+    return override_train_config({"model": model.model_dump()}, "training options", **overrides)
+
+
+def override_train_config(data: dict, where: str | Path | None = None, **overrides) -> TrainConfig:
+    """``data`` (a TrainConfig's fields, ``model`` a dict of ModelConfig's) with flat overrides, validated.
+
+    The one override rule of presets and YAML configs alike: an override named like a ModelConfig field
+    (``epochs``, ``batch_size``, ``variant``, ...) replaces the model's, any other a TrainConfig field
+    (``method``, ``seed``, ``num_workers``, ...); an override of None changes nothing. A bad value raises one
+    readable :class:`TipsegError` naming ``where``.
+    """
     model_fields = set(ModelConfig.model_fields)
     m_over = {k: v for k, v in overrides.items() if k in model_fields and v is not None}
     t_over = {k: v for k, v in overrides.items() if k not in model_fields and v is not None}
-    data = {"model": model.model_dump() | m_over} | t_over
-    return load_config(TrainConfig, data, "training options")
+    return load_config(TrainConfig, data | t_over | {"model": data.get("model", {}) | m_over}, where)
