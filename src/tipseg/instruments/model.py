@@ -15,7 +15,6 @@ import open3d as o3d
 from tipseg.geometry import Pose
 from tipseg.instruments.shapes import merge, rot_x
 from tipseg.overlap import iou
-from tipseg.parts import PART_IDS as PART_LABELS  # noqa: F401 (render.py's name until it imports tipseg.parts)
 from tipseg.parts import PARTS
 
 MATERIALS = ("shaft", "metal", "dark")
