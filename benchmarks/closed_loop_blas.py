@@ -30,7 +30,7 @@ def one(mode: str) -> dict:
 
     def timed(self, prep, probabilities=False):
         out = infer(self, prep, probabilities)
-        seen.append((self.corrector is not None, out.timings_ms["network"]))
+        seen.append((self.loop is not None, out.timings_ms["network"]))
         return out
 
     segmenter.Segmenter.infer = timed

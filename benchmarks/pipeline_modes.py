@@ -12,8 +12,8 @@ from tipseg.bench.streams import procedure_stream
 from tipseg.inference.segmenter import Segmenter
 
 ck, dataset, procedure = sys.argv[1:4]
-seg = Segmenter.from_checkpoint(ck)
-camera, seg.instruments, frames, log = procedure_stream(dataset, procedure, 1280, 960, 40)
+camera, instruments, frames, log = procedure_stream(dataset, procedure, 1280, 960, 40)
+seg = Segmenter.from_checkpoint(ck, instruments=instruments)
 def run(label, **kw):
     it = seg.stream(frames, log, camera, **kw); next(it)
     t0=time.perf_counter(); out=[r.prediction.timings_ms for r in it]; wall=time.perf_counter()-t0

@@ -66,3 +66,27 @@ def tipseg_main(monkeypatch, capsys):
         return code, out, err
 
     return run
+
+
+#: how far right of R the stand-in network of ``network_sees_r_shifted`` sees the instruments, in network input
+#: pixels (15 frame pixels: the tiny preset's input is 64x48 for the 320x240 frames)
+SEEN_SHIFT_PX = 3
+
+
+@pytest.fixture()
+def network_sees_r_shifted(monkeypatch):
+    """VKGL replaced by a stand-in that outputs confident logits of R moved SEEN_SHIFT_PX input pixels to the
+    right: a network that sees the instruments where the kinematics are not (a briefly trained one sees next
+    to nothing, and the closed loop rightly leaves such kinematics alone). Returns the shift."""
+    import torch
+    import torch.nn.functional as F
+
+    from tipseg.models.base import VKGLOutput
+    from tipseg.models.vkgl import VKGL
+
+    def sees_the_render_shifted_right(self, image, render=None):
+        moved = torch.roll(render.long(), shifts=SEEN_SHIFT_PX, dims=-1)
+        return VKGLOutput(10.0 * F.one_hot(moved, 4).permute(0, 3, 1, 2).to(image.dtype))
+
+    monkeypatch.setattr(VKGL, "forward", sees_the_render_shifted_right)
+    return SEEN_SHIFT_PX

@@ -45,12 +45,7 @@ LAYERS: tuple[frozenset[str], ...] = (
 
 #: Edges that are known to offend and are being fixed under issue 19, one ``"a -> b"`` each. The test
 #: fails on any other offending edge, and on an entry here that no longer offends (delete it then).
-KNOWN_UNTIL_ISSUE_19_LANDS: frozenset[str] = frozenset({
-    "tipseg.engine.closed_loop -> tipseg.engine.evaluate",
-    "tipseg.engine.evaluate -> tipseg.engine.closed_loop",
-    "tipseg.inference.export -> tipseg.inference.segmenter",
-    "tipseg.inference.segmenter -> tipseg.inference.export",
-})
+KNOWN_UNTIL_ISSUE_19_LANDS: frozenset[str] = frozenset()  # emptied when issue 19 landed: no edge is excused
 
 
 @dataclass(frozen=True)

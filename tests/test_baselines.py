@@ -42,7 +42,7 @@ def first_conv_weight(model: torch.nn.Module) -> torch.Tensor:
 
 
 def test_method_names_and_classes():
-    assert METHODS == ("vkgl", "unet", "deeplabv3", "swin", "colleoni")
+    assert tuple(METHODS) == ("vkgl", "unet", "deeplabv3", "swin", "colleoni")
     assert set(KINEMATICS_METHODS) == {"vkgl", "colleoni"}
     classes = {"vkgl": VKGL, "unet": UNet, "deeplabv3": DeepLabV3, "swin": Swin, "colleoni": Colleoni}
     for method in ("vkgl", "unet", "deeplabv3", "colleoni"):

@@ -67,8 +67,8 @@ def test_rendering_only_the_networks_pixels_gives_the_same_input_and_labels_as_t
     proc = read_dataset(tiny_dataset).procedures[procs[1]]
     frame = proc.load_frame(0, load_right=False)
     fast = seg.prepare(frame.left, frame.kinematics, proc.camera_left)
-    seg.full_render = True
-    full = seg.prepare(frame.left, frame.kinematics, proc.camera_left)
+    full = Segmenter.from_checkpoint(path, instruments=tiny_dataset, full_render=True).prepare(
+        frame.left, frame.kinematics, proc.camera_left)
     assert fast.render.shape == fast.letterbox.inner_hw and full.render.shape == frame.left.shape[:2]
     assert fast.render_input.max() > 0
     torch.testing.assert_close(fast.render_input, full.render_input, rtol=0, atol=0)
@@ -254,21 +254,6 @@ def test_predict_a_folder_of_images_and_a_video_reporting_bad_frames(ckpt, tiny_
     assert len(list((tmp_path / "p4" / "labels").glob("*.png"))) == 2
 
 
-#: How far right of R the stand-in network of the closed-loop test sees the instruments, in network input
-#: pixels (15 frame pixels: the tiny preset's input is 64x48 for the 320x240 frames).
-SEEN_SHIFT_PX = 3
-
-
-def _sees_the_render_shifted_right(self, image, render=None):
-    """A stand-in for VKGL.forward: confident logits of R moved SEEN_SHIFT_PX input pixels to the right."""
-    import torch.nn.functional as F
-
-    from tipseg.models.vkgl import VKGLOutput
-
-    moved = torch.roll(render.long(), shifts=SEEN_SHIFT_PX, dims=-1)
-    return VKGLOutput(10.0 * F.one_hot(moved, 4).permute(0, 3, 1, 2).to(image.dtype))
-
-
 def _rendered_tip_columns(kinematics_csv, proc, instruments) -> np.ndarray:
     """Mean column of the rendered tip pixels of each frame of ``proc``, with the kinematics of ``kinematics_csv``."""
     from tipseg.data import read_kinematics
@@ -282,16 +267,14 @@ def _rendered_tip_columns(kinematics_csv, proc, instruments) -> np.ndarray:
     return np.asarray(cols)
 
 
-def test_the_closed_loop_through_evaluate_and_predict(ckpt, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
+def test_the_closed_loop_through_evaluate_and_predict(ckpt, tiny_dataset, tmp_path, tipseg_main, network_sees_r_shifted):
     """--correct-kinematics: the loop moves the kinematics towards what the network sees, its figures and the
     robot team's outputs are written (issue 10). The network is a stand-in that sees the instruments 15 frame
     pixels right of R (a briefly trained one sees next to nothing, and the loop rightly leaves such kinematics
     alone): the corrected kinematics must render the tip at least 5 pixels further right, in evaluate and in
     predict."""
     from tipseg.instruments import load_instrument
-    from tipseg.models.vkgl import VKGL
 
-    monkeypatch.setattr(VKGL, "forward", _sees_the_render_shifted_right)
     path, procs = ckpt
     ds = read_dataset(tiny_dataset)
     proc = ds.procedures[procs[1]]

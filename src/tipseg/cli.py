@@ -533,7 +533,8 @@ def _train_config(preset_name: str, method: str, variant: str | None, epochs: in
     return train_config(preset_name, **over)
 
 
-_METHOD_HELP = "vkgl (ours), unet, deeplabv3, swin or colleoni."
+_METHOD_HELP = ("vkgl (ours) or a baseline of the method registry (tipseg.models.METHODS; docs/extending.md); "
+                "an unknown name is answered with the list.")
 _VARIANT_HELP = "VKGL ablation (Table III): vis, vis+gcn, vis+kin, vis+kin+gcn, full."
 
 
@@ -583,11 +584,9 @@ def train_cmd(
 
 
 def _check_method(method: str) -> None:
-    from tipseg.errors import TipsegError
-    from tipseg.models import METHODS
+    from tipseg.models import check_method  # torch only once a verb needs it: `tipseg --help` stays fast
 
-    if method not in METHODS:
-        raise TipsegError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    check_method(method)
 
 
 @app.command("evaluate")
@@ -649,8 +648,8 @@ def _correction_config(enabled: bool, path: str | None):
 @app.command("cv")
 def cv_cmd(
     dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml, >= 2 procedures)."),
-    methods: list[str] = typer.Option(..., "--methods", "-m", help="Methods (repeatable): vkgl, unet, deeplabv3, swin, "
-                                      "colleoni, or a VKGL ablation such as 'vkgl[vis+gcn]'."),
+    methods: list[str] = typer.Option(..., "--methods", "-m", help="Methods (repeatable): vkgl or a baseline of the "
+                                      "method registry (e.g. unet, colleoni), or a VKGL ablation such as 'vkgl[vis+gcn]'."),
     out: str = typer.Option(..., "--out", help="Results folder (runs/, tables, figures)."),
     variants: list[str] = typer.Option(None, "--variants", help="Also run these VKGL ablations (Table III)."),
     seeds: list[int] = typer.Option(None, "--seeds", help="Training seeds (repeatable; default 0)."),

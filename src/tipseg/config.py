@@ -343,7 +343,6 @@ SYNTH_PRESETS: dict[str, SynthConfig] = {
 # ---------------------------------------------------------------------------------------------------
 # Training (issue 7, tipseg.engine; docs/training.md)
 # ---------------------------------------------------------------------------------------------------
-Method = Literal["vkgl", "unet", "deeplabv3", "swin", "colleoni"]
 TestTimeMode = Literal["none", "bn", "tent"]
 
 
@@ -375,14 +374,16 @@ class AugmentConfig(StrictModel):
 class TrainConfig(StrictModel):
     """How a network is trained (the paper's schedule by default) and scored.
 
-    ``method``: vkgl (``model.variant`` picks the Table III row) or a baseline. Adam at ``lr``, StepLR
+    ``method``: a name of the method registry (``tipseg.models.METHODS``: vkgl, whose ``model.variant``
+    picks the Table III row, or a baseline), a lowercase name checked against the registry when the network
+    is built (configs sit below the models, so they do not list them). Adam at ``lr``, StepLR
     multiplying it by ``lr_gamma`` every ``lr_step`` epochs. ``model.epochs`` / ``model.batch_size`` are
     the schedule's length and batch. ``val_fraction``: the last frames (in time) of each training
     procedure held out for the "best" checkpoint; never the test procedure. ``test_time``: adaptation
     before scoring a held-out procedure (``bn``: the paper's test-time BN update).
     """
 
-    method: Method = "vkgl"
+    method: str = Field("vkgl", pattern=r"^[a-z][a-z0-9_]*$")
     model: ModelConfig = ModelConfig()
     lr: float = Field(1e-3, gt=0.0, le=1.0)
     lr_step: int = Field(5, ge=1)

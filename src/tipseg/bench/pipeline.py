@@ -64,8 +64,8 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
         n = frames or PIPELINE_FRAMES.get(name, 20)
         torch.manual_seed(seed)
         if checkpoint is not None:
-            seg = seg0
-            camera, seg.instruments, clip, log = procedure_stream(dataset, procedure, width, height, n + 1)
+            camera, instruments, clip, log = procedure_stream(dataset, procedure, width, height, n + 1)
+            seg = Segmenter.from_checkpoint(checkpoint, instruments=instruments)
             stream_frames, n = clip, len(clip) - 1
         else:
             cfg = preset(MODEL_PRESETS, name, "model preset")
@@ -91,7 +91,7 @@ def bench_pipeline(presets: tuple[str, ...] = ("cpu", "paper"), width: int = 128
         if closed_loop and seg.uses_kinematics:
             seg.correct_kinematics()
             results[name]["closed_loop"] = _timed_stream(seg, stream_frames, log, camera, n)  # network twice + correction
-            seg.corrector = None
+            seg.loop = None  # the loop open again
     source = ({"checkpoint": str(checkpoint), "dataset": str(dataset), "procedure": procedure}
               if checkpoint is not None else {"scene": "two-arm scene, random images, random weights"})
     return {"benchmark": "pipeline", "camera": [width, height], "method": method, "load_avg_1m_start": load_start,

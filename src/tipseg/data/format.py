@@ -18,7 +18,7 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -46,6 +46,7 @@ from tipseg.data.labelme import (
 from tipseg.data.problems import ProblemLog, at_line, inside, read_csv, read_mapping, strict
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera, Pose
+from tipseg.instruments import load_instrument
 
 DATASET_YAML = "dataset.yaml"
 CAMERA_YAML = "camera.yaml"
@@ -90,7 +91,7 @@ class Frame:
     procedure: str
     frame_id: str
     timestamp_s: float
-    left: np.ndarray  #: (H, W, 3) uint8 RGB
+    left: np.ndarray | None  #: (H, W, 3) uint8 RGB (None when not loaded)
     right: np.ndarray | None  #: (H, W, 3) uint8 RGB
     labels: np.ndarray | None  #: (H, W) uint8 0..3 from the LabelMe file
     instances: np.ndarray | None  #: (H, W) int64, arm index (LabelMe group_id), -1 = none
@@ -254,14 +255,15 @@ class Procedure:
     def _where(self, rec: FrameRecord) -> str:
         return f"{at_line(self.folder / FRAMES_CSV, rec.line)} (frame {rec.frame_id})"
 
-    def load_frame(self, frame: int | str, tolerance_s: float = DEFAULT_TOLERANCE_S, *, load_right: bool = True,
-                   load_labels: bool = True) -> Frame:
-        """Images, LabelMe labels and matched kinematics of one frame (by index or frame id)."""
+    def load_frame(self, frame: int | str, tolerance_s: float = DEFAULT_TOLERANCE_S, *, load_left: bool = True,
+                   load_right: bool = True, load_labels: bool = True) -> Frame:
+        """Images, LabelMe labels and matched kinematics of one frame (by index or frame id); an image not
+        asked for (``load_left`` / ``load_right`` False) is not read and is None."""
         rec = self.record(frame)
         kin = self.frame_kinematics(rec.timestamp_s, tolerance_s, self._where(rec)) if self.has_kinematics else None
         cam = self.camera_left
         where = self._where(rec)
-        left = read_image(rec.left, (cam.width, cam.height), "left", where)
+        left = read_image(rec.left, (cam.width, cam.height), "left", where) if load_left else None
         right = None
         if load_right and rec.right is not None:
             rcam = self.camera_right or cam
@@ -295,6 +297,10 @@ class Dataset:
 
     def __repr__(self) -> str:
         return f"Dataset({self.name!r}, procedures={list(self.procedures)})"
+
+    def instrument_models(self) -> dict:
+        """``{instrument type: InstrumentModel}`` of dataset.yaml's instruments (built-in or the dataset's CAD)."""
+        return {t: load_instrument(spec, self.root) for t, spec in self.instruments.items()}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -963,10 +969,11 @@ class DatasetWriter:
         return False
 
 
-def require_kinematics(dataset: Dataset, procedures, label: str) -> None:
-    """Refuse, in one line, a method that needs kinematics on procedures that have none."""
+def require_kinematics(dataset: Dataset, procedures, label: str, image_only: Sequence[str] = ()) -> None:
+    """Refuse, in one line, a method that needs kinematics on procedures that have none; the message names
+    the ``image_only`` methods (the caller's registry: tipseg.models.IMAGE_ONLY_LABELS) that would do."""
     missing = [p for p in procedures if p in dataset.procedures and not dataset.procedures[p].has_kinematics]
     if missing:
+        others = f"; image-only methods: {', '.join(image_only)}" if image_only else ""
         raise TipsegError(f"{label} needs kinematics, but {', '.join(missing)} {'has' if len(missing) == 1 else 'have'} "
-                          f"no {KINEMATICS_CSV} (an image-only dataset); image-only methods: unet, deeplabv3, swin, "
-                          "vkgl[vis], vkgl[vis+gcn]", dataset.root / missing[0] / KINEMATICS_CSV)
+                          f"no {KINEMATICS_CSV} (an image-only dataset){others}", dataset.root / missing[0] / KINEMATICS_CSV)

@@ -91,8 +91,8 @@ class RenderCache:
         if self._renderer is None:
             self._renderer = KinematicsRenderer(self.config)
             self._instruments = {t: load_instrument(s, self.dataset.root) for t, s in self.dataset.instruments.items()}
-        proc = self.dataset.procedures[procedure]
-        frame = proc.load_frame(index, self.tolerance_s, load_right=False, load_labels=False)
+        proc = self.dataset.procedures[procedure]  # the kinematics alone: no image is decoded to render R
+        frame = proc.load_frame(index, self.tolerance_s, load_left=False, load_right=False, load_labels=False)
         return self._renderer.render_frame(proc.camera_left, frame.kinematics, self._instruments).labels
 
     def labels(self, procedure: str, index: int) -> np.ndarray:

@@ -13,6 +13,8 @@ epoch costs no disk reads; with ``augment`` the geometric and colour transforms 
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
@@ -74,7 +76,20 @@ class FrameSet(TorchDataset):
             image = torch.from_numpy(lb.image(rgb)).permute(2, 0, 1).contiguous()
             target = torch.from_numpy(lb.labels(labels).astype(np.int64)) if labels is not None else None
             self._memo[i] = (image, target, torch.from_numpy(lb.labels(render).astype(np.int64)))
+        elif self._memo[i][2] is None:  # an image kept by with_renders: only R is read
+            image, target, _ = self._memo[i]
+            proc_name, idx = self.frames[i]
+            self._memo[i] = (image, target, torch.from_numpy(self.letterbox(i).labels(
+                self.renders.labels(proc_name, idx)).astype(np.int64)))
         return self._memo[i]
+
+    def with_renders(self, renders) -> FrameSet:
+        """The same frames with R read from ``renders`` (e.g. the closed loop's corrected renders); the images
+        (and targets) already loaded are kept, not decoded again."""
+        other = copy.copy(self)
+        other.renders = renders
+        other._memo = {i: (image, target, None) for i, (image, target, _) in self._memo.items()}
+        return other
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict:
         """Item ``key``: an index, or ``(index, seed)`` from :class:`tipseg.data.sampler.EpochSampler`, whose

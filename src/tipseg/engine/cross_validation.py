@@ -33,11 +33,19 @@ from pathlib import Path
 
 from tipseg.atomic import write_json_atomic, write_text_atomic
 from tipseg.config import TrainConfig, load_config
-from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset
+from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset, require_kinematics
+from tipseg.engine.cv_closed_loop import cv_closed_loop
 from tipseg.errors import TipsegError
+from tipseg.models.registry import (
+    ABLATION_LADDER,
+    EXTRA_LABELS,
+    IMAGE_ONLY_LABELS,
+    METHODS,
+    OURS,
+    uses_kinematics,
+)
 
 _SPEC = re.compile(r"^(?P<method>[a-z0-9]+)(\[(?P<variant>[a-z+]+)\])?$")
-IMAGE_ONLY_LABELS = ("unet", "deeplabv3", "swin", "vkgl[vis]", "vkgl[vis+gcn]")
 _COMPARED = ("method", "seed")  # fields that may differ between the runs of one table
 _MODEL_COMPARED = ("variant", "nc_negatives")
 
@@ -60,17 +68,15 @@ def dataset_fingerprint(ds: Dataset) -> str:
 
 def parse_method(spec: str, base: TrainConfig) -> TrainConfig:
     """``unet`` | ``vkgl`` | ``vkgl[vis+gcn]`` | ``vkgl[full+batchneg]`` -> the run's config."""
-    from tipseg.models import METHODS
-
     m = _SPEC.match(spec.strip())
     if not m or m["method"] not in METHODS:
-        raise TipsegError(f"unknown method {spec!r}; choose from {', '.join(METHODS)} "
-                          "(vkgl also as vkgl[vis], vkgl[vis+gcn], vkgl[vis+kin], vkgl[vis+kin+gcn], vkgl[full+batchneg])")
+        variants = ", ".join(lab for lab in (*ABLATION_LADDER, *EXTRA_LABELS) if lab != OURS)
+        raise TipsegError(f"unknown method {spec!r}; choose from {', '.join(METHODS)} ({OURS} also as {variants})")
     model = base.model.model_dump()
     variant = m["variant"]
     if variant is not None:
-        if m["method"] != "vkgl":
-            raise TipsegError(f"{spec!r}: only vkgl has variants")
+        if m["method"] != OURS:
+            raise TipsegError(f"{spec!r}: only {OURS} has variants")
         if variant.endswith("+batchneg"):
             variant, model["nc_negatives"] = variant[: -len("+batchneg")], "batch"
         model["variant"] = variant
@@ -156,7 +162,7 @@ def run_fold(run: Run, ds: Dataset, fold, folder: Path, cache_dir=None, progress
     from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
     from tipseg.engine.evaluate import evaluate_network, measure_fps, write_rows
     from tipseg.engine.train import train
-    from tipseg.models import count_parameters, uses_kinematics
+    from tipseg.models import count_parameters
     from tipseg.provenance import provenance
 
     t0 = time.perf_counter()
@@ -323,7 +329,6 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], 
     from tipseg.engine.evaluate import evaluate_network, read_rows, write_rows
     from tipseg.engine.report import robustness_plot, robustness_table
     from tipseg.engine.statistics import paired_bootstrap
-    from tipseg.models import uses_kinematics
 
     datasets = {s: read_dataset(p) for s, p in sorted(scales.items())}
     points, flat = [], set()
@@ -380,7 +385,7 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
 
     ``report_only``: train nothing; write the tables and figures of the folds already finished.
     ``correction`` (a CorrectionConfig): also score the kinematics methods' fold models with the loop
-    closed (:func:`tipseg.engine.closed_loop.cv_closed_loop`: closed_loop.md / .json).
+    closed (:func:`tipseg.engine.cv_closed_loop.cv_closed_loop`: closed_loop.md / .json).
     ``allow_dirty=False`` (``tipseg cv`` without ``--allow-dirty``): refuse to train from a git work tree
     with uncommitted changes (:func:`tipseg.provenance.require_clean_tree`); either way the diff is
     recorded beside each fold's metrics.json.
@@ -403,12 +408,9 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     if not methods:
         raise TipsegError("no methods given (e.g. --methods vkgl unet colleoni)")
     configs = [parse_method(m, base.model_copy(update={"seed": s})) for s in seeds for m in methods]
-    from tipseg.data import require_kinematics
-    from tipseg.models import uses_kinematics
-
     for c in configs:  # before anything trains: an image-only dataset refuses kinematics methods at once
         if uses_kinematics(c.method, c.model):
-            require_kinematics(ds, list(ds.procedures), c.label)
+            require_kinematics(ds, list(ds.procedures), c.label, IMAGE_ONLY_LABELS)
     fingerprint = dataset_fingerprint(ds)
     runs = [Run(c, preset, fingerprint) for c in configs]
     key = comparison_key(base, preset, fingerprint)
@@ -495,8 +497,6 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
         rows, _, _ = collect(out, key)
         paths += run_robustness(out, runs, all_folds, robustness, rows, made_by, cache_dir, log)
     if correction is not None:
-        from tipseg.engine.closed_loop import cv_closed_loop
-
         paths += cv_closed_loop(out, ds, runs, all_folds, correction, made_by, cache_dir, log)
     if elsewhere:
         raise TipsegError(f"{len(elsewhere)} fold(s) held by a process of another host are not finished, so the "

@@ -20,11 +20,14 @@ import torch
 from torch.utils.data import DataLoader
 
 from tipseg.atomic import atomic_open, write_json_atomic, write_png_atomic
-from tipseg.config import TestTimeConfig, TrainConfig
+from tipseg.config import CorrectionConfig, RenderConfig, TestTimeConfig, TrainConfig
+from tipseg.correction.closed_loop import ClosedLoop, CorrectedRenders, summarise_steps
+from tipseg.data.format import require_kinematics
 from tipseg.data.torch_dataset import FrameSet
 from tipseg.engine.metrics import SCORE_KEYS, image_scores, summarise
 from tipseg.engine.test_time import adapt
 from tipseg.errors import TipsegError
+from tipseg.models.registry import IMAGE_ONLY_LABELS
 from tipseg.progress import track
 
 ROW_KEYS = ("method", "label", "seed", "fold", "frame_id", *SCORE_KEYS, "tip_empty")
@@ -58,21 +61,21 @@ def node_cosine(nodes: list[torch.Tensor]) -> dict | None:
     return out
 
 
-def predict_procedure(net, frames: FrameSet, batch_size: int = 4, device="cpu", predictions_dir: Path | None = None):
-    """Yield ``(index, label-size prediction uint8)`` per frame; collects VKGL node states in ``net._nodes``."""
-    nodes = []
+def predict_frames(net, frames: FrameSet, batch_size: int = 4, device="cpu", predictions_dir: Path | None = None,
+                   nodes: list | None = None):
+    """Yield ``(index, label-size prediction uint8)`` per frame; VKGL's image-graph node states are appended
+    to ``nodes`` (one (B, 3, D) tensor per batch) when a list is given."""
     net.eval()
     with torch.inference_mode():
         for image, render, idx in _batches(frames, batch_size, device):
             out = net(image, render)
-            if getattr(out, "nodes_img", None) is not None:
+            if nodes is not None and getattr(out, "nodes_img", None) is not None:
                 nodes.append(out.nodes_img.cpu())
             for k, i in enumerate(idx):
                 pred = frames.letterbox(i).labels_back(out.logits[k])
                 if predictions_dir is not None:
                     _write_prediction(predictions_dir, frames, i, pred)
                 yield i, pred
-    net._nodes = nodes
 
 
 def _write_prediction(folder: Path, frames: FrameSet, i: int, pred: np.ndarray) -> None:
@@ -83,68 +86,86 @@ def _write_prediction(folder: Path, frames: FrameSet, i: int, pred: np.ndarray) 
     write_png_atomic(folder / f"{rec.frame_id}.png", pred)
 
 
+def labelled_frames(dataset, procedure: str, tolerance_s: float) -> list:
+    """Every frame of ``procedure`` with its labels, arm instances and kinematics, read once (no image is
+    decoded: the network's inputs come from a FrameSet)."""
+    proc = dataset.procedures[procedure]
+    out = []
+    for i in range(len(proc.frames)):
+        frame = proc.load_frame(i, tolerance_s, load_left=False, load_right=False, load_labels=True)
+        if frame.labels is None:
+            raise TipsegError(f"frame {frame.frame_id} has no label file; it cannot be scored", proc.folder / "frames.csv")
+        out.append(frame)
+    return out
+
+
+def close_the_loop(dataset, procedure: str, frames: list, predictions: dict[int, np.ndarray], renders,
+                   render: RenderConfig, config: CorrectionConfig) -> tuple[ClosedLoop, dict, CorrectedRenders]:
+    """The closed loop over ``procedure``'s predicted frames (time order): each first-pass prediction corrects
+    that frame's kinematics and R is re-rendered. ``frames``: :func:`labelled_frames`. Returns the loop, its
+    step per frame index, and the corrected R read like a render cache."""
+    cam = dataset.procedures[procedure].camera_left
+    loop = ClosedLoop(dataset.instrument_models(), render, config)
+    corrected = CorrectedRenders(renders)
+    steps = {}
+    for i in sorted(predictions, key=lambda i: frames[i].timestamp_s):
+        f = frames[i]
+        steps[i] = loop.step(cam, f.kinematics, predictions[i], f.labels, f.instances)
+        corrected.renders[(procedure, i)] = steps[i].render.labels
+    return loop, steps, corrected
+
+
 def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, test_time: str = "bn",
                      batch_size: int | None = None, device="cpu", predictions_dir: Path | None = None,
                      correction=None, correction_out: Path | None = None) -> tuple[list[dict], dict]:
     """(per-image rows, summary) of ``net`` on ``procedure``; ``net`` is adapted on a copy, never in place.
 
-    ``correction`` (a CorrectionConfig; kinematics methods only) closes the loop: the predictions correct
-    the kinematics, R is re-rendered and the network runs again; the rows and summary are the second
-    pass's, with the first pass's summary as ``open_loop`` and the correction's figures as ``correction``
-    (its corrected kinematics and hand-eye go to ``correction_out``)."""
+    Each frame's image is decoded once (the FrameSet keeps it for the adaptation and every pass) and its
+    labels are read once. ``correction`` (a CorrectionConfig; kinematics methods only) closes the loop
+    (:class:`tipseg.correction.ClosedLoop`): the predictions correct the kinematics, R is re-rendered and
+    the network runs again; the rows and summary are the second pass's, with the first pass's summary as
+    ``open_loop`` and the correction's figures as ``correction`` (its corrected kinematics and hand-eye go
+    to ``correction_out``)."""
     batch_size = batch_size or cfg.model.batch_size
     proc = dataset.procedures[procedure]
     refs = [(procedure, i) for i in range(len(proc.frames))]
     if not refs:
         raise TipsegError(f"procedure {procedure} has no frames", proc.folder / "frames.csv")
     inputs = FrameSet(dataset, refs, cfg.model.input_hw, renders, labels=False)
+    labelled = labelled_frames(dataset, procedure, inputs.tolerance_s)
     net = copy.deepcopy(net).to(device)
     t0 = time.perf_counter()
     adapted = adapt(net, _adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
     closed = correction is not None and renders is not None
+    nodes: list = []
 
     def score(frames, out_dir):
         rows, preds = [], {}
-        for i, pred in track(predict_procedure(net, frames, batch_size, device, out_dir),
+        nodes.clear()
+        for i, pred in track(predict_frames(net, frames, batch_size, device, out_dir, nodes),
                              f"evaluating {procedure} (test-time {test_time})", total=len(refs)):
-            _, labels, _ = inputs_with_labels(dataset, refs[i], frames)
             rows.append({"method": cfg.method, "label": cfg.label, "seed": cfg.seed, "fold": procedure,
-                         "frame_id": proc.record(i).frame_id, **image_scores(pred, labels)})
+                         "frame_id": proc.record(i).frame_id, **image_scores(pred, labelled[i].labels)})
             preds[i] = pred
         return rows, preds
 
     rows, preds = score(inputs, None if closed else predictions_dir)
     extra = {}
     if closed:
-        from tipseg.engine.closed_loop import (
-            correct_procedure,
-            summarise_correction,
-            write_correction_outputs,
-        )
-
         extra["open_loop"] = summarise(rows)
-        run = correct_procedure(dataset, procedure, preds, renders, cfg.render, correction, progress=False)
-        rows, _ = score(FrameSet(dataset, refs, cfg.model.input_hw, run.renders, labels=False), predictions_dir)
-        per_frame = {r["frame_id"]: r for r in run.rows}
+        loop, steps, corrected = close_the_loop(dataset, procedure, labelled, preds, renders, cfg.render, correction)
+        rows, _ = score(inputs.with_renders(corrected), predictions_dir)
+        per_frame = {proc.record(i).frame_id: step.row() for i, step in steps.items()}
         for r in rows:
-            r.update({k: v for k, v in per_frame.get(r["frame_id"], {}).items() if k != "frame_id"})
-        extra["correction"] = summarise_correction(run) | {"config": correction.model_dump(mode="json")}
+            r.update(per_frame.get(r["frame_id"], {}))
+        extra["correction"] = summarise_steps(list(per_frame.values())) | {"config": correction.model_dump(mode="json")}
         if correction_out is not None:
-            write_correction_outputs(correction_out, run)
+            loop.write(correction_out)
     summary = summarise(rows) | extra | {"test_time": adapted, "seconds": round(time.perf_counter() - t0, 2)}
-    cos = node_cosine(getattr(net, "_nodes", []))
+    cos = node_cosine(nodes)
     if cos is not None:
         summary["node_cosine_between_images"] = cos
     return rows, summary
-
-
-def inputs_with_labels(dataset, ref, inputs: FrameSet):
-    """The frame's own-size (image, labels, render) — labels read from its LabelMe file."""
-    proc = dataset.procedures[ref[0]]
-    frame = proc.load_frame(ref[1], inputs.tolerance_s, load_right=False, load_labels=True)
-    if frame.labels is None:
-        raise TipsegError(f"frame {frame.frame_id} has no label file; it cannot be scored", proc.folder / "frames.csv")
-    return frame.left, frame.labels, None
 
 
 def measure_fps(net, input_hw: tuple[int, int], runs: int = 20, warmup: int = 3, device="cpu") -> float:
@@ -163,7 +184,7 @@ def measure_fps(net, input_hw: tuple[int, int], runs: int = 20, warmup: int = 3,
     return round(runs / (time.perf_counter() - t0), 2)
 
 
-#: per-image columns the closed loop adds (engine.closed_loop)
+#: per-image columns the closed loop adds, in the order the result files have them
 CLOSED_LOOP_KEYS = ("render_tip_iou_before", "render_tip_iou_after", "tip_offset_px_before", "tip_offset_px_after",
                     "correction_ms")
 
@@ -207,9 +228,7 @@ def evaluate_checkpoint(ckpt_path, dataset, procedure: str, test_time: list[str]
     check_procedures(ds, [procedure])
     needs_r = uses_kinematics(ckpt.config.method, ckpt.config.model)
     if needs_r:
-        from tipseg.data import require_kinematics
-
-        require_kinematics(ds, [procedure], ckpt.config.label)
+        require_kinematics(ds, [procedure], ckpt.config.label, IMAGE_ONLY_LABELS)
     if needs_r and not ds.instruments:
         raise TipsegError(f"{ckpt.config.label} needs kinematics; the dataset has no instruments", f"{ds.root}/dataset.yaml")
     out = Path(out) if out is not None else None

@@ -17,13 +17,13 @@ import numpy as np
 from tipseg.engine.report_tables import check_robustness_points, group, main_labels
 from tipseg.engine.report_text import NO_RUNS, one_line, scale_name
 from tipseg.engine.statistics import Row
+from tipseg.models.registry import KNOWN_LABELS
 
 DPI = 150
 #: fixed colours (matplotlib tab10) so a label keeps its colour in every figure
 _PALETTE = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd",
             "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
-_KNOWN = ("vkgl", "unet", "deeplabv3", "swin", "colleoni",
-          "vkgl[vis]", "vkgl[vis+gcn]", "vkgl[vis+kin]", "vkgl[vis+kin+gcn]", "vkgl[full+batchneg]")
+_KNOWN = KNOWN_LABELS  # the registry's labels, in its order: each keeps its colour
 
 _STYLE = {"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 12, "xtick.labelsize": 10,
           "ytick.labelsize": 10, "legend.fontsize": 10, "axes.spines.top": False, "axes.spines.right": False}

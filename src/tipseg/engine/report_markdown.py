@@ -11,7 +11,7 @@ from typing import Any
 
 from tipseg.engine.report_tables import OURS, check_robustness_points, pct
 from tipseg.engine.report_text import NO_RUNS, one_line, scale_name
-from tipseg.engine.statistics import ABLATION_LADDER
+from tipseg.models.registry import ABLATION_LADDER
 
 
 def _md_head(made_by: str, title: str) -> list[str]:

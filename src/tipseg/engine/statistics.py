@@ -41,10 +41,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-#: the display order of the methods (our method first)
-METHOD_ORDER = ("vkgl", "unet", "deeplabv3", "swin", "colleoni")
-#: the ablation ladder of our method, from the image-only model to the full one
-ABLATION_LADDER = ("vkgl[vis]", "vkgl[vis+gcn]", "vkgl[vis+kin]", "vkgl[vis+kin+gcn]", "vkgl")
+from tipseg.models.registry import ABLATION_LADDER, METHODS
+
+#: the display order of the methods (our method first): the registry's order
+METHOD_ORDER = tuple(METHODS)
 #: bootstrap index draws held in memory at once (resamples x images)
 _CHUNK = 2_000_000
 

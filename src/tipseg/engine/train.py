@@ -29,7 +29,9 @@ from typing import NamedTuple
 
 from tipseg.atomic import atomic_open, write_json_atomic
 from tipseg.config import TrainConfig
+from tipseg.data.format import require_kinematics
 from tipseg.errors import TipsegError
+from tipseg.models.registry import IMAGE_ONLY_LABELS, uses_kinematics
 
 
 class TrainResult(NamedTuple):
@@ -91,7 +93,6 @@ def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress
     from tipseg.data.sampler import EpochSampler
     from tipseg.data.splits import train_val_split
     from tipseg.data.torch_dataset import FrameSet
-    from tipseg.models import uses_kinematics
 
     train_refs, val_refs = train_val_split(dataset, procedures, cfg.val_fraction)
     renders = None
@@ -172,12 +173,8 @@ def train(dataset, procedures, out, cfg: TrainConfig, preset: str = "custom", *,
         start_epoch = 0 if done is None else done + 1
         ckpt_path = str(last)
         _keep_csv_log(out / "logs" / "csv")
-    from tipseg.models import uses_kinematics
-
     if uses_kinematics(cfg.method, cfg.model):
-        from tipseg.data import require_kinematics
-
-        require_kinematics(ds, procedures, f"method {cfg.label}")
+        require_kinematics(ds, procedures, f"method {cfg.label}", IMAGE_ONLY_LABELS)
         if not ds.instruments:
             raise TipsegError(f"method {cfg.label} needs kinematics and instrument models; the dataset has none",
                               f"{ds.root}/dataset.yaml")

@@ -24,8 +24,9 @@ import torch
 
 from tipseg.atomic import temporary_name
 from tipseg.errors import TipsegError
+from tipseg.inference.onnx_network import ONNX_FORMAT
+from tipseg.inference.segmenter import Segmenter
 
-ONNX_FORMAT = "tipseg-onnx-1"
 MAX_LOGIT_DIFF = 1e-3
 
 
@@ -69,7 +70,6 @@ def export_onnx(checkpoint, onnx_path, dataset=None, procedure: str | None = Non
     import onnx
     import onnxruntime as ort
 
-    from tipseg.inference.segmenter import Segmenter
 
     onnx_path = Path(onnx_path)
     if onnx_path.is_dir():
@@ -116,40 +116,3 @@ def export_onnx(checkpoint, onnx_path, dataset=None, procedure: str | None = Non
     return {"onnx": str(onnx_path), "method": seg.config.method, "preset": seg.preset,
             "input_hw": list(seg.config.model.input_hw), "inputs": names, "checked_frames": len(inputs),
             "real_inputs": dataset is not None, "max_abs_logit_diff": max(diffs), "label_agreement": min(agree)}
-
-
-class OnnxNetwork:
-    """An exported network with the PyTorch networks' call: ``net(image, render) -> VKGLOutput``."""
-
-    def __init__(self, path, config, preset: str):
-        import onnxruntime as ort
-
-        path = Path(path)
-        if not path.is_file():
-            raise TipsegError("ONNX file not found", path)
-        try:
-            self.session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        except Exception as err:  # noqa: BLE001 - any unreadable file is the user's input problem
-            raise TipsegError(f"not a readable ONNX file ({str(err)[:160]})", path) from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        if meta.get("tipseg") != ONNX_FORMAT:
-            raise TipsegError("not a tipseg ONNX export (no tipseg metadata)", path)
-        if meta.get("config") != config.model_dump_json():
-            raise TipsegError(f"exported from another network (method {meta.get('method')}, preset {meta.get('preset')}, "
-                              f"input {meta.get('input_hw')}) than the checkpoint ({config.method}, {preset}, "
-                              f"input {list(config.model.input_hw)})", path)
-        self.inputs = [i.name for i in self.session.get_inputs()]
-
-    def eval(self):
-        return self
-
-    def to(self, device):
-        return self
-
-    def __call__(self, image: torch.Tensor, render: torch.Tensor | None = None):
-        from tipseg.models.vkgl import VKGLOutput
-
-        feed = {"image": image.cpu().numpy().astype(np.float32)}
-        if "render" in self.inputs:
-            feed["render"] = render.cpu().numpy().astype(np.int64)
-        return VKGLOutput(torch.from_numpy(self.session.run(None, feed)[0]))

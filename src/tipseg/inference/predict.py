@@ -29,8 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tipseg.atomic import read_jsonl, repair_jsonl, temporary_name, write_json_atomic, write_png_atomic
+from tipseg.atomic import read_jsonl, repair_jsonl, write_json_atomic, write_png_atomic
 from tipseg.errors import TipsegError
+from tipseg.inference.overlay_video import OverlayVideo, frame_rate
 from tipseg.inference.sources import file_sha256
 from tipseg.progress import track
 
@@ -46,10 +47,6 @@ _SAME = ("checkpoint_sha256", "onnx_sha256", "format", "match", "tolerance_s", "
 #: the files and folders predict writes (removed by ``overwrite``; nothing else in ``out`` is touched)
 OUTPUTS = ("labels", "overlays", "overlay.mp4", "predictions.jsonl", "corrected_kinematics.csv", "hand_eye.csv",
            "hand_eye.png", RECORD)
-
-
-def _atomic_png(path: Path, img: np.ndarray, ext: str = ".png") -> None:
-    write_png_atomic(path, img)  # encoded by the path's suffix; a failed encode or write raises TipsegError
 
 
 def _sha256(path) -> str | None:
@@ -131,34 +128,6 @@ def overlay(image: np.ndarray, labels: np.ndarray, render: np.ndarray | None) ->
     return out
 
 
-def write_video(frames: list[Path], timestamps: list[float], path: Path) -> Path | None:
-    """The overlay JPEGs as an MP4 at the median frame rate of ``timestamps`` (1 fps when unknown)."""
-    import imageio_ffmpeg
-
-    if not frames:
-        return None
-    dt = np.diff(np.asarray(timestamps, float))
-    fps = float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else 1.0
-    first = cv2.imread(str(frames[0]))
-    h, w = first.shape[:2]
-    tmp = path.with_name(temporary_name(path).name + ".mp4")  # unique; ffmpeg picks the container by the suffix
-    writer = imageio_ffmpeg.write_frames(str(tmp), (w + w % 2, h + h % 2), fps=max(fps, 0.1), quality=7,
-                                         macro_block_size=2, ffmpeg_log_level="error")
-    try:
-        writer.send(None)
-        for f in frames:
-            img = cv2.imread(str(f))
-            if img is None or img.shape[:2] != (h, w):
-                continue
-            img = np.pad(img[..., ::-1], ((0, h % 2), (0, w % 2), (0, 0)))
-            writer.send(np.ascontiguousarray(img).tobytes())
-        writer.close()
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
 def _done_frames(jsonl: Path, warn=None) -> set[str]:
     """Frames with a whole JSON line (a torn last line is ignored with a warning; other bad lines raise)."""
     if not jsonl.is_file():
@@ -204,14 +173,12 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise TipsegError("exists and is a file; --out must be a folder", out)
-    seg = Segmenter.from_checkpoint(checkpoint, device, onnx=onnx, precision=precision, compile=compile)
-    seg.instruments = src.instruments
-    seg.full_render = True  # the overlays draw R's outline at the frame's size
+    # full_render: the overlays draw R's outline at the frame's size
+    seg = Segmenter.from_checkpoint(checkpoint, device, src.instruments, onnx, precision, compile, full_render=True)
     if seg.uses_kinematics and src.kinematics is None:
         raise TipsegError(f"{seg.config.label} needs kinematics; the source has none")
     if correction is not None:
         seg.correct_kinematics(correction)
-    corrected: list = []
     prepare_folder(out, run_record(checkpoint, src, fmt, match, tolerance_s, precision, onnx, correction),
                    overwrite, warn)
     (out / "labels").mkdir(parents=True, exist_ok=True)
@@ -221,14 +188,14 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     written = skipped = 0
     problems: list[str] = []
     unassigned: list[str] = []  # frames with a predicted tip far from every arm in the kinematics
-    kept: list[tuple[Path, float]] = []
-    with jsonl.open("a") as log:
+    # the video is written as the frames are drawn (frames of an earlier run: read from their JPEG)
+    with jsonl.open("a") as log, OverlayVideo(out / "overlay.mp4", frame_rate(src.timestamps)) as video:
         for frame_id, t, image, problem in track(src.frames, f"predicting {src.name}", total=src.count, enabled=progress):
             label_png = out / "labels" / f"{frame_id}.png"
             overlay_jpg = out / "overlays" / f"{frame_id}.jpg"
             if frame_id in done and label_png.is_file():
                 skipped += 1
-                kept.append((overlay_jpg, t))
+                video.add_file(overlay_jpg)
                 continue
             if image is None:
                 problems.append(problem)
@@ -251,11 +218,11 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
                 if missing:
                     raise TipsegError(f"frame {frame_id}: kinematics miss arm(s) {', '.join(missing)}")
             pred = seg.predict(image, kin, src.camera)
-            if pred.corrected_kinematics is not None:
-                corrected.append(pred.corrected_kinematics)
             labels = ENDOVIS_VALUES[pred.labels] if fmt == "endovis" else pred.labels
-            _atomic_png(label_png, labels)
-            _atomic_png(overlay_jpg, overlay(image, pred.labels, pred.render)[..., ::-1], ".jpg")
+            write_png_atomic(label_png, labels)  # encoded by the suffix; a failed encode or write raises TipsegError
+            drawn = overlay(image, pred.labels, pred.render)[..., ::-1]
+            write_png_atomic(overlay_jpg, drawn)
+            video.add(drawn)
             arms = tip_per_arm(pred.labels, pred.render_arm_ids, src.arms if seg.uses_kinematics else ())
             stray = arms.get("unassigned", {}).get("tip_pixels", 0)
             if stray >= UNASSIGNED_MIN_SHARE * image.shape[0] * image.shape[1]:
@@ -266,21 +233,9 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
             log.write(json.dumps({"frame": frame_id, "timestamp_s": t, "arms": arms, "latency_ms": pred.timings_ms}) + "\n")
             log.flush()
             written += 1
-            kept.append((overlay_jpg, t))
         os.fsync(log.fileno())
-    if correction is not None and corrected:
-        from tipseg.engine.closed_loop import CorrectionRun, kinematics_rows, write_correction_outputs
-
-        write_correction_outputs(out, CorrectionRun(None, [], seg.corrector.history, kinematics_rows(corrected), 0.0))
-    kept = [(p, t) for p, t in kept if p.is_file()]
-    video = write_video([p for p, _ in kept], [t for _, t in kept], out / "overlay.mp4")
+        mp4 = video.close()
+    if seg.loop is not None and seg.loop.corrected:
+        seg.loop.write(out)
     return {"out": str(out), "frames": src.count, "written": written, "skipped": skipped, "problems": problems,
-            "video": str(video) if video else None, "unassigned_frames": unassigned}
-
-
-def predict_procedure(checkpoint, dataset, procedure: str, out, fmt: str = "ours", match: str = "nearest",
-                      tolerance_s: float = 0.15, device: str = "cpu", progress: bool | None = None,
-                      onnx=None) -> dict:
-    """:func:`predict_source` on a dataset procedure."""
-    return predict_source(checkpoint, open_source(dataset, procedure, tolerance_s=tolerance_s), out, fmt, match,
-                          tolerance_s, device, progress, onnx)
+            "video": str(mp4) if mp4 else None, "unassigned_frames": unassigned}

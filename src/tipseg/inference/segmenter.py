@@ -21,9 +21,12 @@ import numpy as np
 import torch
 
 from tipseg.config import TrainConfig
+from tipseg.correction.closed_loop import ClosedLoop
 from tipseg.data.letterbox import Letterbox
 from tipseg.data.torch_dataset import normalise
 from tipseg.errors import TipsegError
+from tipseg.inference.onnx_network import OnnxNetwork
+from tipseg.inference.sources import instrument_models
 
 
 class Prediction:
@@ -65,10 +68,13 @@ class Prediction:
 
 class Segmenter:
     def __init__(self, net: torch.nn.Module, config: TrainConfig, instruments: dict | None = None,
-                 device: str = "cpu", preset: str = "custom", precision: str | None = None, compile: bool = False):
-        """``precision``: ``fp32``, or ``bf16`` autocast (default on CUDA, where the network also runs
-        channels-last); ``compile``: ``torch.compile`` the network (PyTorch backend; the first frames
-        pay the compilation)."""
+                 device: str = "cpu", preset: str = "custom", precision: str | None = None, compile: bool = False,
+                 full_render: bool = False):
+        """``instruments``: ``{type: InstrumentModel}`` (kinematics methods); ``precision``: ``fp32``, or
+        ``bf16`` autocast (default on CUDA, where the network also runs channels-last); ``compile``:
+        ``torch.compile`` the network (PyTorch backend; the first frames pay the compilation);
+        ``full_render``: render R at the frame's size (e.g. to draw it), not only at the network's input
+        pixels (the same network input either way)."""
         from tipseg.models import uses_kinematics
 
         self.device = torch.device(device)
@@ -87,23 +93,21 @@ class Segmenter:
         self.preset = preset
         self.instruments = instruments or {}
         self.uses_kinematics = uses_kinematics(config.method, config.model)
-        self.full_render = False  #: render R at the frame's size, not only at the network's input pixels
+        self.full_render = full_render
         self._renderer = None
-        self.corrector = None  #: a tipseg.correction.StreamCorrector when the loop is closed
+        self.loop = None  #: a tipseg.correction.ClosedLoop while the loop is closed (None: open loop)
 
     def correct_kinematics(self, config=None) -> None:
         """Close the loop (docs/correction.md): each :meth:`predict` segments, corrects the kinematics from
         that segmentation (warm-started, hand-eye filtered over the frames), re-renders R and segments
-        again; the prediction carries the corrected kinematics."""
-        from tipseg.correction import StreamCorrector
-
+        again; the prediction carries the corrected kinematics. ``self.loop = None`` opens the loop again."""
         if not self.uses_kinematics:
             raise TipsegError(f"--correct-kinematics needs a kinematics method; {self.config.label} uses no R")
-        self.corrector = StreamCorrector(self.instruments, config)
+        self.loop = ClosedLoop(self.instruments, self.config.render, config)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None, onnx: str | Path | None = None,
-                        precision: str | None = None, compile: bool = False) -> Segmenter:
+                        precision: str | None = None, compile: bool = False, full_render: bool = False) -> Segmenter:
         """Load a checkpoint; ``instruments``: a dataset folder (its dataset.yaml's models), or a
         ``{type: InstrumentModel or spec}`` mapping, needed only for methods that use the kinematics.
         ``onnx``: run the network exported from this checkpoint with onnxruntime instead of PyTorch."""
@@ -111,12 +115,10 @@ class Segmenter:
 
         ckpt = load_checkpoint(path)
         if onnx is not None:
-            from tipseg.inference.export import OnnxNetwork
-
             net = OnnxNetwork(onnx, ckpt.config, ckpt.preset)
         else:
             net = build_from_checkpoint(ckpt)
-        return cls(net, ckpt.config, _instruments(instruments), device, ckpt.preset, precision, compile)
+        return cls(net, ckpt.config, instrument_models(instruments), device, ckpt.preset, precision, compile, full_render)
 
     def stream(self, frames, kinematics_log, camera, **kw):
         """Segment a stream of ``(timestamp_s, image)`` frames; see :func:`stream`."""
@@ -184,13 +186,11 @@ class Segmenter:
     def predict(self, image: np.ndarray, kinematics=None, camera=None, probabilities: bool = False) -> Prediction:
         """Segment one RGB frame (H, W, 3) uint8, with its matched kinematics and camera (closed loop: see
         :meth:`correct_kinematics`)."""
-        first = self.infer(self.prepare(image, kinematics, camera), probabilities and self.corrector is None)
-        if self.corrector is None:
+        first = self.infer(self.prepare(image, kinematics, camera), probabilities and self.loop is None)
+        if self.loop is None:
             return first
         tc = time.perf_counter()
-        self.corrector.instruments = self.instruments
-        fit = self.corrector.correct(camera, kinematics, first.labels)
-        fixed = fit.correction.apply(kinematics)
+        fixed = self.loop.correct(camera, kinematics, first.labels)  # R is re-rendered by prepare, at its pixels
         ms = 1000 * (time.perf_counter() - tc)
         out = self.infer(self.prepare(image, fixed, camera), probabilities)
         out.corrected_kinematics = fixed
@@ -254,7 +254,7 @@ def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "n
     def matched(t):
         return kinematics_log.match(t, tolerance_s, f"frame at t={t:g} s", mode=match) if segmenter.uses_kinematics else None
 
-    if not adapt_bn and pipelined and segmenter.corrector is None:  # the closed loop runs frame by frame
+    if not adapt_bn and pipelined and segmenter.loop is None:  # the closed loop runs frame by frame
         yield from _pipelined(segmenter, frames, matched, camera)
         return
     for n, (t, image) in enumerate(frames):
@@ -312,19 +312,6 @@ def _pipelined(segmenter: Segmenter, frames, matched, camera):
                 continue
             kin, prepared = ready
             yield StreamResult(t, segmenter.infer(prepared), kin, None, False)
-
-
-def _instruments(spec) -> dict:
-    from tipseg.instruments import load_instrument
-
-    if spec is None:
-        return {}
-    if isinstance(spec, (str, Path)):
-        from tipseg.data import read_dataset
-
-        ds = read_dataset(spec)
-        return {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
-    return {t: (load_instrument(m) if isinstance(m, str) else m) for t, m in dict(spec).items()}
 
 
 #: A predicted tip farther than this share of the image diagonal from every rendered arm is nobody's: 0.1 is

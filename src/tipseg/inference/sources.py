@@ -26,7 +26,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tipseg.data.format import read_dataset
 from tipseg.errors import TipsegError
+from tipseg.instruments import load_instrument
+from tipseg.instruments.builtin import BUILTIN_MODELS
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -43,6 +46,8 @@ class Source:
     #: what the frames came from (absolute paths and fingerprints); predict.json keeps it so that a rerun into
     #: the same --out resumes only on the same input
     identity: dict | None = field(default=None)
+    #: every frame's timestamp (seconds), known before the frames are read (the overlay video's frame rate)
+    timestamps: tuple[float, ...] = ()
 
 
 def file_sha256(path: Path) -> str:
@@ -63,14 +68,18 @@ def _listing_sha256(folder: Path) -> str:
     return hashlib.sha256("\n".join(rows).encode()).hexdigest()
 
 
+def instrument_models(spec) -> dict:
+    """Instrument models from a dataset folder (its dataset.yaml) or a ``{type: InstrumentModel or spec}`` mapping."""
+    if spec is None:
+        return {}
+    if isinstance(spec, (str, Path)):
+        return read_dataset(spec).instrument_models()
+    return {t: (load_instrument(m) if isinstance(m, str) else m) for t, m in dict(spec).items()}
+
+
 def _builtin_instruments(types, spec) -> dict:
-    from tipseg.instruments import load_instrument
-    from tipseg.instruments.builtin import BUILTIN_MODELS
-
     if spec is not None:
-        from tipseg.inference.segmenter import _instruments
-
-        return _instruments(spec)
+        return instrument_models(spec)
     out = {}
     for t in sorted(types):
         if t not in BUILTIN_MODELS:
@@ -134,9 +143,7 @@ def _read(path: Path) -> tuple[np.ndarray | None, str | None]:
 
 
 def procedure_source(dataset, procedure: str, tolerance_s: float) -> Source:
-    from tipseg.data import read_dataset
     from tipseg.data.splits import check_procedures
-    from tipseg.inference.segmenter import _instruments
 
     ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
     check_procedures(ds, [procedure])
@@ -153,8 +160,8 @@ def procedure_source(dataset, procedure: str, tolerance_s: float) -> Source:
     identity = {"kind": "procedure", "path": str(Path(ds.root).resolve()), "procedure": procedure,
                 "frames_csv_sha256": file_sha256(proc.folder / FRAMES_CSV),
                 "kinematics_csv_sha256": file_sha256(proc.folder / KINEMATICS_CSV) if kin is not None else None}
-    return Source(procedure, proc.camera_left, kin, _instruments(ds.root) if ds.instruments else {},
-                  len(proc.frames), frames(), proc.arms if kin is not None else (), identity)
+    return Source(procedure, proc.camera_left, kin, ds.instrument_models(), len(proc.frames), frames(),
+                  proc.arms if kin is not None else (), identity, tuple(rec.timestamp_s for rec in proc.frames))
 
 
 def folder_source(folder: Path, fps: float | None, start: float, instruments) -> Source:
@@ -171,7 +178,7 @@ def folder_source(folder: Path, fps: float | None, start: float, instruments) ->
 
     identity = {"kind": "folder", "path": str(folder.resolve()), "files_sha256": _listing_sha256(folder)}
     return Source(folder.name, _camera(folder / "camera.yaml"), kin, _builtin_instruments(kin.instrument_types, instruments),
-                  len(images), frames(), kin.arm_names, identity)
+                  len(images), frames(), kin.arm_names, identity, tuple(ts))
 
 
 def video_source(video: Path, kinematics: Path, camera: Path, timestamps: Path | None, fps: float | None,
@@ -205,4 +212,4 @@ def video_source(video: Path, kinematics: Path, camera: Path, timestamps: Path |
                 "sha256": file_sha256(video), "kinematics": str(kinematics.resolve()),
                 "kinematics_sha256": file_sha256(kinematics)}
     return Source(video.stem, cam, kin, _builtin_instruments(kin.instrument_types, instruments), n_frames, frames(),
-                  kin.arm_names, identity)
+                  kin.arm_names, identity, tuple(ts))

@@ -14,24 +14,21 @@ from __future__ import annotations
 
 import segmentation_models_pytorch as smp
 import torch
-from torch import nn
 
 from tipseg.config import ModelConfig
-from tipseg.models.vkgl import NUM_CLASSES, VKGLOutput, render_one_hot
+from tipseg.models.base import NUM_CLASSES, SegmentationModel, VKGLOutput, render_one_hot
 
 
-class Colleoni(nn.Module):
+class Colleoni(SegmentationModel):
     """``forward(image, render) -> VKGLOutput``; image (B, 3, H, W) float, render (B, H, W) int64 0..3."""
 
+    name = "colleoni"
+    takes_render = True
+
     def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.net = smp.Unet(cfg.backbone, encoder_weights=None, in_channels=3 + NUM_CLASSES, classes=NUM_CLASSES)
 
-    def forward(self, image: torch.Tensor, render: torch.Tensor | None = None) -> VKGLOutput:
-        if render is None:
-            raise ValueError("colleoni needs the rendered part mask (render); got None")
-        if render.shape != (image.shape[0], *image.shape[-2:]):
-            raise ValueError(f"render shape {tuple(render.shape)} does not match image {tuple(image.shape)}")
+    def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         x = torch.cat([image, render_one_hot(render, image.dtype)], dim=1)
         return VKGLOutput(self.net(x))

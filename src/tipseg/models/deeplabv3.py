@@ -12,20 +12,16 @@ schedule as VKGL. H and W must be multiples of 32.
 from __future__ import annotations
 
 import segmentation_models_pytorch as smp
-import torch
-from torch import nn
 
 from tipseg.config import ModelConfig
-from tipseg.models.vkgl import NUM_CLASSES, VKGLOutput
+from tipseg.models.base import NUM_CLASSES, ImageOnlyModel
 
 
-class DeepLabV3(nn.Module):
+class DeepLabV3(ImageOnlyModel):
     """``forward(image, render=None) -> VKGLOutput``; image (B, 3, H, W), render ignored."""
 
-    def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.net = smp.DeepLabV3(cfg.backbone, encoder_weights=None, in_channels=3, classes=NUM_CLASSES)
+    name = "deeplabv3"
 
-    def forward(self, image: torch.Tensor, render: torch.Tensor | None = None) -> VKGLOutput:
-        return VKGLOutput(self.net(image))
+    def __init__(self, cfg: ModelConfig):
+        super().__init__(cfg)
+        self.net = smp.DeepLabV3(cfg.backbone, encoder_weights=None, in_channels=3, classes=NUM_CLASSES)

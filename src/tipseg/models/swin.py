@@ -21,30 +21,30 @@ from __future__ import annotations
 
 import segmentation_models_pytorch as smp
 import torch
-from torch import nn
 
 from tipseg.config import ModelConfig
-from tipseg.models.vkgl import NUM_CLASSES, VKGLOutput
+from tipseg.models.base import NUM_CLASSES, ImageOnlyModel, VKGLOutput
 
 SWIN_ENCODER = "tu-swin_tiny_patch4_window7_224"
 
 
-class Swin(nn.Module):
+class Swin(ImageOnlyModel):
     """``forward(image, render=None) -> VKGLOutput``; image (B, 3, *cfg.input_hw), render ignored."""
 
+    name = "swin"
+
     def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.input_hw = cfg.input_hw
         self.net = smp.UPerNet(
             encoder_name=SWIN_ENCODER, encoder_weights=None, in_channels=3, classes=NUM_CLASSES,
             img_size=self.input_hw,
         )
 
-    def forward(self, image: torch.Tensor, render: torch.Tensor | None = None) -> VKGLOutput:
+    def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         if tuple(image.shape[-2:]) != self.input_hw:
             raise ValueError(
                 f"Swin was built for input {self.input_hw[0]}x{self.input_hw[1]} (H x W), "
                 f"got {image.shape[-2]}x{image.shape[-1]}"
             )
-        return VKGLOutput(self.net(image))
+        return super().segment(image, render)

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from tipseg.config import ModelConfig
-from tipseg.models.vkgl import NUM_CLASSES, VKGLOutput
+from tipseg.models.base import NUM_CLASSES, ImageOnlyModel, VKGLOutput
 
 
 class UnetBaseline(nn.Module):
@@ -30,9 +30,11 @@ class UnetBaseline(nn.Module):
         return VKGLOutput(self.net(image))
 
 
-class UNet(UnetBaseline):
+class UNet(ImageOnlyModel):
     """The benchmark's U-Net for a :class:`ModelConfig`: ``smp.Unet(cfg.backbone)``, image only."""
 
+    name = "unet"
+
     def __init__(self, cfg: ModelConfig):
-        super().__init__(cfg.backbone)
-        self.cfg = cfg
+        super().__init__(cfg)
+        self.net = smp.Unet(cfg.backbone, encoder_weights=None, in_channels=3, classes=NUM_CLASSES)

@@ -17,31 +17,16 @@ encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the 
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
-import torch.nn.functional as F
 from segmentation_models_pytorch.base import SegmentationHead
 from segmentation_models_pytorch.base.modules import Conv2dReLU
 from torch import nn
 
 from tipseg.config import ModelConfig
+from tipseg.models.base import NUM_CLASSES, SegmentationModel, VKGLOutput, render_one_hot
 from tipseg.models.decoder import CascadedDecoder
 from tipseg.models.encoder import HybridEncoder
 from tipseg.models.part_graph import PartGraph
-
-NUM_CLASSES = 4
-"""Output classes: 0 background, 1 base, 2 wrist, 3 tip (the label-id contract)."""
-
-
-class VKGLOutput(NamedTuple):
-    """What the network returns; fields a variant does not compute are None."""
-
-    logits: torch.Tensor  # (B, 4, H, W)
-    ds_img: torch.Tensor | None = None  # (B, 3, H/16, W/16) deep-supervision logits of G's partitions
-    ds_kin: torch.Tensor | None = None  # (B, 3, H/16, W/16) the same for G'
-    nodes_img: torch.Tensor | None = None  # (B, 3, C/3) node states of G (base, wrist, tip)
-    nodes_kin: torch.Tensor | None = None  # (B, 3, C/3) node states of G'
 
 
 def _encoder(cfg: ModelConfig, in_channels: int) -> HybridEncoder:
@@ -58,17 +43,14 @@ def _encoder(cfg: ModelConfig, in_channels: int) -> HybridEncoder:
     )
 
 
-def render_one_hot(render: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """(B, H, W) int64 part labels 0..3 -> (B, 4, H, W) one-hot (channels-last strided, as conv likes)."""
-    return F.one_hot(render, NUM_CLASSES).permute(0, 3, 1, 2).to(dtype)
-
-
-class VKGL(nn.Module):
+class VKGL(SegmentationModel):
     """``forward(image, render) -> VKGLOutput``; image (B, 3, H, W) float, render (B, H, W) int64."""
 
+    name = "vkgl"
+    takes_render = True
+
     def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         c = cfg.embed_dim
         self.image_encoder = _encoder(cfg, 3)
         self.image_graph = PartGraph(c, cfg.gcn_layers) if cfg.uses_graph else None
@@ -78,14 +60,20 @@ class VKGL(nn.Module):
         self.decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels)
         self.head = SegmentationHead(self.decoder.out_channels, NUM_CLASSES, kernel_size=3)
 
-    def forward(self, image: torch.Tensor, render: torch.Tensor | None = None) -> VKGLOutput:
+    @classmethod
+    def uses_kinematics(cls, cfg: ModelConfig) -> bool:
+        """Whether the variant has the kinematics branch (``vis+kin``, ``vis+kin+gcn``, ``full``)."""
+        return cfg.uses_kinematics
+
+    def describe(self) -> str:
+        return f"variant {self.cfg.variant!r}"
+
+    def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         f, skips = self.image_encoder(image)
         ds_img = ds_kin = nodes_img = nodes_kin = None
         if self.image_graph is not None:
             f, nodes_img, ds_img = self.image_graph(f)
         if self.kin_encoder is not None:
-            if render is None:
-                raise ValueError(f"variant {self.cfg.variant!r} needs the rendered part mask")
             f_kin, _ = self.kin_encoder(render_one_hot(render, image.dtype))
             if self.kin_graph is not None:
                 f_kin, nodes_kin, ds_kin = self.kin_graph(f_kin)
