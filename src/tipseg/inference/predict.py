@@ -33,6 +33,7 @@ from tipseg.atomic import read_jsonl, repair_jsonl, write_json_atomic, write_png
 from tipseg.errors import TipsegError
 from tipseg.inference.overlay_video import OverlayVideo, frame_rate
 from tipseg.inference.sources import file_sha256
+from tipseg.matching import DEFAULT_TOLERANCE_S
 from tipseg.progress import track
 
 ENDOVIS_VALUES = np.array([0, 10, 20, 30], np.uint8)
@@ -136,7 +137,7 @@ def _done_frames(jsonl: Path, warn=None) -> set[str]:
 
 
 def open_source(source, procedure: str | None = None, *, kinematics=None, camera=None, timestamps=None,
-                fps: float | None = None, start: float = 0.0, instruments=None, tolerance_s: float = 0.15):
+                fps: float | None = None, start: float = 0.0, instruments=None, tolerance_s: float = DEFAULT_TOLERANCE_S):
     """The :class:`tipseg.inference.sources.Source` for SOURCE: a dataset (with ``procedure``), a folder of
     images, or a video file."""
     from tipseg.inference import sources
@@ -158,7 +159,7 @@ def open_source(source, procedure: str | None = None, *, kinematics=None, camera
                                 start, instruments)
 
 
-def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = 0.15,
+def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = DEFAULT_TOLERANCE_S,
                    device: str = "cpu", progress: bool | None = None, onnx=None, warn=None,
                    precision: str | None = None, compile: bool = False, correction=None,
                    overwrite: bool = False) -> dict:

@@ -27,6 +27,7 @@ from tipseg.data.torch_dataset import normalise
 from tipseg.errors import TipsegError
 from tipseg.inference.onnx_network import OnnxNetwork
 from tipseg.inference.sources import instrument_models
+from tipseg.matching import DEFAULT_TOLERANCE_S
 
 
 class Prediction:
@@ -219,7 +220,7 @@ class StreamResult:
     adapted: bool = False  #: the prediction used BN statistics updated over the stream
 
 
-def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "nearest", tolerance_s: float = 0.15,
+def stream(segmenter: Segmenter, frames, kinematics_log, camera, match: str = "nearest", tolerance_s: float = DEFAULT_TOLERANCE_S,
            adapt_bn: bool = False, warmup: int = 20, momentum: float = 0.05, pipelined: bool | None = None):
     """Segment ``frames`` (an iterable of ``(timestamp_s, RGB image)``) against ``kinematics_log`` (a
     :class:`tipseg.data.KinematicsTable`, e.g. 5 Hz while frames come at any rate).
