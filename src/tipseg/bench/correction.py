@@ -14,6 +14,7 @@ from tipseg.correction.closed_loop import ClosedLoop, summarise_steps
 from tipseg.data.format import read_dataset
 from tipseg.data.splits import check_procedures
 from tipseg.errors import TipsegError
+from tipseg.parts import PART_IDS, TIP_ID
 from tipseg.provenance import provenance
 from tipseg.render import KinematicsRenderer
 from tipseg.synth.generator import generate
@@ -25,12 +26,12 @@ def degrade_segmentation(labels, rng, tip_drop: float = 0.2):
     out = labels.copy()
     kernel = np.ones((3, 3), np.uint8)
     grow = rng.random() < 0.5
-    for k in (1, 2, 3):
+    for k in PART_IDS.values():
         m = (labels == k).astype(np.uint8)
         m2 = cv2.dilate(m, kernel) if grow else cv2.erode(m, kernel)
         out[(m2 == 0) & (m == 1)] = 0
         out[(m2 == 1) & (out == 0)] = k
-    ys, xs = np.nonzero(out == 3)
+    ys, xs = np.nonzero(out == TIP_ID)
     if len(xs):
         d = rng.normal(size=2)
         proj = xs * d[0] + ys * d[1]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from tipseg.bench.timing import median_ms
+from tipseg.parts import TIP_ID
 
 
 def bench_render(width: int = 1280, height: int = 960, runs: int = 200, seed: int = 0) -> dict:
@@ -37,7 +38,7 @@ def bench_render(width: int = 1280, height: int = 960, runs: int = 200, seed: in
     fps_no_culling = fps_of(plain, max(5, runs // 10))
     fps_plain_full = fps_of(plain_full, 5)
     r_fast, r_full, r_plain = (r.render(camera, camera_pose, arms) for r in (fast, full, plain))
-    a, b = r_fast.labels == 3, r_full.labels == 3
+    a, b = r_fast.labels == TIP_ID, r_full.labels == TIP_ID
     return {
         "fps": round(fps, 1),
         "fps_full": round(fps_full, 1),

@@ -39,7 +39,7 @@ from tipseg.correction.parameters import ArmCorrection, Correction
 from tipseg.geometry import PinholeCamera, Pose
 from tipseg.instruments.model import hinge_opening, logged_jaw
 from tipseg.instruments.shapes import rot_z
-from tipseg.parts import PART_IDS
+from tipseg.parts import PART_IDS, PARTS, TIP_ID
 from tipseg.render import ArmState, KinematicsRenderer
 
 #: per-arm parameters: omega (3), tau (3), wrist pitch, wrist yaw, jaw
@@ -153,8 +153,8 @@ def _project(state: _State, arms: list[_ArmPoints], cam: PinholeCamera, n_params
         X = a.X
         n = len(X)
         b = X.copy()
-        wrist_or_tip = a.part >= 2
-        tip = a.part == 3
+        wrist_or_tip = a.part >= PART_IDS["wrist"]
+        tip = a.part == TIP_ID
         Rz = rot_z(pitch)[:3, :3]
         QwR, Qwt, QtR, Qtt = a.Qw[:3, :3], a.Qw[:3, 3], a.Qt[:3, :3], a.Qt[:3, 3]
         w = X.copy()
@@ -396,7 +396,7 @@ class CorrectionFitter:
         cam = self.work_camera(camera)
         labels = cv2.resize(self.labels_of(segmentation), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
         dts = {}
-        for k in (1, 2, 3):
+        for k in PART_IDS.values():
             if (labels == k).any():
                 d = cv2.distanceTransform((labels != k).astype(np.uint8), cv2.DIST_L2, 5)
                 gy, gx = np.gradient(d)
@@ -437,7 +437,7 @@ class CorrectionFitter:
         C0 = kinematics.camera.inverse()
         for i, n in enumerate(names):
             arm_log = kinematics.arms[n]
-            B, W, T = ((C0 @ arm_log.parts[p]).matrix for p in ("base", "wrist", "tip"))
+            B, W, T = ((C0 @ arm_log.parts[p]).matrix for p in PARTS)
             parts, Xs, outlines = [], [], []
             for part, k in PART_IDS.items():
                 region = have & (labels == k) & (arm_ids == i)
@@ -463,7 +463,7 @@ class CorrectionFitter:
                 part_of, X = np.concatenate(parts), np.concatenate(Xs)
                 # which jaw a tip point lies on: the upper jaw (hinge +1) opens towards the tip frame's +y
                 hinged = instruments[arm_log.instrument_type].hinged_jaws
-                hinge = np.where((part_of == 3) & hinged, np.sign(X[:, 1]), 0.0)
+                hinge = np.where((part_of == TIP_ID) & hinged, np.sign(X[:, 1]), 0.0)
                 jaw0 = logged_jaw(arm_log.jaw)
                 out.append(_ArmPoints(n, part_of, X, np.concatenate(outlines), B, np.linalg.solve(B, W),
                                       np.linalg.solve(W, T), hinge, jaw0, corr.arms.get(n, ArmCorrection()).jaw))
@@ -472,7 +472,7 @@ class CorrectionFitter:
     def _seg_points(self, labels: np.ndarray, rng: np.random.Generator) -> dict[int, np.ndarray]:
         """Pixels of each part's outline in the segmentation, ``seg_points_per_part`` at most."""
         out = {}
-        for k in (1, 2, 3):
+        for k in PART_IDS.values():
             v, u = _pick(outline(labels == k), self.config.seg_points_per_part, rng)
             out[k] = np.stack([u + 0.5, v + 0.5], axis=1).astype(np.float64)
         return out

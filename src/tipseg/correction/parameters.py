@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from tipseg.geometry import Pose
 from tipseg.instruments.model import logged_jaw
 from tipseg.instruments.shapes import rot_x, rot_z
+from tipseg.parts import PARTS
 
 
 @dataclass(frozen=True)
@@ -87,11 +88,11 @@ def corrected_jaw(jaw: float | None, c: ArmCorrection) -> float | None:
 
 def corrected_parts(parts: dict[str, Pose], camera: Pose, c: ArmCorrection) -> dict[str, Pose]:
     """The corrected world poses of one arm's parts (the module docstring's equations)."""
-    B, W, T = (parts[p].matrix for p in ("base", "wrist", "tip"))
+    B, W, T = (parts[p].matrix for p in PARTS)
     tau_world = camera.rotation.apply(np.asarray(c.tau))  # tau is given in the logged camera frame
     Bn = B.copy()
     Bn[:3, :3] = B[:3, :3] @ Rotation.from_rotvec(np.asarray(c.omega)).as_matrix()
     Bn[:3, 3] = B[:3, 3] + tau_world
     Wn = Bn @ np.linalg.solve(B, W) @ rot_z(c.wrist_pitch)
     Tn = Wn @ np.linalg.solve(W, T) @ rot_x(c.wrist_yaw)
-    return {"base": Pose.from_matrix(Bn), "wrist": Pose.from_matrix(Wn), "tip": Pose.from_matrix(Tn)}
+    return {p: Pose.from_matrix(m) for p, m in zip(PARTS, (Bn, Wn, Tn), strict=True)}

@@ -28,6 +28,7 @@ from tipseg.engine.metrics import SCORE_KEYS, image_scores, summarise
 from tipseg.engine.test_time import adapt
 from tipseg.errors import TipsegError
 from tipseg.models.registry import IMAGE_ONLY_LABELS
+from tipseg.parts import PARTS
 from tipseg.progress import track
 
 ROW_KEYS = ("method", "label", "seed", "fold", "frame_id", *SCORE_KEYS, "tip_empty")
@@ -55,7 +56,7 @@ def node_cosine(nodes: list[torch.Tensor]) -> dict | None:
     if n < 2:
         return None
     out = {}
-    for v, part in enumerate(("base", "wrist", "tip")):
+    for v, part in enumerate(PARTS):
         sim = h[:, v] @ h[:, v].T
         out[part] = round(float((sim.sum() - sim.diagonal().sum()) / (n * (n - 1))), 4)
     return out

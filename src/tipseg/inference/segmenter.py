@@ -28,6 +28,7 @@ from tipseg.errors import TipsegError
 from tipseg.inference.onnx_network import OnnxNetwork
 from tipseg.inference.sources import instrument_models
 from tipseg.matching import DEFAULT_TOLERANCE_S
+from tipseg.parts import TIP_ID
 
 
 class Prediction:
@@ -330,7 +331,7 @@ def tip_per_arm(labels: np.ndarray, arm_ids: np.ndarray | None, arms: tuple[str,
     view that the kinematics miss. Without kinematics (``arms`` empty) all tip pixels go to ``"all"``."""
     from scipy import ndimage
 
-    tip = labels == 3
+    tip = labels == TIP_ID
     if not arms:
         owner = np.where(tip, 0, -1)
         names: tuple[str, ...] = ("all",)
