@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from tipseg.data import read_dataset, validate_dataset
-from tipseg.data.importers.endovis import CONTENT_BOX
+from tipseg.data.importers.endovis import CONTENT_BOX, read_part_mask
+from tipseg.inference.predict import ENDOVIS_VALUES
 
 FAST = ("--preset", "tiny", "--epochs", "1", "--max-batches", "1")
 
@@ -76,6 +77,15 @@ def test_endovis_release_becomes_a_valid_image_only_dataset(tmp_path, tipseg_mai
             assert (a & b).sum() / (a | b).sum() > 0.95
     doc = json.loads(proc.frames[0].label.read_text())
     assert {s["label"] for s in doc["shapes"]} == {"base", "wrist", "tip"}
+
+
+def test_a_predicted_endovis_mask_reads_back_as_the_same_labels(tmp_path):
+    """``predict --format endovis`` writes ENDOVIS_VALUES[labels]; the importer maps it back to our ids."""
+    labels = np.array([[0, 1, 2, 3], [3, 2, 1, 0]], np.uint8)
+    path = tmp_path / "mask.png"
+    cv2.imwrite(str(path), ENDOVIS_VALUES[labels])
+    assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).tolist() == [[0, 10, 20, 30], [30, 20, 10, 0]]
+    np.testing.assert_array_equal(read_part_mask(path, (4, 2)), labels)
 
 
 def test_kinematics_methods_refuse_an_image_only_dataset_and_image_only_ones_train(tmp_path, tipseg_main):

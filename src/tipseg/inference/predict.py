@@ -34,9 +34,12 @@ from tipseg.errors import TipsegError
 from tipseg.inference.overlay_video import OverlayVideo, frame_rate
 from tipseg.inference.sources import file_sha256
 from tipseg.matching import DEFAULT_TOLERANCE_S
+from tipseg.parts import ENDOVIS_PARTS, PART_IDS
 from tipseg.progress import track
 
-ENDOVIS_VALUES = np.array([0, 10, 20, 30], np.uint8)
+#: Our label id -> EndoVis 2017 part value (0 background, 10, 20, 30): the inverse of ENDOVIS_PARTS.
+ENDOVIS_VALUES = np.zeros(len(PART_IDS) + 1, np.uint8)
+ENDOVIS_VALUES[list(ENDOVIS_PARTS.values())] = list(ENDOVIS_PARTS)
 #: Warn about a frame whose unassigned tip pixels cover this share of it (150 px at 640x480).
 UNASSIGNED_MIN_SHARE = 0.0005
 

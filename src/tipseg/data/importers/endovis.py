@@ -30,10 +30,8 @@ import numpy as np
 
 from tipseg.errors import DataFormatError, TipsegError
 from tipseg.geometry import PinholeCamera
-from tipseg.parts import PART_IDS
+from tipseg.parts import ENDOVIS_PARTS
 
-#: EndoVis 2017 part values -> our label ids.
-ENDOVIS_PARTS = {10: PART_IDS["base"], 20: PART_IDS["wrist"], 30: PART_IDS["tip"]}
 FULL_HD = (1920, 1080)
 #: The 1280x1024 content of a 1920x1080 EndoVis 2017 frame: x0, y0, width, height.
 CONTENT_BOX = (320, 28, 1280, 1024)
@@ -98,7 +96,7 @@ def import_endovis(src: str | Path, out: str | Path, *, fps: float = 1.0, crop: 
                    camera: PinholeCamera | None = None, name: str | None = None, overwrite: bool = False,
                    progress: bool | None = None) -> EndoVisImport:
     """Write the EndoVis release at ``src`` as an image-only dataset at ``out``; see the module docstring."""
-    from tipseg.data.format import DatasetWriter
+    from tipseg.data.writer import DatasetWriter
     from tipseg.progress import track
 
     if fps <= 0:
