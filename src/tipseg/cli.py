@@ -521,6 +521,87 @@ def bench_synth_cmd(
                 typer.echo(f"{k}: {json.dumps(v)}")
 
 
+@bench_app.command("domain-gap")
+def bench_domain_gap_cmd(
+    dataset: str = typer.Argument(..., help="A synthetic dataset with >= 2 procedures."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    preset_name: str = typer.Option("cpu", "--preset", help="Model preset of both arms (paper, cpu, realtime, tiny)."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="Override the preset's epochs."),
+    procedures: list[str] = typer.Option(None, "--procedure", "-p", help="Held-out procedures (repeatable; default all)."),
+    work: str = typer.Option(None, "--work", help="Folder of the units (training runs, unit.json), reused on a "
+                             "rerun; default runs/domain-gap/<dataset>-<preset>-<epochs>ep."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    seed: int = typer.Option(0, "--seed", min=0),
+    max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
+):
+    """Per procedure, the image-only U-Net's tip Dice trained LOPO vs in-distribution (same schedule, same test frames).
+
+    \b
+    Example: tipseg bench domain-gap data/small --json --out docs/results/bench_domain_gap.json
+    """
+    from pathlib import Path
+
+    from tipseg.bench.domain_gap import bench_domain_gap
+
+    if out and Path(out).exists() and (Path(out).is_dir() or not overwrite):
+        raise TipsegError("exists; pass --overwrite to replace it" if not Path(out).is_dir() else
+                          "is a folder; --out must be a file", out)
+    result = bench_domain_gap(dataset, preset_name, epochs, tuple(procedures or ()), work, seed, max_batches)
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+        return
+    for p, r in result["procedures"].items():
+        typer.echo(f"{p}: tip Dice LOPO {100 * r['lopo']['tip_dice']['mean']:.1f}, in-distribution "
+                   f"{100 * r['in_distribution']['tip_dice']['mean']:.1f}, gap {100 * r['gap']['mean']:.1f} "
+                   f"[{100 * r['gap']['ci_low']:.1f}, {100 * r['gap']['ci_high']:.1f}] ({r['test_frames']} test frames)")
+    m = result["mean"]
+    t = "" if m["gap"]["t_low"] is None else f" [{100 * m['gap']['t_low']:.1f}, {100 * m['gap']['t_high']:.1f}]"
+    typer.echo(f"mean over {m['procedures']}: LOPO {100 * m['lopo']['mean']:.1f}, in-distribution "
+               f"{100 * m['in_distribution']['mean']:.1f}, gap {100 * m['gap']['mean']:.1f}{t}; "
+               f"LOPO lower on {m['lopo_lower_on']}")
+
+
+@bench_app.command("sim-to-real")
+def bench_sim_to_real_cmd(
+    model_or_dataset: str = typer.Argument(..., help="An image-only checkpoint, or a synthetic dataset to train "
+                                           "the image-only U-Net on (all its procedures)."),
+    real: str = typer.Argument(..., help="Real part-labelled frames in our format (tipseg import endovis)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    preset_name: str = typer.Option("cpu", "--preset", help="With a dataset: the model preset trained."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="With a dataset: override the preset's epochs."),
+    work: str = typer.Option(None, "--work", help="With a dataset: the training run's folder (WORK/run), resumed "
+                             "or reused; default runs/sim-to-real/<dataset>-<preset>-<epochs>ep."),
+    procedures: list[str] = typer.Option(None, "--procedure", "-p", help="Procedures of REAL (repeatable; default all)."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    seed: int = typer.Option(0, "--seed", min=0),
+    max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
+):
+    """Instrument, base, wrist and tip Dice on real frames of a network trained on synthetic data only (BN update on/off).
+
+    \b
+    Example: tipseg bench sim-to-real data/small data/endovis17 --json --out docs/results/bench_sim_to_real.json
+    """
+    from pathlib import Path
+
+    from tipseg.bench.sim_to_real import bench_sim_to_real
+
+    if out and Path(out).exists() and (Path(out).is_dir() or not overwrite):
+        raise TipsegError("exists; pass --overwrite to replace it" if not Path(out).is_dir() else
+                          "is a folder; --out must be a file", out)
+    result = bench_sim_to_real(model_or_dataset, real, preset_name, epochs, work, tuple(procedures or ()), seed,
+                               max_batches)
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+        return
+    for mode, s in result["modes"].items():
+        typer.echo(f"{result['model']['label']} on {result['real']['dataset']} (test-time {mode}): " + ", ".join(
+            f"{k} {100 * v['mean']:.1f} [{100 * v['ci_low']:.1f}, {100 * v['ci_high']:.1f}]" for k, v in s["means"].items()))
+
+
 # --- training, evaluation, cross-validation (issue 7) -----------------------------------------------
 def _train_config(preset_name: str, method: str, variant: str | None, epochs: int | None, batch_size: int | None,
                   seed: int, config: str | None = None, **extra):
