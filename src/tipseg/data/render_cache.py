@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from tipseg.atomic import write_png_atomic
 from tipseg.config import RenderConfig
 from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset, Procedure
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S
@@ -102,16 +102,18 @@ class RenderCache:
             if r is not None:
                 return r
         r = self._render(procedure, index)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            if not cv2.imwrite(str(tmp), r):
-                raise OSError(f"could not write {tmp}")
-            os.replace(tmp, path)
-        except OSError as err:
+            write_png_atomic(path, r)
+        except (OSError, TipsegError) as err:  # write_png_atomic's TipsegError carries the OSError as its cause
+            os_error = err if isinstance(err, OSError) else err.__cause__
             blocker = next((p for p in (self.root, *path.parents) if p.exists() and not p.is_dir()), None)
-            why = (f"{blocker} is a file, not a folder" if blocker is not None else
-                   (err.strerror or str(err)))
+            if blocker is not None:
+                why = f"{blocker} is a file, not a folder"
+            elif isinstance(os_error, OSError):
+                why = os_error.strerror or str(os_error)
+            else:
+                why = err.problem
             raise TipsegError(f"cannot write the render cache ({why}); remove it, or give another cache folder "
                               "(--cache-dir)", blocker or self.root) from None
         return r
