@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from tipseg.bench.timing import median_ms
+from tipseg.overlap import iou
 from tipseg.parts import TIP_ID
 
 
@@ -18,7 +19,6 @@ def bench_render(width: int = 1280, height: int = 960, runs: int = 200, seed: in
     import numpy as np
 
     from tipseg.config import RENDER_PRESETS, RenderConfig
-    from tipseg.data import iou
     from tipseg.instruments.scene import two_arm_scene
     from tipseg.provenance import provenance
     from tipseg.render import ArmState, KinematicsRenderer
