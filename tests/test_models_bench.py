@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
 from typer.testing import CliRunner
 
-from tipseg.bench.model import FOLD_TRAIN_FRAMES, bench_model
+from tipseg.bench.model import FOLD_TRAIN_FRAMES, _simulated_fold, bench_model
 from tipseg.cli import app
 from tipseg.config import MODEL_PRESETS
 
@@ -38,8 +39,8 @@ def test_bench_model_cli_prints_one_json_object_and_rejects_unknown_presets(tmp_
     assert res.exit_code != 0 and "unknown model preset 'huge'" in str(res.exception)
 
 
-def test_simulated_fold_runs_every_epoch_and_the_test_frames(monkeypatch):
-    """The fold trains on every frame of every epoch and predicts the test frames: counted at the trainer."""
+def _count_frames(monkeypatch) -> tuple[list[int], list[int]]:
+    """Wrap bench/model.py's _trainer: the batch sizes its train steps and its predictions see."""
     import tipseg.bench.model as bench_model_module
 
     trained, predicted = [], []
@@ -59,10 +60,30 @@ def test_simulated_fold_runs_every_epoch_and_the_test_frames(monkeypatch):
         return counted_train_step, counted_predict
 
     monkeypatch.setattr(bench_model_module, "_trainer", counting_trainer)
+    return trained, predicted
+
+
+def test_simulated_fold_runs_every_epoch_and_the_test_frames(monkeypatch):
+    """The fold trains on every frame of every epoch and predicts the test frames: counted at the trainer."""
+    trained, predicted = _count_frames(monkeypatch)
     cfg = MODEL_PRESETS["tiny"].model_copy(update={"epochs": 2, "batch_size": 40})
-    fold = bench_model_module._simulated_fold(cfg, seed=0, test_frames=80)
+    fold = _simulated_fold(cfg, seed=0, test_frames=80)
     assert sum(trained) == 2 * FOLD_TRAIN_FRAMES and len(trained) == 2 * math.ceil(FOLD_TRAIN_FRAMES / 40)
     assert predicted == [40, 40]
     assert fold["epochs"] == 2 and len(fold["elapsed_s_after_epoch"]) == 2
     assert fold["elapsed_s_after_epoch"][0] <= fold["elapsed_s_after_epoch"][1] <= fold["train_s"] + 0.1
     assert fold["test_frames"] == 80 and fold["test_s"] >= 0
+
+
+@pytest.mark.parametrize(("test_frames", "batches"), [(8, [8]), (100, [40, 40, 20]), (0, [])])
+def test_simulated_fold_predicts_exactly_the_test_frames(monkeypatch, test_frames, batches):
+    """A last batch smaller than the batch size is cut at ``test_frames`` (8 frames at batch 40: 8, not 40)."""
+    trained, predicted = _count_frames(monkeypatch)
+    cfg = MODEL_PRESETS["tiny"].model_copy(update={"epochs": 0, "batch_size": 40})  # prediction only
+    fold = _simulated_fold(cfg, seed=0, test_frames=test_frames)
+    assert trained == [] and predicted == batches and fold["test_frames"] == test_frames
+
+
+def test_simulated_fold_refuses_more_test_frames_than_it_simulates():
+    with pytest.raises(ValueError, match=f"test_frames must be 0..{FOLD_TRAIN_FRAMES}"):
+        _simulated_fold(MODEL_PRESETS["tiny"], seed=0, test_frames=FOLD_TRAIN_FRAMES + 1)

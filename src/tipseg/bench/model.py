@@ -112,9 +112,12 @@ def _train_step_ms(cfg, seed: int, steps: int, memory_format) -> list[float]:
 
 
 def _simulated_fold(cfg, seed: int, test_frames: int = 40) -> dict:
-    """Wall time of one fold: ``cfg.epochs`` shuffled epochs over 160 random frames, then ``test_frames``."""
+    """Wall time of one fold: ``cfg.epochs`` shuffled epochs over 160 random frames, then ``test_frames``
+    of them (at most 160) predicted in batches of ``cfg.batch_size``."""
     import torch
 
+    if not 0 <= test_frames <= FOLD_TRAIN_FRAMES:
+        raise ValueError(f"test_frames must be 0..{FOLD_TRAIN_FRAMES} (the frames simulated), not {test_frames}")
     train_step, predict = _trainer(cfg, seed, torch.channels_last)
     images, renders, targets = _random_frames(FOLD_TRAIN_FRAMES, cfg.input_hw, seed)
     g = torch.Generator().manual_seed(seed)
@@ -128,7 +131,8 @@ def _simulated_fold(cfg, seed: int, test_frames: int = 40) -> dict:
     train_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     for i in range(0, test_frames, cfg.batch_size):
-        predict(images[i : i + cfg.batch_size], renders[i : i + cfg.batch_size])
+        j = min(i + cfg.batch_size, test_frames)
+        predict(images[i:j], renders[i:j])
     return {
         "train_frames": FOLD_TRAIN_FRAMES,
         "epochs": cfg.epochs,
