@@ -156,7 +156,7 @@ def sleeper():
 
 def test_a_pid_only_lock_whose_pid_now_names_a_younger_process_is_taken_over(tmp_path, sleeper):
     """The old lock held only a pid: a reused pid (a live process started after the lock) skipped the fold forever."""
-    from tipseg.engine.cross_validation import _claim
+    from tipseg.engine.cv_runs import claim_fold as _claim
 
     fdir = tmp_path / "fold"
     fdir.mkdir()
@@ -171,7 +171,7 @@ def test_a_pid_only_lock_whose_pid_now_names_a_younger_process_is_taken_over(tmp
 
 
 def test_a_lock_with_a_live_pid_but_another_start_time_is_taken_over(tmp_path, sleeper):
-    from tipseg.engine.cross_validation import _claim
+    from tipseg.engine.cv_runs import claim_fold as _claim
     from tipseg.lockfile import process_start_time, this_process
 
     fdir = tmp_path / "fold"
@@ -192,7 +192,7 @@ def test_a_lock_with_a_live_pid_but_another_start_time_is_taken_over(tmp_path, s
 
 
 def test_a_lock_of_another_host_is_respected(tmp_path):
-    from tipseg.engine.cross_validation import _claim
+    from tipseg.engine.cv_runs import claim_fold as _claim
     from tipseg.lockfile import this_process
 
     fdir = tmp_path / "fold"
@@ -205,7 +205,8 @@ def test_a_lock_of_another_host_is_respected(tmp_path):
 
 
 def test_a_lock_of_a_dead_process_or_a_previous_boot_is_taken_over(tmp_path):
-    from tipseg.engine.cross_validation import _claim, _release
+    from tipseg.engine.cv_runs import claim_fold as _claim
+    from tipseg.engine.cv_runs import release_fold as _release
     from tipseg.lockfile import this_process
 
     fdir = tmp_path / "fold"
@@ -224,7 +225,7 @@ def test_a_lock_of_a_dead_process_or_a_previous_boot_is_taken_over(tmp_path):
 
 def test_a_lock_of_a_zombie_process_is_taken_over(tmp_path):
     """A holder that ended but was not reaped still answers kill(pid, 0): it must not be waited for forever."""
-    from tipseg.engine.cross_validation import _claim
+    from tipseg.engine.cv_runs import claim_fold as _claim
     from tipseg.lockfile import process_start_time, this_process
 
     zombie = subprocess.Popen(["true"])
@@ -247,7 +248,7 @@ def test_a_lock_of_a_zombie_process_is_taken_over(tmp_path):
 def test_an_empty_or_unreadable_fold_lock_is_taken_over_at_once(tmp_path):
     """A lock is created whole (hard link), so an empty or torn one is never being written: stale at once
     (the fold lock waited 60 s for it; the synth's lock took it over at once: one rule now)."""
-    from tipseg.engine.cross_validation import _claim
+    from tipseg.engine.cv_runs import claim_fold as _claim
 
     fdir = tmp_path / "fold"
     fdir.mkdir()

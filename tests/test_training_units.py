@@ -173,7 +173,8 @@ def test_a_fold_is_claimed_by_one_process_and_a_dead_ones_lock_is_taken_over(tmp
     import os
     import subprocess
 
-    from tipseg.engine.cross_validation import _claim, _release
+    from tipseg.engine.cv_runs import claim_fold as _claim
+    from tipseg.engine.cv_runs import release_fold as _release
 
     fdir = tmp_path / "fold"  # _claim: None when taken, else who holds it (tipseg.lockfile)
     assert _claim(fdir) is None and f'"pid": {os.getpid()},' in (fdir / ".lock").read_text()

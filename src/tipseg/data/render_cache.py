@@ -24,6 +24,7 @@ import numpy as np
 
 from tipseg.atomic import write_png_atomic
 from tipseg.config import RenderConfig
+from tipseg.data.fingerprint import hash_file, instruments_fingerprint
 from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset, Procedure
 from tipseg.data.kinematics import DEFAULT_TOLERANCE_S
 from tipseg.errors import TipsegError
@@ -34,23 +35,6 @@ from tipseg.render import KinematicsRenderer
 CACHE_DIR_NAME = ".tipseg-cache"
 
 
-def _hash_file(h, path: Path) -> None:
-    h.update(path.name.encode())
-    h.update(path.read_bytes() if path.is_file() else b"<missing>")
-
-
-def instruments_fingerprint(dataset: Dataset) -> str:
-    """Hash of the instrument specs and, for user CAD folders, every file in them."""
-    h = hashlib.sha256(json.dumps(dataset.instruments, sort_keys=True).encode())
-    for spec in sorted(dataset.instruments.values()):
-        if not spec.startswith("builtin:"):
-            folder = Path(dataset.root) / spec
-            for f in sorted(folder.rglob("*")) if folder.is_dir() else ():
-                if f.is_file():
-                    _hash_file(h, f)
-    return h.hexdigest()
-
-
 def render_key(dataset: Dataset, procedure: Procedure, config: RenderConfig, tolerance_s: float,
                instruments_hash: str | None = None) -> str:
     """The cache key of one procedure's R (16 hex digits)."""
@@ -58,7 +42,7 @@ def render_key(dataset: Dataset, procedure: Procedure, config: RenderConfig, tol
                                   sort_keys=True).encode())
     h.update((instruments_hash or instruments_fingerprint(dataset)).encode())
     for name in (CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV):
-        _hash_file(h, procedure.folder / name)
+        hash_file(h, procedure.folder / name)
     return h.hexdigest()[:16]
 
 

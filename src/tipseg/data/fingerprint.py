@@ -1,0 +1,47 @@
+"""Hashes of what a result depends on in a dataset, so that results of different data never mix.
+
+:func:`dataset_fingerprint` (``tipseg cv``'s run ids and comparison keys) covers every procedure's
+camera.yaml, frames.csv, kinematics.csv and LabelMe labels, and the instruments; :func:`instruments_fingerprint`
+(also part of the render cache's key) covers the instrument specs and the bytes of a user's CAD files.
+Images and masks are not hashed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from tipseg.data.format import CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV, Dataset
+
+
+def hash_file(h, path: Path) -> None:
+    """Feed ``path``'s name and bytes (``<missing>`` when it is not a file) into the hash object ``h``."""
+    h.update(path.name.encode())
+    h.update(path.read_bytes() if path.is_file() else b"<missing>")
+
+
+def instruments_fingerprint(dataset: Dataset) -> str:
+    """Hash of the instrument specs and, for user CAD folders, every file in them."""
+    h = hashlib.sha256(json.dumps(dataset.instruments, sort_keys=True).encode())
+    for spec in sorted(dataset.instruments.values()):
+        if not spec.startswith("builtin:"):
+            folder = Path(dataset.root) / spec
+            for f in sorted(folder.rglob("*")) if folder.is_dir() else ():
+                if f.is_file():
+                    hash_file(h, f)
+    return h.hexdigest()
+
+
+def dataset_fingerprint(ds: Dataset) -> str:
+    """Hash of what a result depends on in a dataset: per procedure its cameras, frames, kinematics and labels."""
+    h = hashlib.sha256(instruments_fingerprint(ds).encode())
+    for name, proc in ds.procedures.items():
+        h.update(name.encode())
+        for f in (CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV):
+            p = proc.folder / f
+            h.update(p.read_bytes() if p.is_file() else b"")
+        for rec in proc.frames:
+            if rec.label is not None and rec.label.is_file():
+                h.update(rec.label.read_bytes())
+    return h.hexdigest()[:16]

@@ -1,0 +1,79 @@
+"""``tipseg cv --robustness``: the kinematics methods' fold models scored under scaled kinematics errors.
+
+Each scale is a dataset regenerated with ``tipseg synth --deviation-scale`` (same seed: the same images
+and labels, only kinematics.csv differs); the models of the cross-validation are scored on it again, and
+image-only methods, which do not read the kinematics, are drawn as a flat reference at their
+cross-validation score. Writes robustness.json / .md / .png.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tipseg.atomic import write_json_atomic, write_text_atomic
+from tipseg.data.format import read_dataset
+from tipseg.data.render_cache import RenderCache
+from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+from tipseg.engine.cv_runs import Run
+from tipseg.engine.evaluate import evaluate_network, read_rows, write_rows
+from tipseg.engine.report import robustness_plot, robustness_table
+from tipseg.engine.statistics import paired_bootstrap
+from tipseg.models.registry import IMAGE_ONLY_LABELS, uses_kinematics
+
+
+def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], rows: list[dict], made_by: str,
+                   cache_dir=None, log=print) -> list[Path]:
+    """Score each kinematics method's fold models on the same images with scaled kinematics errors.
+
+    ``scales`` maps an error scale to a dataset regenerated with ``tipseg synth --deviation-scale``
+    (same seed, so the same images and labels; only kinematics.csv differs). Image-only methods do not
+    read the kinematics: their cross-validation score is drawn as a flat reference. Per-image rows go
+    to ``runs/<run>/<fold>/robustness/scale-<s>.csv`` (small, committed; never recomputed).
+    """
+    datasets = {s: read_dataset(p) for s, p in sorted(scales.items())}
+    points, flat = [], set()
+    for run in runs:
+        if not uses_kinematics(run.cfg.method, run.cfg.model):
+            flat.add(run.cfg.label)
+            continue
+        for scale, ds_s in datasets.items():
+            scores = []
+            for fold in folds:
+                fdir = out / "runs" / run.run_id / fold.test
+                csv_path = fdir / "robustness" / f"scale-{scale:g}.csv"
+                if not csv_path.is_file():
+                    best = fdir / "checkpoints" / "best.ckpt"
+                    if not best.is_file():
+                        log(f"[robustness] {run.run_id}/{fold.test}: no checkpoint here, skipped")
+                        continue
+                    ckpt = load_checkpoint(best)
+                    r, _ = evaluate_network(build_from_checkpoint(ckpt), ckpt.config, ds_s, fold.test,
+                                            RenderCache(ds_s, run.cfg.render, cache_dir), run.cfg.test_time)
+                    write_rows(csv_path, r)
+                scores += [x["tip_dice"] for x in read_rows(csv_path)]
+            if scores:
+                ci = paired_bootstrap(scores, [0.0] * len(scores), n_boot=2000)
+                points.append({"label": run.cfg.label, "seed": run.cfg.seed, "scale": scale,
+                               "tip_dice": float(np.mean(scores)), "tip_dice_ci_low": ci["ci_low"],
+                               "tip_dice_ci_high": ci["ci_high"], "images": len(scores)})
+    # one point per label and scale: mean over seeds
+    merged: dict[tuple, list] = {}
+    for pt in points:
+        merged.setdefault((pt["label"], pt["scale"]), []).append(pt)
+    final = [{"label": k[0], "scale": k[1], "tip_dice": float(np.mean([p["tip_dice"] for p in v])),
+              "tip_dice_ci_low": float(np.mean([p["tip_dice_ci_low"] for p in v])),
+              "tip_dice_ci_high": float(np.mean([p["tip_dice_ci_high"] for p in v])), "seeds": len(v)}
+             for k, v in merged.items()]
+    flat |= {r["label"] for r in rows if r["label"] in IMAGE_ONLY_LABELS}
+    for lab in sorted(flat):
+        vals = [r["tip_dice"] for r in rows if r["label"] == lab]
+        if vals:
+            final += [{"label": lab, "scale": s, "tip_dice": float(np.mean(vals))} for s in datasets]
+    if not final:
+        return []
+    write_json_atomic(out / "robustness.json", {"made_by": made_by, "scales": {str(k): v for k, v in scales.items()},
+                                                "points": final})
+    write_text_atomic(out / "robustness.md", robustness_table(final, flat, made_by))
+    return [out / "robustness.json", out / "robustness.md", robustness_plot(final, out / "robustness.png", flat, made_by)]
