@@ -1,12 +1,23 @@
-"""Shared fixtures: a `tiny` synthetic dataset (2 procedures x 3 frames, 320x240) and an entry-point runner."""
+"""Shared fixtures: a `tiny` synthetic dataset (2 procedures x 3 frames, 320x240) and an entry-point runner;
+shared helpers (``from conftest import group_alive``)."""
 
 from __future__ import annotations
 
+import os
 import sys
 
 import pytest
 
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
+
+
+def group_alive(pgid: int) -> bool:
+    """Whether any process of the process group ``pgid`` still runs (signal 0 to the group)."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def _untracked_in_repo() -> set[str] | None:

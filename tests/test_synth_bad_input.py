@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import group_alive
 
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
 from tipseg.data import validate_dataset
@@ -131,14 +132,6 @@ def test_sigterm_during_cli_run_leaves_nothing_validate_accepts(tmp_path):
         assert name.startswith(".ds.partial-"), name
         assert all((p / ".complete").is_file() for p in (tmp_path / name).iterdir() if not p.name.startswith("."))
     deadline = time.time() + 30  # no worker outlives the main process (the resource tracker ends on its own)
-    while time.time() < deadline and _group_alive(proc.pid):
+    while time.time() < deadline and group_alive(proc.pid):
         time.sleep(0.2)
-    assert not _group_alive(proc.pid), "a process of the group outlived tipseg synth"
-
-
-def _group_alive(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    return True
+    assert not group_alive(proc.pid), "a process of the group outlived tipseg synth"

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import group_alive
 
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
 from tipseg.data import DatasetWriter, validate_dataset
@@ -62,20 +63,12 @@ def _end(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
         pytest.fail(f"still running {timeout} s after the signal; process group killed; stderr: {err[-2000:]}")
 
 
-def _group_alive(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 def _wait_group_gone(pgid: int, timeout: float) -> None:
     """Every process of the group ends (the workers; multiprocessing's resource tracker, once its pipe closes)."""
     deadline = time.time() + timeout
-    while _group_alive(pgid) and time.time() < deadline:
+    while group_alive(pgid) and time.time() < deadline:
         time.sleep(0.2)
-    if _group_alive(pgid):
+    if group_alive(pgid):
         os.killpg(pgid, signal.SIGKILL)
         pytest.fail(f"a process of the group outlived its main process by {timeout} s (killed)")
 
