@@ -30,11 +30,12 @@ from tipseg.engine.evaluate import evaluate_network
 from tipseg.engine.train import train
 from tipseg.errors import TipsegError
 from tipseg.models.registry import uses_kinematics
+from tipseg.parts import PARTS
 from tipseg.provenance import provenance
 
 METHOD = "unet"
 MODES = ("bn", "none")
-PART_KEYS = ("base_dice", "wrist_dice", "tip_dice")
+PART_KEYS = tuple(f"{p}_dice" for p in PARTS)  # base_dice, wrist_dice, tip_dice
 #: the per-image scores reported, ``part_dice`` being the mean of :data:`PART_KEYS`
 SCORES = ("instrument_dice", *PART_KEYS, "part_dice")
 
