@@ -87,14 +87,14 @@ import sys, time
 from pathlib import Path
 from tipseg.cli import _interrupt_on_sigterm
 from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config
-from tipseg.data import format as fmt
+from tipseg.data.writer import ProcedureWriter
 from tipseg.synth.generator import generate
 
 def add_frame_then_wait(self, *a, **kw):  # the main process stops here; both workers run out of work
     Path(sys.argv[2]).write_text("")
     time.sleep(300)
 
-fmt.ProcedureWriter.add_frame = add_frame_then_wait
+ProcedureWriter.add_frame = add_frame_then_wait
 _interrupt_on_sigterm()
 generate(sys.argv[1], load_config(SynthConfig, SYNTH_PRESETS["tiny"].model_dump()
                                   | {"procedures": ["cadaver_tme"], "frames_per_procedure": 1, "workers": 2}),

@@ -1,7 +1,7 @@
 """Lock files that say which process holds a piece of work, surviving reused pids, reboots and shared disks.
 
 One implementation for every lock of tipseg: ``tipseg synth``'s output lock (:class:`OwnerLock`, taken by
-:class:`~tipseg.data.format.DatasetWriter`: refuses when busy) and ``tipseg cv``'s fold locks
+:class:`~tipseg.data.writer.DatasetWriter`: refuses when busy) and ``tipseg cv``'s fold locks
 (:func:`acquire` / :func:`release` at ``<fold>/.lock``: reports who holds a busy fold).
 
 A lock holds one JSON object: the holder's pid, hostname, boot id, process start time (psutil's

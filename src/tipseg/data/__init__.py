@@ -6,11 +6,9 @@ from tipseg.data.format import (
     FRAMES_CSV,
     KINEMATICS_CSV,
     Dataset,
-    DatasetWriter,
     Frame,
     FrameRecord,
     Procedure,
-    ProcedureWriter,
     read_dataset,
     read_image,
     read_procedure,
@@ -37,6 +35,7 @@ from tipseg.data.labelme import (
 )
 from tipseg.data.problems import Problem, ProblemLog
 from tipseg.data.validate import ProcedureSummary, ValidationReport, validate_dataset
+from tipseg.data.writer import DatasetWriter, ProcedureWriter
 from tipseg.overlap import iou  # re-exported: tipseg.data.iou is public (bench/render.py imports it)
 
 __all__ = [

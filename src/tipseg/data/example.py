@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from tipseg.data.format import DatasetWriter, ProcedureWriter
+from tipseg.data.writer import DatasetWriter, ProcedureWriter
 from tipseg.geometry import PinholeCamera, Pose, default_endoscope_camera
 
 EXAMPLE_INSTRUMENTS = {"large_needle_driver": "builtin:large_needle_driver",

@@ -357,7 +357,7 @@ def import_dvrk(session_file: str | Path, out: str | Path, overwrite: bool = Fal
 
     import cv2
 
-    from tipseg.data.format import DatasetWriter
+    from tipseg.data.writer import DatasetWriter
     from tipseg.instruments import BUILTIN_MODELS, PSMJoints, forward_kinematics
     from tipseg.progress import track
 
