@@ -169,3 +169,41 @@ def test_sharpening_raises_the_laplacian_variance_and_the_quality_figures_measur
     assert abs(q["noise_immerkaer"] - 3.0) < 0.3 and q["clipped_share"] == 0.0 and "laplacian_var_tissue" in q
     white = np.full((10, 10, 3), 255, np.uint8)
     assert image_quality(white)["clipped_share"] == 1.0 and image_quality(white)["value_p999"] == 255.0
+
+
+def test_ports_sit_on_the_endoscopes_side_so_shafts_come_from_the_lower_image_corners(tissue):
+    """Generator version 3: each arm's port is 28-50 degrees off the endoscope's axis, up in the abdominal wall,
+    arm 0 to the image's right and arm 1 to its left, both towards the image bottom; the wrist stays well off
+    the lens."""
+    from tipseg.synth.motion import PORT_SPREAD_DEG, camera_axes
+
+    for seed in range(6):
+        plan = plan_motion(PORCINE.scene, PORCINE.artefacts, tissue, np.random.default_rng(seed), slots=4,
+                           frame_period=2.0, t0=1.0)
+        right, down, back = camera_axes(plan.camera)
+        for k, arm in enumerate(plan.arms[:2]):
+            d = arm.rcm.position - np.array([*plan.camera.centre, 0.0])
+            d /= np.linalg.norm(d)
+            angle = np.rad2deg(np.arccos(d @ back))
+            assert PORT_SPREAD_DEG[0] - 1 <= angle <= PORT_SPREAD_DEG[1] + 3, angle
+            assert d[2] >= 0.29  # above the work point, in the abdominal wall
+            assert np.sign(d @ right) == (1.0 if k == 0 else -1.0)  # arm 0 right, arm 1 left
+            assert d @ down >= 0.0  # from the image's lower half
+            cam = plan.camera_pose(3.0)
+            wrist = cam.inverse().transform_points(plan.part_poses(k, 3.0)[0]["wrist"].position[None])[0]
+            assert wrist[2] > 0.25 * plan.camera_distance(3.0)  # in front of the lens, not on it
+
+
+def test_metal_is_worn_and_only_the_jaws_are_serrated():
+    """The albedo factor varies over a part (wear), and along the jaws far more than along the wrist (serration)."""
+    from tipseg.synth.scene import METAL
+    from tipseg.synth.shading import _metal_texture
+
+    z = np.linspace(0.0, 0.01, 400)
+    pts = np.stack([0 * z + 0.001, 0 * z, z], 1)
+    surfaces = [Surface(np.zeros((3, 3), np.float32), np.zeros((1, 3), np.uint32), np.zeros((3, 3), np.float32), METAL,
+                        label=lab, arm=0, part_pose=Pose.identity()) for lab in (2, 3)]
+    wrist = _metal_texture(pts, surfaces, np.zeros(len(z), np.int64))
+    jaw = _metal_texture(pts, surfaces, np.ones(len(z), np.int64))
+    assert wrist.std() > 0.02  # worn, not uniform
+    assert np.abs(np.diff(jaw)).mean() > 2 * np.abs(np.diff(wrist)).mean()  # fine teeth on the jaws

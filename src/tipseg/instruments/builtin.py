@@ -95,13 +95,13 @@ def _tip(shape: JawShape) -> list[MeshPiece]:
 
 
 _JAWS: dict[str, tuple[JawShape, str]] = {
-    "large_needle_driver": (JawShape(0.0105, 0.0019, 0.0012, 0.0008),
+    "large_needle_driver": (JawShape(0.0105, 0.0024, 0.0016, 0.0010),
                             "Large needle driver: broad, flat, blunt 10.5 mm jaws."),
-    "maryland_bipolar_forceps": (JawShape(0.0120, 0.0016, 0.0007, 0.0007, curve=0.0022),
+    "maryland_bipolar_forceps": (JawShape(0.0120, 0.0021, 0.0010, 0.0009, curve=0.0022),
                                  "Maryland bipolar forceps: slender 12 mm jaws curved to one side."),
-    "cadiere_forceps": (JawShape(0.0130, 0.0018, 0.0015, 0.0007, fenestration=True),
+    "cadiere_forceps": (JawShape(0.0130, 0.0023, 0.0019, 0.0009, fenestration=True),
                         "Cadiere forceps: long 13 mm fenestrated jaws."),
-    "curved_scissors": (JawShape(0.0100, 0.0015, 0.0003, 0.0005, curve=0.0018, pointed=True),
+    "curved_scissors": (JawShape(0.0100, 0.0019, 0.0004, 0.0007, curve=0.0018, pointed=True),
                         "Monopolar curved scissors: thin, pointed 10 mm curved blades."),
 }
 BUILTIN_MODELS: tuple[str, ...] = tuple(_JAWS)

@@ -48,8 +48,10 @@ from tipseg.synth.profiles import ProcedureProfile, load_profiles
 #: docs/synthetic-data.md ("Versions") lists what each one changed. 1: the generator of the committed benchmark
 #: before versions were recorded (datasets without the field were written by it or earlier code). 2: the look
 #: against real frames (issue 18): highlights roll off instead of clipping, the processor's edge enhancement,
-#: closer instruments nearer the view's centre, flatter ports, smoother tissue.
-GENERATOR_VERSION = "2"
+#: closer instruments nearer the view's centre, flatter ports, smoother tissue. 3: ports on the endoscope's side
+#: of the field (shafts from the image's lower corners, as in a robotic set-up), longer working distances,
+#: wider jaws, worn dull steel with serrated jaws, hover kept off the lens.
+GENERATOR_VERSION = "3"
 #: Random streams per procedure (the third seed word).
 _TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT = 0, 1, 2, 3, 4
 #: First frame time (s): leaves kinematics rows before the first frame.

@@ -122,7 +122,9 @@ class MotionPlan:
         work = self.work_point(t)
         xy = work[:2] + a.offset + np.array([a.aim[0](t), a.aim[1](t)])
         ground = float(self.tissue.height_at(xy)[0])
-        hover = 0.001 + 0.006 * np.log1p(np.exp(float(a.hover(t))))  # softplus: 1 mm .. ~2 cm above
+        # softplus: 1 mm .. ~1.5 cm above, and never more than a fifth of the way to the lens (the instruments
+        # come from the endoscope's side: a hovering wrist would fill the image)
+        hover = min(0.001 + 0.005 * np.log1p(np.exp(float(a.hover(t)))), 0.2 * self.camera_distance(t))
         target = np.array([xy[0], xy[1], ground + hover])
         yaw, pitch = shaft_angles(a.rcm, target)
         insertion = float(np.linalg.norm(target - a.rcm.position)) + _INSERTION_OFFSET - 0.012
@@ -162,6 +164,48 @@ def event_times(rng: np.random.Generator, rate: float, slots: int, period: float
     return t0 + period * np.flatnonzero(hit).astype(np.float64)
 
 
+#: Instrument ports seen from the work point: angle from the endoscope's axis, to the left and right of the
+#: image (degrees), how far towards the image bottom (degrees), and their distance from the work point (m).
+PORT_SPREAD_DEG, PORT_DROP_DEG, PORT_DISTANCE_M = (28.0, 50.0), (4.0, 22.0), (0.11, 0.17)
+#: Lowest elevation of a port above the work point (sine of the angle): ports are in the abdominal wall.
+_MIN_PORT_RISE = 0.30
+
+
+def camera_axes(camera: CameraPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nominal endoscope's image right, image down and backward (work point -> lens) axes in the world."""
+    horiz = np.array([np.cos(camera.azimuth), np.sin(camera.azimuth), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    back = np.sin(camera.tilt) * horiz + np.cos(camera.tilt) * up
+    down = np.cos(camera.tilt) * horiz - np.sin(camera.tilt) * up  # image top = away from the endoscope port
+    right = np.cross(down, -back)
+    return right, down, back
+
+
+def instrument_port(camera: CameraPlan, arm: int, rng: np.random.Generator) -> np.ndarray:
+    """Where arm ``arm``'s remote centre of motion sits: on the endoscope's side of the field, as the ports
+    of a robotic procedure are (a triangle of ports in the abdominal wall, 8-10 cm apart, 10-20 cm from the
+    target). Arms 0 and 1 enter from the lower right and lower left of the image at 22-42 degrees to the
+    endoscope's axis, so their shafts run from an image corner towards the centre, growing as they come
+    nearer the lens (the reference frame's shaft takes 14 % of the image); a third arm comes from the top.
+    """
+    right, down, back = camera_axes(camera)
+    spread = np.deg2rad(rng.uniform(*PORT_SPREAD_DEG))
+    drop = np.deg2rad(rng.uniform(*PORT_DROP_DEG))
+    side = (1.0, -1.0, rng.choice([-1.0, 1.0]) * 0.3)[arm]
+    if arm == 2:  # across the field: from the image top, spread less to the side
+        drop = -np.deg2rad(rng.uniform(30.0, 45.0))
+    d = np.cos(spread) * back + side * np.sin(spread) * right + np.sin(drop) * down
+    d /= np.linalg.norm(d)
+    if d[2] < _MIN_PORT_RISE:  # keep the port up in the abdominal wall: lift it towards the lens axis
+        for w in np.linspace(0.0, 1.0, 21):
+            e = (1 - w) * d + w * back
+            e /= np.linalg.norm(e)
+            if e[2] >= _MIN_PORT_RISE:
+                d = e
+                break
+    return np.array([*camera.centre, 0.0]) + rng.uniform(*PORT_DISTANCE_M) * d
+
+
 def plan_motion(scene: SceneProfile, artefact_rates, tissue: Tissue, rng: np.random.Generator, slots: int,
                 frame_period: float, t0: float) -> MotionPlan:
     """Draw one procedure's set-up (ports, instruments, working distance) and motion signals.
@@ -181,14 +225,13 @@ def plan_motion(scene: SceneProfile, artefact_rates, tissue: Tissue, rng: np.ran
         close_factor=float(rng.uniform(0.4, 0.55)),
     )
     n_arms = 3 if rng.random() < scene.third_arm_probability else 2
-    # ports: two either side of the endoscope port, an optional third across the field
-    port_az = [azimuth + np.deg2rad(rng.uniform(55, 85)), azimuth - np.deg2rad(rng.uniform(55, 85)),
-               azimuth + np.pi + rng.normal(0.0, 0.5)]
+    back = camera_axes(camera)[2]
     arms = []
     for i in range(n_arms):
-        radius, height = rng.uniform(0.09, 0.13), rng.uniform(0.05, 0.08)
-        toward = np.array([np.cos(port_az[i]), np.sin(port_az[i])])
-        port = np.array([*(camera.centre + radius * toward), height])
+        port = instrument_port(camera, i, rng)
+        across = port - np.array([*camera.centre, 0.0])
+        across -= float(across @ back) * back  # the port's direction across the image
+        toward = across[:2] / max(float(np.linalg.norm(across[:2])), 1e-9)
         offset = 0.006 * toward  # each instrument works on its own side of the work point
         rcm = look_at(port, np.array([*(camera.centre + offset), 0.0]), up=(0.0, 0.0, 1.0))
         arms.append(ArmPlan(

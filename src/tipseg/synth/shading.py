@@ -18,9 +18,9 @@ from tipseg.synth.scene import METAL, SHAFT, TISSUE, Hits, Surface
 from tipseg.synth.tissue import TissueMaps
 
 #: Materials of the robot instruments (display-space albedo, specular lobes (weight, exponent)).
-METAL_ALBEDO = np.array([0.30, 0.30, 0.31], np.float32)
+METAL_ALBEDO = np.array([0.27, 0.27, 0.28], np.float32)
 SHAFT_ALBEDO = np.array([0.045, 0.045, 0.05], np.float32)
-METAL_LOBES = ((0.45, 12.0), (1.6, 120.0), (3.0, 900.0))
+METAL_LOBES = ((0.30, 10.0), (1.0, 90.0), (2.4, 700.0))  # worn steel: duller than polished chrome
 SHAFT_LOBES = ((0.10, 8.0), (0.35, 60.0), (1.2, 600.0))
 
 
@@ -36,18 +36,33 @@ def _bumped(normals: np.ndarray, grad: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def _engraving(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray, rng_phase: float) -> np.ndarray:
-    """Albedo factor for metal parts: fine grooves and machining marks in the part's own frame."""
+#: Worn-metal pattern: a few plane waves in the part's own frame (wavelengths in metres), the same on every
+#: frame for one instrument (phases from its arm and part), so wear stays put on the metal as it moves.
+_WEAR_WAVES = np.array([[0.61, 0.35, 0.71, 0.0031], [-0.42, 0.88, 0.22, 0.0019], [0.17, -0.53, 0.83, 0.0047],
+                        [0.90, 0.10, -0.42, 0.0013]], np.float32)
+
+
+def _metal_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray) -> np.ndarray:
+    """Albedo factor of the metal parts, in the part's own frame: fine machining grooves along the part, rings
+    round it, worn and dulled patches (real instruments are scratched grey steel, not chrome), and on the
+    jaws the serration across their grasping faces (0.7 mm pitch, strong), which reads as fine stripes."""
     out = np.ones(len(points), np.float32)
     for k in np.unique(sid):
         s = surfaces[k]
         if s.part_pose is None:
             continue
         sel = sid == k
-        local = s.part_pose.inverse().transform_points(points[sel])
-        grooves = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0006 + rng_phase)  # ~0.6 mm pitch
+        local = s.part_pose.inverse().transform_points(points[sel]).astype(np.float32)
+        phase = 1.7 * (s.arm + 1) + 0.9 * s.label
+        grooves = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0006 + phase)  # ~0.6 mm pitch
         rings = 0.5 + 0.5 * np.sin(2 * np.pi * np.hypot(local[:, 0], local[:, 1]) / 0.0011)
-        out[sel] = 0.88 + 0.07 * grooves + 0.05 * rings
+        wear = sum(np.sin(2 * np.pi * (local @ w[:3]) / w[3] + phase * (j + 1)) for j, w in enumerate(_WEAR_WAVES))
+        wear = np.clip(wear / 2.0, -1.0, 1.0)  # in [-1, 1], smooth blotches of a few millimetres
+        f = 0.86 + 0.06 * grooves + 0.04 * rings + 0.12 * wear
+        if s.label == 3:  # serrated jaws
+            teeth = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0007)
+            f = f * (0.75 + 0.35 * teeth ** 2)
+        out[sel] = f
     return out
 
 
@@ -87,7 +102,7 @@ def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: Proced
         if not len(m):
             continue
         ndv = np.clip(np.einsum("ij,ij->i", normals[m], hits.view[m]), 0.0, 1.0)
-        a = albedo[None, :] * (_engraving(hits.points[m], surfaces, sid[m], 0.0)[:, None] if kind == METAL else 1.0)
+        a = albedo[None, :] * (_metal_texture(hits.points[m], surfaces, sid[m])[:, None] if kind == METAL else 1.0)
         diffuse = a * (light.ambient + E[m] * ndv)[:, None]
         # metal mirrors the pink surroundings at grazing angles, the light itself near the normal
         reflect = env[None, :] * (env_w * E[m] * (1 - ndv) ** 2)[:, None]

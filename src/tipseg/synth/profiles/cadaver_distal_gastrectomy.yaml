@@ -31,7 +31,7 @@ lighting:
   jpeg_quality: 90
   sharpening: 0.7
 scene:
-  working_distance_mm: {low: 44, high: 68}
+  working_distance_mm: {low: 50, high: 78}
   camera_tilt_deg: {low: 15, high: 40}
   instrument_mix: {large_needle_driver: 0.35, maryland_bipolar_forceps: 0.35, curved_scissors: 0.3}
   third_arm_probability: 0.2

@@ -31,7 +31,7 @@ lighting:
   jpeg_quality: 85
   sharpening: 0.6
 scene:
-  working_distance_mm: {low: 48, high: 76}
+  working_distance_mm: {low: 54, high: 85}
   camera_tilt_deg: {low: 25, high: 50}
   instrument_mix: {large_needle_driver: 0.5, cadiere_forceps: 0.3, maryland_bipolar_forceps: 0.2}
   third_arm_probability: 0.3

@@ -31,7 +31,7 @@ lighting:
   jpeg_quality: 82
   sharpening: 0.4
 scene:
-  working_distance_mm: {low: 34, high: 56}
+  working_distance_mm: {low: 44, high: 66}
   camera_tilt_deg: {low: 10, high: 35}
   instrument_mix: {large_needle_driver: 0.3, maryland_bipolar_forceps: 0.4, curved_scissors: 0.3}
   third_arm_probability: 0.3

@@ -31,7 +31,7 @@ lighting:
   jpeg_quality: 85
   sharpening: 0.7
 scene:
-  working_distance_mm: {low: 36, high: 60}
+  working_distance_mm: {low: 46, high: 70}
   camera_tilt_deg: {low: 15, high: 40}
   instrument_mix: {curved_scissors: 0.4, maryland_bipolar_forceps: 0.3, cadiere_forceps: 0.3}
   third_arm_probability: 0.25

@@ -31,7 +31,7 @@ lighting:
   jpeg_quality: 88
   sharpening: 0.8
 scene:
-  working_distance_mm: {low: 40, high: 64}
+  working_distance_mm: {low: 48, high: 74}
   camera_tilt_deg: {low: 15, high: 40}
   instrument_mix: {large_needle_driver: 0.4, maryland_bipolar_forceps: 0.3, cadiere_forceps: 0.3}
   third_arm_probability: 0.2
