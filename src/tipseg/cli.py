@@ -159,6 +159,9 @@ def import_dvrk_cmd(
         typer.echo(f"{arm}: inverse kinematics residual at most {r['mm_max']} mm, {r['deg_max']} degrees", err=True)
     typer.echo(f"wrote {out}: procedure {res['procedure']}, {res['frames']} frames, arms {', '.join(res['arms'])}, "
                f"{res['row_sets']} joint samples; check it with: tipseg validate {out}")
+    typer.echo(f"note: the RCMs and the camera pose were taken as given; the logs alone cannot tell a wrong one (the "
+               f"inverse kinematics fits any guess). Label a few frames and check them with: tipseg calibrate {out} "
+               f"-p {res['procedure']} --out {res['procedure']}.calib.yaml", err=True)
 
 
 @import_app.command("jigsaws")
@@ -208,11 +211,34 @@ def import_endovis_cmd(
                f"({', '.join(f'{k}: {v}' for k, v in res.procedures.items())}); check it with: tipseg validate {out}")
 
 
+_CALIBRATION_HELP = ("A calibration file from tipseg calibrate: its procedure's kinematics are read calibrated "
+                     "(hand-eye and per-arm offsets; docs/correction.md).")
+
+
+def _calibration_option():
+    """The one ``--calibration CALIB`` option of every verb that reads kinematics."""
+    return typer.Option(None, "--calibration", help=_CALIBRATION_HELP)
+
+
+def _calibrated(dataset: str, calibration: str | None):
+    """``dataset`` as given (no calibration), or read with ``calibration`` applied to its procedure."""
+    if calibration is None:
+        return dataset
+    from tipseg.correction.calibration_model import attach_calibration
+    from tipseg.data import read_dataset
+
+    ds = read_dataset(dataset)
+    for note in attach_calibration(ds, calibration).notes:
+        typer.echo(f"warning: {note}", err=True)
+    return ds
+
+
 @app.command("validate")
 def validate_cmd(
     dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
     tolerance: float = typer.Option(DEFAULT_TOLERANCE_S, "--tolerance", min=0.0, help="Max frame-kinematics time gap in seconds."),
     no_instruments: bool = typer.Option(False, "--no-instruments", help="Skip loading the instrument models."),
+    calibration: str = _calibration_option(),
 ):
     """Check a dataset and list every problem (file and line / field), exit 2; else print a summary.
 
@@ -221,7 +247,17 @@ def validate_cmd(
     """
     from tipseg.data.validate import validate_dataset
 
-    report = validate_dataset(dataset, tolerance_s=tolerance, check_instruments=not no_instruments)
+    attach = None
+    if calibration is not None:
+        from tipseg.correction.calibration_model import attach_calibration, read_calibration
+
+        cal = read_calibration(calibration)  # an unreadable file is this verb's error, not a dataset problem
+
+        def attach(ds):
+            for note in attach_calibration(ds, cal, calibration).notes:
+                typer.echo(f"warning: {note}", err=True)
+
+    report = validate_dataset(dataset, tolerance_s=tolerance, check_instruments=not no_instruments, prepare=attach)
     if not report.ok:
         for p in report.problems:
             typer.echo(str(p))
@@ -239,6 +275,7 @@ def render_cmd(
     scale: int = typer.Option(2, help="Render at 1/scale of the image size, then resize (s)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Render into a folder that holds files already "
                                    "(the procedures' old PNGs are replaced)."),
+    calibration: str = _calibration_option(),
 ):
     """Render the kinematics of every frame into part masks R (label PNG + colour preview).
 
@@ -250,7 +287,8 @@ def render_cmd(
 
     cfg = load_config(RenderConfig, {"decimation": decimation, "scale": scale})
     pixels: dict[str, int] = {}
-    n = render_dataset(dataset, out, procedure or None, cfg, instrument_pixels=pixels, overwrite=overwrite)
+    n = render_dataset(_calibrated(dataset, calibration), out, procedure or None, cfg, instrument_pixels=pixels,
+                       overwrite=overwrite)
     empty = [p for p, v in pixels.items() if v == 0]
     if pixels and len(empty) == len(pixels):
         raise TipsegError(f"rendered {n} frames into {out}, but no frame shows any instrument pixel: the instruments "
@@ -568,6 +606,48 @@ def bench_domain_gap_cmd(
                f"LOPO lower on {m['lopo_lower_on']}")
 
 
+@bench_app.command("calibrate")
+def bench_calibrate_cmd(
+    dataset: str = typer.Argument(..., help="A dataset written by tipseg synth (its generator gives the truth)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    procedures: list[str] = typer.Option(None, "--procedure", "-p", help="Procedures (repeatable; default all)."),
+    frame_counts: list[int] = typer.Option(None, "--frames", min=1, help="Frame counts calibrated from (repeatable; "
+                                           "default 5, 10, 20, 40)."),
+    calibrate_on: int = typer.Option(20, "--calibrate-on", min=1, help="Held out: calibrate on the first N frames, "
+                                     "score the rest."),
+    checkpoint: str = typer.Option(None, "--checkpoint", help="Also calibrate from this network's segmentation."),
+    config: str = typer.Option(None, "--config", help="A CalibrationConfig YAML file."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+):
+    """Calibration against the generator's truth: hand-eye (mm, degrees) by frame count, held-out tip IoU / offset.
+
+    \b
+    Example: tipseg bench calibrate /tmp/tiny --frames 2 --calibrate-on 2 --json
+    (on data made first by tipseg synth /tmp/tiny --preset tiny)
+    """
+    from tipseg.bench.calibrate import bench_calibrate
+    from tipseg.config import CalibrationConfig, load_yaml_config
+
+    _refuse_out(out, overwrite)
+    cfg = load_yaml_config(CalibrationConfig, config) if config else None
+    result = bench_calibrate(dataset, tuple(procedures or ()), tuple(frame_counts or (5, 10, 20, 40)), calibrate_on,
+                             checkpoint, cfg)
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+        return
+    for p, r in result["per_procedure"].items():
+        for n, f in r["from_labels"].items():
+            typer.echo(f"{p}: {n} labelled frames: hand-eye error {f['hand_eye_mm']} mm, {f['hand_eye_deg']} degrees "
+                       f"({f['seconds_fit']} s)")
+        if "held_out" in r:
+            h = r["held_out"]
+            typer.echo(f"{p}: held out ({h['frames']}): tip IoU logged {h['logged']['tip_iou']}, calibration "
+                       f"{h['calibration']['tip_iou']}, per-frame {h['per_frame_correction']['tip_iou']}, both "
+                       f"{h['calibration_then_per_frame']['tip_iou']}")
+
+
 def _refuse_out(out: str | None, overwrite: bool) -> None:
     """A bench's --out: an existing file only with --overwrite, never a folder (one-line error)."""
     from pathlib import Path
@@ -678,6 +758,7 @@ def train_cmd(
     workers: int = typer.Option(None, "--workers", min=0, help="DataLoader worker processes."),
     cache_dir: str = typer.Option(None, "--cache-dir", help="Where rendered masks R are cached (default DATASET/.tipseg-cache)."),
     max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
+    calibration: str = _calibration_option(),
 ):
     """Train a network on some procedures of a dataset (Lightning; seeded; CSV + TensorBoard logs).
 
@@ -693,7 +774,8 @@ def train_cmd(
     _check_method(method)
     cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers)
     dev = devices if devices == "auto" else int(devices)
-    res = train(dataset, procedures, out, cfg, preset_name if not config else config, resume=resume, devices=dev,
+    res = train(_calibrated(dataset, calibration), procedures, out, cfg, preset_name if not config else config,
+                resume=resume, devices=dev,
                 num_nodes=num_nodes, accelerator=accelerator, strategy=strategy, cache_dir=cache_dir,
                 limit_train_batches=max_batches)
     if res.already_finished:
@@ -724,6 +806,7 @@ def evaluate_cmd(
                                             "kinematics from the predictions, re-render R, run the network again "
                                             "(docs/correction.md)."),
     correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
+    calibration: str = _calibration_option(),
 ):
     """Score a checkpoint on one procedure: Dice / IoU of tip, wrist, base, instrument, with and without test-time BN.
 
@@ -737,7 +820,7 @@ def evaluate_cmd(
     for m in modes:
         if m not in ("none", "bn", "tent"):
             raise TipsegError(f"unknown --test-time {m!r}; choose none, bn or tent")
-    res = evaluate_checkpoint(checkpoint, dataset, procedure, modes, out, cache_dir,
+    res = evaluate_checkpoint(checkpoint, _calibrated(dataset, calibration), procedure, modes, out, cache_dir,
                               expect_method=method, expect_preset=preset_name,
                               correction=_correction_config(correct_kinematics, correction_config))
     if as_json:
@@ -840,6 +923,7 @@ def predict_cmd(
     correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of another checkpoint or "
                                    "other settings in --out (a rerun of the same one resumes)."),
+    calibration: str = _calibration_option(),
 ):
     """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
@@ -853,7 +937,10 @@ def predict_cmd(
         raise TipsegError(f"unknown --match {match!r}; choose nearest or interpolate")
     if backend not in ("torch", "onnx") or (backend == "onnx") != (onnx is not None):
         raise TipsegError("--backend onnx needs --onnx FILE (and --onnx needs --backend onnx); backends: torch, onnx")
-    src = open_source(source, procedure, kinematics=kinematics, camera=camera, timestamps=timestamps, fps=fps,
+    if calibration is not None and procedure is None:
+        raise TipsegError("--calibration applies to a dataset's procedure: give SOURCE as a dataset with -p")
+    src = open_source(_calibrated(source, calibration), procedure, kinematics=kinematics, camera=camera,
+                      timestamps=timestamps, fps=fps,
                       start=start, instruments=instruments, tolerance_s=tolerance)
     res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx, precision=precision,
                          compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True),
@@ -864,6 +951,72 @@ def predict_cmd(
         typer.echo(f"warning: {len(res['unassigned_frames'])} frame(s) show predicted tip pixels far from every arm "
                    "in the kinematics (an instrument in view that the kinematics miss?)", err=True)
     typer.echo(f"wrote {res['written']} frames to {out} ({res['skipped']} already there{extra})")
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
+    procedure: str = typer.Option(..., "--procedure", "-p", help="The procedure to calibrate (its terms stay put "
+                                  "over it)."),
+    out: str = typer.Option(..., "--out", help="Calibration file to write (YAML); the report (.report.md) and the "
+                            "before/after picture (.overlay.png) go beside it."),
+    frames: int = typer.Option(20, "--frames", min=1, help="Frames to calibrate from, chosen for tip visibility "
+                               "and pose diversity."),
+    window: int = typer.Option(None, "--window", min=1, help="Choose among the procedure's first WINDOW frames "
+                               "(default: all); the other labelled frames are scored as held out."),
+    checkpoint: str = typer.Option(None, "--checkpoint", help="Segment the frames with this trained network "
+                                   "instead of reading their labels."),
+    device: str = typer.Option("cpu", "--device", help="With --checkpoint: cpu or cuda."),
+    config: str = typer.Option(None, "--config", help="A CalibrationConfig YAML file (priors, loss, rounds)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing calibration file at --out."),
+):
+    """Estimate one procedure's constant kinematics errors (hand-eye, per-arm RCM and joint offsets) from frames.
+
+    Fits every term jointly over the chosen frames (docs/correction.md); writes the calibration file that
+    validate, render, train, evaluate and predict take with --calibration, a report with the residuals before
+    and after on held-out frames, and a picture of both renders.
+
+    \b
+    Example: tipseg calibrate data/synthetic -p cadaver_tme --frames 20 --out tme.calib.yaml
+    """
+    from pathlib import Path
+
+    from tipseg.config import CalibrationConfig, load_yaml_config
+    from tipseg.correction.calibration import calibrate_procedure, report_paths, write_outputs
+    from tipseg.data import read_dataset
+
+    _refuse_out(out, overwrite)
+    for extra in report_paths(out):
+        if extra.is_dir():
+            raise TipsegError("is a folder; the calibration's report goes there", extra)
+    cfg = load_yaml_config(CalibrationConfig, config) if config else CalibrationConfig()
+    ds = read_dataset(dataset)
+    segment, source = None, "labels"
+    if checkpoint is not None:
+        from tipseg.inference import Segmenter
+
+        seg = Segmenter.from_checkpoint(checkpoint, device=device, instruments=ds.instrument_models())
+        cam = ds.procedures[procedure].camera_left if procedure in ds.procedures else None
+
+        def segment(frame):
+            return seg.predict(frame.left, frame.kinematics, cam).labels
+
+        source = f"segmentation of {checkpoint}"
+    res = calibrate_procedure(ds, procedure, frames, window, segment, cfg, source=source, progress=None)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    paths = write_outputs(res, out, ds, procedure)
+    d, h = res.calibration.to_dict(), res.calibration.meta["report"]["held_out"]
+    typer.echo(f"calibrated {procedure} from {len(res.chosen)} frames in {res.fit.seconds:.1f} s: hand-eye "
+               f"correction {d['camera']['rotation_deg']:.2f} degrees, {d['camera']['translation_mm']:.2f} mm")
+    if h["frames"]:
+        typer.echo(f"held-out frames ({h['frames']}): rendered tip IoU {h['tip_iou_before']} -> {h['tip_iou_after']}, "
+                   f"median tip offset {h['tip_offset_px_before_median']} -> {h['tip_offset_px_after_median']} px")
+    for f in res.calibration.meta["rcm_check"]["flagged"]:
+        typer.echo(f"warning: {f['message']}", err=True)
+    weak = res.calibration.meta["observability"]["set_by_prior"]
+    if weak:
+        typer.echo(f"note: set by the prior, not the images: {', '.join(weak)}", err=True)
+    typer.echo(f"wrote {', '.join(str(p) for p in paths)}; apply it with --calibration {out}")
 
 
 @app.command("export")

@@ -253,6 +253,40 @@ class CorrectionConfig(StrictModel):
     seed: int = 0
 
 
+class CalibrationConfig(StrictModel):
+    """Calibration of the terms that stay put over a procedure (tipseg.correction.calibration, docs/correction.md).
+
+    Estimated jointly over ``frames`` frames: the hand-eye correction (6) and per arm a rotation about its
+    remote centre of motion (2, across the shaft: the outer yaw and pitch offsets), the insertion, roll,
+    wrist pitch, wrist yaw and jaw offsets and a wrist gain (cable stretch). The priors are Gaussian with
+    these standard deviations (``prior_weight`` as in :class:`CorrectionConfig`); the data term is each frame's
+    two-way Chamfer cost (the per-frame fit's, with its sampling settings from ``correction``) under a
+    soft-L1 loss of scale ``loss_px`` (work pixels). ``rounds``: re-render the points under the estimate and
+    refit. The RCM check then frees a shift of each arm's pivot (prior ``rcm_shift_mm``) and flags arms
+    whose pivots disagree by more than ``flag_mm`` and three standard deviations. Frames need at least
+    ``min_tip_px`` segmented tip pixels (at the dataset's size) to be chosen.
+    """
+
+    frames: int = Field(20, ge=1, le=1000)
+    rounds: int = Field(2, ge=1, le=6)
+    max_evaluations: int = Field(25, ge=2, le=500)
+    loss_px: float = Field(2.0, gt=0.0)
+    prior_weight: float = Field(0.3, gt=0.0)
+    camera_rotation_deg: float = Field(3.0, gt=0.0)
+    camera_translation_mm: float = Field(10.0, gt=0.0)
+    rcm_rotation_deg: float = Field(0.5, gt=0.0)
+    insertion_mm: float = Field(2.0, gt=0.0)
+    roll_deg: float = Field(4.0, gt=0.0)
+    wrist_deg: float = Field(5.0, gt=0.0)
+    wrist_gain: float = Field(0.1, gt=0.0)
+    jaw_deg: float = Field(6.0, gt=0.0)
+    rcm_shift_mm: float = Field(5.0, gt=0.0)
+    flag_mm: float = Field(2.0, gt=0.0)
+    min_tip_px: int = Field(20, ge=0)
+    correction: CorrectionConfig = Field(default_factory=CorrectionConfig)
+    seed: int = 0
+
+
 # ---------------------------------------------------------------------------------------------------
 # Synthetic multi-procedure dataset (issue 3, tipseg.synth)
 # ---------------------------------------------------------------------------------------------------

@@ -87,6 +87,16 @@ class FitResult:
 
 
 @dataclass
+class FitTarget:
+    """A segmentation prepared for fitting: the work camera, the labels at its size, per part the distance
+    transform and its gradient ((H, W, 3) float32)."""
+
+    camera: PinholeCamera
+    labels: np.ndarray
+    dts: dict[int, np.ndarray]
+
+
+@dataclass
 class _ArmPoints:
     """Part-local points of one arm, and the logged chain in the logged camera frame."""
 
@@ -260,9 +270,13 @@ class _Problem:
         self.sigma = np.concatenate([fitter._cam_sigma] + [fitter._arm_sigma] * len(arms))
         self.mu = np.concatenate([prior_mu, np.zeros(ARM_PARAMS * len(arms))])
 
-    def evaluate(self, st: _State, with_jacobian: bool = True):
-        """``(cost, H, g)``: the robust cost, and its Gauss-Newton Hessian and gradient (halved)."""
-        cfg, cam, part, n_params = self.cfg, self.cam, self.part, self.n_params
+    def residuals(self, st: _State, with_jacobian: bool = True):
+        """``(r, J, w)``: the data residuals (pixels) under ``st``, their Jacobian (right perturbations, as
+        :meth:`_State.step` takes them; None unless ``with_jacobian``) and their weights (1/N1, 1/N2). The layout
+        is fixed for the problem (its usable rendered points, then its gated segmentation points), so a caller
+        may stack the residuals of several frames: a point that falls outside the image (or behind the camera)
+        has residual, Jacobian row and weight 0."""
+        _cfg, cam, part, n_params = self.cfg, self.cam, self.part, self.n_params
         uv, z, J = _project(st, self.arms, cam, n_params, jacobian=with_jacobian)
         res, jac, wts = [], [], []
         # term 1: rendered points onto the segmentation's distance transforms
@@ -270,20 +284,29 @@ class _Problem:
         inside &= self.usable
         n1 = max(int(sum(((part == k) & inside).sum() for k in self.dts)), 1)
         for k, dgg in self.dts.items():
-            m = (part == k) & inside
+            m = (part == k) & self.usable
             if not m.any():
                 continue
-            sample = _bilinear(dgg, uv[m]).astype(np.float64)
+            ok = inside[m]
+            sample = _bilinear(dgg, uv[m]).astype(np.float64) * ok[:, None]
             res.append(sample[:, 0])
             if with_jacobian:
                 jac.append(np.einsum("ni,nik->nk", sample[:, 1:3], J[m]))
-            wts.append(np.full(m.sum(), 1.0 / n1))
+            wts.append(ok / n1)
         # term 2: the segmentation's outline pixels onto the nearest rendered outline point of their part
         n2 = max(sum(len(v) for v in self.seg.values()), 1)
         for k, s in self.seg.items():
-            m = np.flatnonzero((part == k) & (z > 1e-3) & self.outline)
+            m = np.flatnonzero((part == k) & self.outline)
             if len(s) == 0 or len(m) == 0:
                 continue
+            front = z[m] > 1e-3
+            if not front.any():
+                res.append(np.zeros(2 * len(s)))
+                wts.append(np.zeros(2 * len(s)))
+                if with_jacobian:
+                    jac.append(np.zeros((2 * len(s), n_params)))
+                continue
+            m = m[front]
             _, nn = cKDTree(uv[m]).query(s)
             idx = m[nn]
             res.append((uv[idx] - s).ravel())
@@ -292,13 +315,19 @@ class _Problem:
             wts.append(np.full(2 * len(s), 1.0 / n2))
         r = np.concatenate(res) if res else np.zeros(0)
         w = np.concatenate(wts) if wts else np.zeros(0)
+        Jm = (np.concatenate(jac) if jac else np.zeros((0, n_params))) if with_jacobian else None
+        return r, Jm, w
+
+    def evaluate(self, st: _State, with_jacobian: bool = True):
+        """``(cost, H, g)``: the robust cost, and its Gauss-Newton Hessian and gradient (halved)."""
+        cfg = self.cfg
+        r, Jm, w = self.residuals(st, with_jacobian)
         a, hub = np.abs(r), cfg.huber_px
         rho = np.where(a <= hub, a**2, 2 * hub * a - hub**2)
         pr = (st.vector(self.names) - self.mu) / self.sigma * np.sqrt(cfg.prior_weight)
         cost = float((w * rho).sum() + (pr**2).sum())
         if not with_jacobian:
             return cost, None, None
-        Jm = np.concatenate(jac) if jac else np.zeros((0, n_params))
         W = w * np.where(a <= hub, 1.0, hub / np.maximum(a, 1e-12))  # IRLS weights of the Huber loss
         H = Jm.T @ (Jm * W[:, None]) + np.diag(cfg.prior_weight / self.sigma**2)
         g = Jm.T @ (W * r) + pr * np.sqrt(cfg.prior_weight) / self.sigma
@@ -391,8 +420,8 @@ class CorrectionFitter:
         with _one_blas_thread():
             return self._fit(camera, kinematics, instruments, segmentation, init, camera_prior)
 
-    def _fit(self, camera, kinematics, instruments, segmentation, init, camera_prior) -> FitResult:
-        cfg = self.config
+    def target(self, camera: PinholeCamera, segmentation: np.ndarray) -> FitTarget:
+        """The segmentation at the work size, with each part's distance transform (and its gradient)."""
         cam = self.work_camera(camera)
         labels = cv2.resize(self.labels_of(segmentation), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
         dts = {}
@@ -401,6 +430,23 @@ class CorrectionFitter:
                 d = cv2.distanceTransform((labels != k).astype(np.uint8), cv2.DIST_L2, 5)
                 gy, gx = np.gradient(d)
                 dts[k] = np.dstack([d, gx, gy]).astype(np.float32)  # distance and its gradient
+        return FitTarget(cam, labels, dts)
+
+    def problem(self, target: FitTarget, kinematics, instruments: dict, corr: Correction, rng: np.random.Generator,
+                prior_mu: np.ndarray | None = None) -> _Problem | None:
+        """One round's least-squares problem: points rendered under ``corr`` against ``target`` (None when no
+        instrument is in view of the render). Shared by the per-frame fit and the calibration over many frames
+        (tipseg.correction.calibration), which stacks the problems' :meth:`_Problem.residuals`."""
+        names = sorted(kinematics.arms)
+        arms = self._sample(target.camera, kinematics, instruments, corr, rng)
+        if not arms:
+            return None
+        return _Problem(self, target.camera, arms, target.dts, self._seg_points(target.labels, rng), _State(corr, names),
+                        np.zeros(6) if prior_mu is None else prior_mu)
+
+    def _fit(self, camera, kinematics, instruments, segmentation, init, camera_prior) -> FitResult:
+        cfg = self.config
+        target = self.target(camera, segmentation)
         names = sorted(kinematics.arms)
         state = _State(init or Correction(), names)
         prior_mu = Correction.camera_vector(camera_prior) if camera_prior is not None else np.zeros(6)
@@ -409,11 +455,10 @@ class CorrectionFitter:
         cost0, cost, iterations = None, float("nan"), 0
         n_pts = n_seg = 0
         for _round in range(cfg.rounds):
-            arms = self._sample(cam, kinematics, instruments, state.correction(names), rng)
-            if not arms:
+            problem = self.problem(target, kinematics, instruments, state.correction(names), rng, prior_mu)
+            if problem is None:
                 notes.append("no instrument in view of the render: nothing to fit")
                 break
-            problem = _Problem(self, cam, arms, dts, self._seg_points(labels, rng), state, prior_mu)
             n_pts, n_seg = int(problem.usable.sum()), sum(len(v) for v in problem.seg.values())
             state, c0, cost, its = problem.solve(state)
             cost0 = c0 if cost0 is None else cost0

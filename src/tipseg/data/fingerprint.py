@@ -56,4 +56,6 @@ def dataset_fingerprint(ds: Dataset) -> str:
         for rec in proc.frames:
             if rec.label is not None and rec.label.is_file():
                 h.update(rec.label.read_bytes())
+        if getattr(proc, "kinematics_digest", None) is not None:  # calibrated kinematics: other input
+            h.update(f"calibration {proc.kinematics_digest}".encode())
     return h.hexdigest()[:16]

@@ -199,6 +199,9 @@ class Procedure:
         self.frames = frames
         self.instrument_types = instrument_types
         self._index = {f.frame_id: i for i, f in enumerate(frames)}
+        #: the hash of the calibration applied to this procedure's kinematics (KinematicsTable.transform), which
+        #: render cache keys and the dataset fingerprint take; None: the kinematics as logged
+        self.kinematics_digest: str | None = None
 
     def __repr__(self) -> str:
         return f"Procedure({self.name!r}, {len(self.frames)} frames)"
@@ -234,8 +237,9 @@ class Procedure:
                               self.folder / FRAMES_CSV) from None
 
     def frame_kinematics(self, timestamp_s: float, tolerance_s: float = DEFAULT_TOLERANCE_S,
-                         where: str | None = None) -> FrameKinematics:
-        return self.kinematics.match(timestamp_s, tolerance_s, where)
+                         where: str | None = None, logged: bool = False) -> FrameKinematics:
+        """The kinematics matched to ``timestamp_s`` (calibrated, if a calibration is attached, unless ``logged``)."""
+        return self.kinematics.match(timestamp_s, tolerance_s, where, logged=logged)
 
     def _where(self, rec: FrameRecord) -> str:
         return f"{at_line(self.folder / FRAMES_CSV, rec.line)} (frame {rec.frame_id})"

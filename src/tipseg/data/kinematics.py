@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +130,9 @@ class KinematicsTable:
     camera: _Track | None = None
     n_rows: int = 0
     static_camera: Pose | None = None  # camera.yaml's static pose (then there are no camera rows)
+    #: applied to every matched frame unless ``match(..., logged=True)``: a calibration (tipseg calibrate;
+    #: tipseg.correction.attach_calibration), None: the kinematics as logged
+    transform: Callable[[FrameKinematics], FrameKinematics] | None = None
 
     @property
     def arm_names(self) -> tuple[str, ...]:
@@ -186,12 +189,13 @@ class KinematicsTable:
         return Pose(x, q)
 
     def match(self, timestamp_s: float, tolerance_s: float = DEFAULT_TOLERANCE_S,
-              where: str | None = None, mode: str = "nearest") -> FrameKinematics:
+              where: str | None = None, mode: str = "nearest", logged: bool = False) -> FrameKinematics:
         """The camera's and every arm's kinematics at ``timestamp_s``; raises :class:`DataFormatError` naming ``where``.
 
         ``mode="nearest"`` takes each track's nearest row set (the paper); ``"interpolate"`` blends the two
         row sets around the frame (position linearly, rotation by slerp, jaw linearly). Either way a frame
-        whose nearest kinematics are more than ``tolerance_s`` away is an error, never silently used.
+        whose nearest kinematics are more than ``tolerance_s`` away is an error, never silently used. Through
+        :attr:`transform` (a calibration) unless ``logged``.
         """
         if mode not in ("nearest", "interpolate"):
             raise ValueError(f"mode must be 'nearest' or 'interpolate', not {mode!r}")
@@ -220,7 +224,8 @@ class KinematicsTable:
                 parts={p: self._interpolated(tr, p, i, j, w) for p in PARTS},
                 jaw=None if math.isnan(jaw) else jaw,
                 timestamp_s=float(tr.timestamps[i] if w <= 0.5 else tr.timestamps[j]))
-        return FrameKinematics(timestamp_s=t, camera=camera, arms=arms)
+        k = FrameKinematics(timestamp_s=t, camera=camera, arms=arms)
+        return k if logged or self.transform is None else self.transform(k)
 
 
 def _parse_float(text: str) -> float | None:

@@ -43,6 +43,8 @@ def render_key(dataset: Dataset, procedure: Procedure, config: RenderConfig, tol
     h.update((instruments_hash or instruments_fingerprint(dataset)).encode())
     for name in (CAMERA_YAML, FRAMES_CSV, KINEMATICS_CSV):
         hash_file(h, procedure.folder / name)
+    if procedure.kinematics_digest is not None:  # calibrated kinematics (tipseg calibrate)
+        h.update(f"calibration {procedure.kinematics_digest}".encode())
     return h.hexdigest()[:16]
 
 

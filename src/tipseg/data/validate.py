@@ -102,6 +102,8 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
     kin: KinematicsTable = read_kinematics(proc.folder / "kinematics.csv", proc.instrument_types, log,
                                            proc.static_camera) \
         if proc.has_kinematics else KinematicsTable(proc.folder / "kinematics.csv")
+    attached = proc.__dict__.get("kinematics")
+    kin.transform = attached.transform if attached is not None else None  # a calibration: frames match through it
     proc.__dict__["kinematics"] = kin  # what was read, for the summary
     # group ids index the arms only when the kinematics read cleanly (else every label would add a derived line)
     arms = kin.arm_names if proc.has_kinematics and len(log) == n_before else None
@@ -151,13 +153,20 @@ def _check_procedure(proc: Procedure, tolerance_s: float, log: ProblemLog,
 
 
 def validate_dataset(root: str | Path, tolerance_s: float = DEFAULT_TOLERANCE_S,
-                     check_instruments: bool = True) -> ValidationReport:
-    """Check everything; the report lists every problem found (empty = valid) and a summary."""
+                     check_instruments: bool = True, prepare=None) -> ValidationReport:
+    """Check everything; the report lists every problem found (empty = valid) and a summary. ``prepare``: called
+    with the read dataset before the checks (``validate --calibration`` attaches the calibration there, so the
+    calibrated kinematics are checked); a TipsegError it raises is reported as a problem."""
     root = Path(root)
     log = ProblemLog(collect=True)
     report = ValidationReport(root)
     ds = read_dataset(root, log)
     report.dataset = ds
+    if prepare is not None and ds.procedures:
+        try:
+            prepare(ds)
+        except TipsegError as err:
+            log.report(err.problem, err.where or root)
     models = _check_instruments(ds, report, log) if check_instruments and ds.instruments else {}
     from tipseg.instruments import BUILTIN_MODELS
 

@@ -145,6 +145,10 @@ def open_source(source, procedure: str | None = None, *, kinematics=None, camera
     images, or a video file."""
     from tipseg.inference import sources
 
+    if hasattr(source, "procedures"):  # a read dataset (with a calibration attached: predict --calibration)
+        if not procedure:
+            raise TipsegError("is a dataset: pass --procedure P", source.root)
+        return sources.procedure_source(source, procedure, tolerance_s)
     path = Path(source)
     if not path.exists():
         raise TipsegError("source not found (a dataset folder, a folder of images, or a video file)", path)

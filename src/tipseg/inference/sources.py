@@ -160,6 +160,8 @@ def procedure_source(dataset, procedure: str, tolerance_s: float) -> Source:
     identity = {"kind": "procedure", "path": str(Path(ds.root).resolve()), "procedure": procedure,
                 "frames_csv_sha256": file_sha256(proc.folder / FRAMES_CSV),
                 "kinematics_csv_sha256": file_sha256(proc.folder / KINEMATICS_CSV) if kin is not None else None}
+    if proc.kinematics_digest is not None:  # calibrated kinematics (--calibration): another input
+        identity["calibration"] = proc.kinematics_digest
     return Source(procedure, proc.camera_left, kin, ds.instrument_models(), len(proc.frames), frames(),
                   proc.arms if kin is not None else (), identity, tuple(rec.timestamp_s for rec in proc.frames))
 

@@ -174,6 +174,12 @@ def _pose(d, where) -> object:
     from tipseg.geometry import Pose
 
     keys = ("x", "y", "z", "qx", "qy", "qz", "qw")
+    if d is None or d == "unknown":
+        raise TipsegError("rcm: not given. tipseg cannot import a log without the arm's remote centre of motion, and "
+                          "will not guess one: any guess reproduces the log with a 0.0 mm inverse kinematics residual. "
+                          "Give your best estimate (the port's position in the camera frame), then check it with "
+                          "tipseg calibrate OUT -p PROCEDURE: its RCM check flags arms whose pivots disagree with "
+                          "the images (docs/correction.md)", where)
     if not isinstance(d, dict) or sorted(d) != sorted(keys):
         raise TipsegError(f"rcm: expected {{{', '.join(keys)}}} (the RCM in the camera frame, or in the robot frame "
                           "when camera.yaml gives the camera's pose; metres)", where)

@@ -1,0 +1,625 @@
+"""Calibration over a window of frames: the kinematics terms that stay put over a procedure (docs/correction.md).
+
+The per-frame fit (tipseg.correction.fit) moves the camera and every arm on each frame; on one frame a
+camera rotation and the same motion of every arm look alike, so its camera estimate is not a calibration.
+Here the terms constant over the procedure (tipseg.correction.calibration_model) are estimated jointly over
+many frames, so that the instruments' motion separates the camera from the arms:
+
+* the hand-eye correction ``E`` (6);
+* per arm: a rotation about its pivot across the mean shaft (2: the outer yaw and pitch offsets), the
+  insertion, roll, wrist pitch, wrist yaw and jaw offsets and a wrist gain (cable stretch): 8;
+* the RCM check, after the main fit: a shift of each arm's pivot (3), freed with the rest.
+
+Each arm's pivot (its remote centre of motion) comes from the logs alone: the point nearest every logged
+shaft line of the procedure (:func:`shaft_pivot`). On each frame the terms amount to a per-frame
+:class:`Correction` (:meth:`Calibration.correction`); the frame's residuals and their Jacobian with respect
+to that correction are the per-frame fit's own (:meth:`CorrectionFitter.problem`, ``_Problem.residuals``),
+chained through the derivative of the terms-to-correction map (central differences, in the fit's
+right-perturbation coordinates). Minimised by ``scipy.optimize.least_squares`` (trust region, soft-L1 loss
+weighted as the per-frame cost, Gaussian priors), in ``rounds``: each round re-renders the points under the
+current estimate. The covariance is ``(J^T J / s^2 + P)^-1`` with ``s^2`` the inlier residual variance and
+``P`` the prior precision, every sampled point taken as an independent observation (so it is optimistic:
+neighbouring outline points are not independent; the bench compares it with the true errors).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from tipseg.config import CalibrationConfig, RenderConfig
+from tipseg.correction.calibration_model import ArmCalibration, Calibration, LoggedArm, left_jacobian
+from tipseg.correction.fit import ARM_PARAMS, CorrectionFitter, _one_blas_thread, _State
+from tipseg.correction.metrics import tip_iou, tip_offsets
+from tipseg.correction.parameters import Correction
+from tipseg.errors import TipsegError
+from tipseg.geometry import PinholeCamera, Pose
+from tipseg.parts import TIP_ID
+from tipseg.render import KinematicsRenderer
+
+#: an arm's estimated terms, in vector order: rotation about the pivot across the mean shaft (2), the joint
+#: offsets, the wrist gain, and the pivot shift (3; the RCM check only)
+ARM_FREE = ("rcm_rotation_a", "rcm_rotation_b", "insertion", "roll", "wrist_pitch", "wrist_yaw", "wrist_gain", "jaw",
+            "rcm_shift_x", "rcm_shift_y", "rcm_shift_z")
+CAMERA_FREE = ("camera_rx", "camera_ry", "camera_rz", "camera_tx", "camera_ty", "camera_tz")
+N_ARM = len(ARM_FREE)
+_MAIN = np.array([True] * 8 + [False] * 3)
+
+
+# ---------------------------------------------------------------------------------------------------
+# pivots and frames
+# ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Pivot:
+    """An arm's pivot estimated from its logged shafts: ``point`` (world, m), the RMS distance of the shaft
+    lines from it (m), the spread of the shaft directions (degrees) and their mean (world unit vector)."""
+
+    point: np.ndarray
+    rms_m: float
+    spread_deg: float
+    direction: np.ndarray
+    frames: int
+
+
+def shaft_pivot(kinematics_list, arm: str) -> Pivot:
+    """The point nearest (least squares) every logged shaft line of ``arm`` (base origin, base z axis)."""
+    P, D = [], []
+    for k in kinematics_list:
+        a = k.arms.get(arm)
+        if a is not None:
+            P.append(np.asarray(a.parts["base"].position, dtype=np.float64))
+            D.append(a.parts["base"].rotation.apply([0.0, 0.0, 1.0]))
+    if len(P) < 2:
+        raise TipsegError(f"arm {arm}: logged in {len(P)} frame(s); its pivot needs two or more")
+    P, D = np.array(P), np.array(D)
+    proj = np.eye(3)[None] - D[:, :, None] * D[:, None, :]
+    x = np.linalg.lstsq(proj.sum(0), np.einsum("nij,nj->i", proj, P), rcond=None)[0]
+    rms = float(np.sqrt(np.mean(np.sum(np.einsum("nij,nj->ni", proj, x - P) ** 2, axis=1))))
+    mean = D.mean(0) / np.linalg.norm(D.mean(0))
+    spread = float(np.rad2deg(np.arccos(np.clip(D @ mean, -1, 1))).max())
+    return Pivot(x, rms, spread, mean, len(P))
+
+
+def _across(direction: np.ndarray) -> np.ndarray:
+    """(3, 2): two unit vectors across ``direction``."""
+    a = np.cross(direction, [1.0, 0.0, 0.0] if abs(direction[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(direction, a)], axis=1)
+
+
+def frame_features(kinematics, arms: list[str]) -> np.ndarray:
+    """What a frame's pose shows the calibration (mm): per arm the logged tip in the camera frame and the shaft
+    direction there (x 50 mm), and the camera's position in the world."""
+    f = [1000 * np.asarray(kinematics.camera.position)]
+    for n in arms:
+        if n in kinematics.arms:
+            f.append(1000 * np.asarray(kinematics.in_camera(n, "tip").position))
+            f.append(50 * kinematics.in_camera(n, "base").rotation.apply([0.0, 0.0, 1.0]))
+        else:
+            f.append(np.zeros(6))
+    return np.concatenate(f)
+
+
+def select_frames(kinematics_list, tip_pixels, n: int, min_tip_px: int = 20) -> tuple[list[int], list[dict]]:
+    """``(chosen positions, reasons)``: up to ``n`` frames with at least ``min_tip_px`` segmented tip pixels,
+    greedily the most diverse in pose (farthest from those chosen already, :func:`frame_features`), starting
+    from the frame with the most tip pixels. ``reasons``: one row per candidate (chosen or why not)."""
+    arms = sorted({a for k in kinematics_list for a in k.arms})
+    feats = np.array([frame_features(k, arms) for k in kinematics_list])
+    ok = [i for i, t in enumerate(tip_pixels) if t >= min_tip_px]
+    reasons = [{"position": i, "tip_px": int(t), "chosen": False,
+                "why": "chosen" if t >= min_tip_px else f"tip not visible (< {min_tip_px} tip pixels)"}
+               for i, t in enumerate(tip_pixels)]
+    chosen: list[int] = []
+    if ok:
+        chosen.append(max(ok, key=lambda i: tip_pixels[i]))
+        reasons[chosen[0]]["nearest_chosen_mm"] = None
+    while len(chosen) < min(n, len(ok)):
+        rest = [i for i in ok if i not in chosen]
+        d = np.array([np.min(np.linalg.norm(feats[chosen] - feats[i], axis=1)) for i in rest])
+        k = int(np.argmax(d))
+        chosen.append(rest[k])
+        reasons[rest[k]]["nearest_chosen_mm"] = round(float(d[k]), 2)
+    for i in ok:
+        if i not in chosen:
+            reasons[i]["why"] = "not needed: enough more diverse frames"
+    for i in chosen:
+        reasons[i]["chosen"] = True
+    return chosen, reasons
+
+
+# ---------------------------------------------------------------------------------------------------
+# the fit
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class CalibrationFit:
+    calibration: Calibration
+    cost_before: float  #: mean data cost per frame (work px^2) at the start and the end
+    cost_after: float
+    evaluations: int
+    seconds: float
+    covariance: np.ndarray  #: over :attr:`names`
+    names: list[str]  #: the estimated terms, ``camera_*`` then ``<arm>.<term>``
+    prior_sigma: np.ndarray
+    rcm_check: dict = field(default_factory=dict)
+    observability: dict = field(default_factory=dict)
+    pivots: dict = field(default_factory=dict)
+
+
+class _Terms:
+    """The vector of every term (camera 6, then :data:`ARM_FREE` per arm) and the calibration it is."""
+
+    def __init__(self, procedure: str, names: list[str], pivots: dict[str, Pivot]):
+        self.procedure, self.names, self.pivots = procedure, names, pivots
+        self.basis = {n: _across(pivots[n].direction) for n in names}
+        self.n = 6 + N_ARM * len(names)
+        self.to_model = {}  # (12, 11): the estimated terms -> ArmCalibration.vector
+        for n in names:
+            M = np.zeros((12, N_ARM))
+            M[0:3, 0:2] = self.basis[n]
+            M[3:12, 2:11] = np.eye(9)
+            self.to_model[n] = M
+
+    def arm(self, name: str, v: np.ndarray) -> ArmCalibration:
+        i = 6 + N_ARM * self.names.index(name)
+        a = v[i:i + N_ARM]
+        return ArmCalibration(tuple(self.pivots[name].point), tuple(self.basis[name] @ a[0:2]), *map(float, a[2:8]),
+                              tuple(a[8:11]))
+
+    def calibration(self, v: np.ndarray) -> Calibration:
+        return Calibration(self.procedure, Correction.camera_from_vector(v[:6]), {n: self.arm(n, v) for n in self.names})
+
+    def arm_vector(self, name: str, cal: ArmCalibration) -> np.ndarray:
+        ab = self.basis[name].T @ np.asarray(cal.rcm_rotation)
+        return np.array([*ab, cal.insertion, cal.roll, cal.wrist_pitch, cal.wrist_yaw, cal.wrist_gain, cal.jaw,
+                         *cal.rcm_shift])
+
+
+class _Window:
+    """The frames of one fit: their targets and logged arm states, and per round their problems and fixed
+    residual weights."""
+
+    def __init__(self, fitter: CorrectionFitter, camera: PinholeCamera, kinematics: list, segmentations: list,
+                 instruments: dict, terms: _Terms, cfg: CalibrationConfig):
+        self.fitter, self.kin, self.instruments, self.terms, self.cfg = fitter, kinematics, instruments, terms, cfg
+        self.targets = [fitter.target(camera, s) for s in segmentations]
+        self.logged = [{n: LoggedArm.of(k.camera, a.parts) for n, a in k.arms.items()} for k in kinematics]
+        self.rng = np.random.default_rng(cfg.seed)
+        self.problems: list = []
+        self.weights: list = []
+        self._cache: tuple | None = None
+
+    def correction(self, cal: Calibration, f: int) -> Correction:
+        return Correction(cal.camera, {n: cal.arms[n].correction_of(la) for n, la in self.logged[f].items()})
+
+    def build(self, v: np.ndarray) -> None:
+        """Render each frame's points under the terms ``v`` and fix the round's residual weights."""
+        cal = self.terms.calibration(v)
+        self.problems, self.weights = [], []
+        for f, (k, t) in enumerate(zip(self.kin, self.targets, strict=True)):
+            corr = self.correction(cal, f)
+            p = self.fitter.problem(t, k, self.instruments, corr, self.rng)
+            self.problems.append(p)
+            self.weights.append(None if p is None else p.residuals(_State(corr, p.names), False)[2])
+        self._cache = None
+
+    def evaluate(self, v: np.ndarray, with_jacobian: bool = True):
+        """``(r, J, w)`` over every frame (pixels; J over every term)."""
+        key = v.tobytes()
+        if self._cache is not None and self._cache[0] == key and (self._cache[2] is not None or not with_jacobian):
+            return self._cache[1], self._cache[2], self._cache[3]
+        cal = self.terms.calibration(v)
+        Dc = np.eye(6)
+        Dc[0:3, 0:3] = left_jacobian(-np.asarray(v[0:3]))  # the camera's rotation vector -> a right perturbation
+        rs, Js, ws = [], [], []
+        for f, (p, w) in enumerate(zip(self.problems, self.weights, strict=True)):
+            if p is None:
+                continue
+            corr = self.correction(cal, f)
+            r, J, _ = p.residuals(_State(corr, p.names), with_jacobian)
+            rs.append(r)
+            ws.append(w)
+            if with_jacobian:
+                out = np.zeros((len(J), self.terms.n))
+                out[:, :6] = J[:, :6] @ Dc
+                for i, n in enumerate(p.names):
+                    o = 6 + N_ARM * self.terms.names.index(n)
+                    D = cal.arms[n].terms_jacobian(self.logged[f][n]) @ self.terms.to_model[n]
+                    out[:, o:o + N_ARM] = J[:, 6 + ARM_PARAMS * i: 6 + ARM_PARAMS * (i + 1)] @ D
+                Js.append(out)
+        r = np.concatenate(rs) if rs else np.zeros(0)
+        J = (np.concatenate(Js) if Js else np.zeros((0, self.terms.n))) if with_jacobian else None
+        w = np.concatenate(ws) if ws else np.zeros(0)
+        self._cache = (key, r, J, w)
+        return r, J, w
+
+
+def _prior_sigma(cfg: CalibrationConfig, n_arms: int) -> np.ndarray:
+    deg, mm = np.deg2rad, 1e-3
+    cam = [deg(cfg.camera_rotation_deg)] * 3 + [cfg.camera_translation_mm * mm] * 3
+    arm = [deg(cfg.rcm_rotation_deg)] * 2 + [cfg.insertion_mm * mm, deg(cfg.roll_deg), deg(cfg.wrist_deg),
+                                             deg(cfg.wrist_deg), cfg.wrist_gain, deg(cfg.jaw_deg)] + [cfg.rcm_shift_mm * mm] * 3
+    return np.array(cam + arm * n_arms)
+
+
+def _soft_l1(weights: np.ndarray, scale: float, n_data: int):
+    """least_squares' callable loss: ``w_i`` times soft-L1 of scale ``scale`` on the data rows, linear on the
+    prior rows."""
+    c2 = scale**2
+
+    def loss(z):
+        rho = np.empty((3, len(z)))
+        d = z[:n_data] / c2
+        s = np.sqrt(1 + d)
+        rho[0, :n_data] = weights * 2 * c2 * (s - 1)
+        rho[1, :n_data] = weights / s
+        rho[2, :n_data] = -weights / (2 * c2 * s**3)
+        rho[0, n_data:], rho[1, n_data:], rho[2, n_data:] = z[n_data:], 1.0, 0.0
+        return rho
+
+    return loss
+
+
+def _solve(window: _Window, v0: np.ndarray, free: np.ndarray, sigma: np.ndarray, cfg: CalibrationConfig):
+    """One least_squares over the ``free`` terms from ``v0``: ``(v, data cost before, after, evaluations)``."""
+    idx = np.flatnonzero(free)
+    sw = np.sqrt(cfg.prior_weight) / sigma[idx]
+    _, _, w = window.evaluate(v0, with_jacobian=False)
+    n_data = len(w)
+    loss = _soft_l1(w, cfg.loss_px, n_data)
+
+    def full(x):
+        v = v0.copy()
+        v[idx] = x
+        return v
+
+    def fun(x):
+        r, _, _ = window.evaluate(full(x), with_jacobian=False)
+        return np.concatenate([r, x * sw])
+
+    def jac(x):
+        _, J, _ = window.evaluate(full(x), with_jacobian=True)
+        return np.vstack([J[:, idx], np.diag(sw)])
+
+    def data_cost(x):
+        r = fun(x)[:n_data]
+        return float(loss(r**2)[0].sum())
+
+    c0 = data_cost(v0[idx])
+    res = least_squares(fun, v0[idx], jac=jac, loss=loss, x_scale=sigma[idx], max_nfev=cfg.max_evaluations,
+                        method="trf", ftol=1e-6, xtol=1e-8, gtol=1e-8)
+    return full(res.x), c0, data_cost(res.x), int(res.nfev)
+
+
+def _covariance(window: _Window, v: np.ndarray, free: np.ndarray, sigma: np.ndarray, cfg: CalibrationConfig):
+    """``(covariance over the free terms, data information in prior units)``: ``(J^T J / s^2 + P)^-1`` over the
+    inlier rows (|r| < 3 loss scales), ``s^2`` their residual variance."""
+    idx = np.flatnonzero(free)
+    r, J, w = window.evaluate(v, with_jacobian=True)
+    inl = (w > 0) & (np.abs(r) < 3 * cfg.loss_px)
+    Ji, ri = J[inl][:, idx], r[inl]
+    s2 = float(ri @ ri / max(len(ri) - len(idx), 1))
+    info = Ji.T @ Ji / max(s2, 1e-12)
+    cov = np.linalg.inv(info + np.diag(1 / sigma[idx] ** 2))
+    return cov, info * np.outer(sigma[idx], sigma[idx]), s2
+
+
+def _observability(names: list[str], cov: np.ndarray, info_prior_units: np.ndarray, sigma: np.ndarray) -> dict:
+    """Per term the share of its information that comes from the images (1 - posterior / prior variance), and
+    the weakest combination of terms (the data information's smallest eigenvalue, prior units)."""
+    share = 1 - np.diag(cov) / sigma**2
+    evals, evecs = np.linalg.eigh(info_prior_units)
+    weak = evecs[:, 0]
+    top = np.argsort(-np.abs(weak))[:4]
+    corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    strongest = []
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if names[i].startswith("camera") != names[j].startswith("camera"):
+                strongest.append((abs(corr[i, j]), names[i], names[j], corr[i, j]))
+    strongest.sort(reverse=True)
+    return {"data_share": {n: round(float(s), 4) for n, s in zip(names, share, strict=True)},
+            "set_by_prior": [n for n, s in zip(names, share, strict=True) if s < 0.5],
+            "weakest_direction": {"information_over_prior": round(float(evals[0]), 4),
+                                  "terms": {names[i]: round(float(weak[i]), 3) for i in top}},
+            "camera_arm_correlations": [{"camera": a, "arm": b, "correlation": round(float(c), 3)}
+                                        for _, a, b, c in strongest[:5]]}
+
+
+def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: list, instruments: dict,
+                     config: CalibrationConfig | None = None, pivots: dict[str, Pivot] | None = None,
+                     procedure: str = "", pivot_kinematics: list | None = None, progress=None) -> CalibrationFit:
+    """Estimate the constant terms from frames given as logged kinematics and part segmentations (label maps of
+    ``camera``'s size, or probabilities). ``pivots``: per arm (default: from ``pivot_kinematics``, by
+    default the frames' own). ``progress``: called with a short description after each step."""
+    cfg = config or CalibrationConfig()
+    t0 = time.perf_counter()
+    if not kinematics:
+        raise TipsegError("no frames to calibrate from")
+    names = sorted({a for k in kinematics for a in k.arms})
+    if pivots is None:
+        pivots = {n: shaft_pivot(pivot_kinematics or kinematics, n) for n in names}
+    terms = _Terms(procedure, names, pivots)
+    sigma = _prior_sigma(cfg, len(names))
+    fitter = CorrectionFitter(cfg.correction)
+    free = np.concatenate([np.ones(6, bool)] + [_MAIN] * len(names))
+    v = np.zeros(terms.n)
+    cost0 = None
+    evals = 0
+    with _one_blas_thread():
+        window = _Window(fitter, camera, kinematics, segmentations, instruments, terms, cfg)
+        for r in range(cfg.rounds):
+            window.build(v)
+            v, c0, c1, n = _solve(window, v, free, sigma, cfg)
+            cost0 = c0 if cost0 is None else cost0
+            evals += n
+            if progress:
+                progress(f"round {r + 1}: data cost {c0:.3g} -> {c1:.3g}")
+        cov, info, s2 = _covariance(window, v, free, sigma, cfg)
+        # the RCM check: free each arm's pivot shift as well, from the main estimate
+        free_all = np.ones(terms.n, bool)
+        v_check, _, c_check, n = _solve(window, v, free_all, sigma, cfg)
+        evals += n
+        cov_check, _, _ = _covariance(window, v_check, free_all, sigma, cfg)
+    all_names = list(CAMERA_FREE) + [f"{a}.{t}" for a in names for t in ARM_FREE]
+    fnames = [n for n, f in zip(all_names, free, strict=True) if f]
+    cal = terms.calibration(v)
+    sd = np.zeros(terms.n)
+    sd[free] = np.sqrt(np.diag(cov))
+    arms = {}
+    for i, n in enumerate(names):
+        o = 6 + N_ARM * i
+        s = sd[o:o + N_ARM]
+        a = cal.arms[n]
+        rot_sd = np.abs(terms.basis[n]) @ s[0:2]
+        arms[n] = ArmCalibration(a.pivot, a.rcm_rotation, a.insertion, a.roll, a.wrist_pitch, a.wrist_yaw, a.wrist_gain,
+                                 a.jaw, a.rcm_shift, {"rcm_rotation": tuple(rot_sd), "insertion": s[2], "roll": s[3],
+                                                      "wrist_pitch": s[4], "wrist_yaw": s[5], "wrist_gain": s[6],
+                                                      "jaw": s[7]})
+    cal = Calibration(procedure, cal.camera, arms, tuple(sd[:6]))
+    check = _rcm_check(names, v_check, cov_check, cfg, pivots)
+    fit = CalibrationFit(cal, float(cost0) / len(kinematics), float(c1) / len(kinematics), evals,
+                         time.perf_counter() - t0, cov, fnames, sigma[free], check,
+                         _observability(fnames, cov, info, sigma[free]))
+    fit.observability["residual_rms_px"] = round(float(np.sqrt(s2)), 3)
+    fit.pivots = pivots
+    fit.rcm_check["data_cost_with_shifts"] = round(float(c_check) / len(kinematics), 5)
+    return fit
+
+
+def _rcm_check(names: list[str], v: np.ndarray, cov: np.ndarray, cfg: CalibrationConfig,
+               pivots: dict[str, Pivot]) -> dict:
+    """Each arm's estimated pivot shift and, per pair of arms, whether their pivots disagree (a wrong RCM): a
+    shift common to every arm cannot be told from the hand-eye translation, so only differences count."""
+    shifts, covs = {}, {}
+    for i, n in enumerate(names):
+        o = 6 + N_ARM * i + 8
+        shifts[n], covs[n] = v[o:o + 3], cov[o:o + 3, o:o + 3]
+    out = {"arms": {n: {"shift_mm": [round(float(x), 3) for x in 1000 * shifts[n]],
+                        "sigma_mm": [round(float(x), 3) for x in 1000 * np.sqrt(np.diag(covs[n]))],
+                        "pivot_rms_mm": round(1000 * pivots[n].rms_m, 3),
+                        "shaft_spread_deg": round(pivots[n].spread_deg, 2)} for n in names},
+           "flagged": []}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            oa, ob = 6 + N_ARM * names.index(a) + 8, 6 + N_ARM * names.index(b) + 8
+            d = shifts[a] - shifts[b]
+            c = cov[oa:oa + 3, oa:oa + 3] + cov[ob:ob + 3, ob:ob + 3] - 2 * cov[oa:oa + 3, ob:ob + 3]
+            dist = float(np.linalg.norm(d))
+            sd = float(np.sqrt(max(d @ c @ d, 0.0)) / max(dist, 1e-12))
+            if dist > cfg.flag_mm * 1e-3 and dist > 3 * sd:
+                out["flagged"].append({"arms": [a, b], "disagree_mm": round(1000 * dist, 2), "sigma_mm": round(1000 * sd, 3),
+                                       "message": f"the pivots (RCMs) of {a} and {b} disagree by {1000 * dist:.1f} mm: one "
+                                                  "arm's RCM (or base frame) is wrong"})
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# scoring and pictures
+# ---------------------------------------------------------------------------------------------------
+def score_frames(camera: PinholeCamera, kinematics: list, labels: list, instances: list, instruments: dict,
+                 calibration: Calibration | None, renderer: KinematicsRenderer | None = None) -> list[dict]:
+    """Per frame: the rendered tip IoU and the median tip offset (px) of the logged and the calibrated kinematics
+    against the labels (at ``camera``'s size)."""
+    renderer = renderer or KinematicsRenderer(RenderConfig(decimation=10, scale=1))
+    rows = []
+    for k, lab, inst in zip(kinematics, labels, instances, strict=True):
+        row = {}
+        for tag, kk in (("before", k), ("after", calibration.apply(k) if calibration else k)):
+            ren = renderer.render_frame(camera, kk, instruments)
+            off = tip_offsets(ren.labels, ren.arm_ids, lab, inst)
+            row[f"tip_iou_{tag}"] = tip_iou(ren.labels, lab)
+            row[f"tip_offset_px_{tag}"] = float(np.median(list(off.values()))) if off else None
+        rows.append(row)
+    return rows
+
+
+def summarise_scores(rows: list[dict]) -> dict:
+    def col(k):
+        return [r[k] for r in rows if r.get(k) is not None]
+
+    out = {"frames": len(rows)}
+    for tag in ("before", "after"):
+        iou, off = col(f"tip_iou_{tag}"), col(f"tip_offset_px_{tag}")
+        out[f"tip_iou_{tag}"] = round(float(np.mean(iou)), 4) if iou else None
+        out[f"tip_offset_px_{tag}_median"] = round(float(np.median(off)), 2) if off else None
+    return out
+
+
+def overlay(image: np.ndarray, camera: PinholeCamera, before, after, instruments: dict,
+            renderer: KinematicsRenderer | None = None) -> np.ndarray:
+    """The frame with the outlines of the rendered parts: logged kinematics in red, calibrated in green (RGB)."""
+    renderer = renderer or KinematicsRenderer(RenderConfig(decimation=10, scale=1))
+    out = np.ascontiguousarray(image[..., :3]).copy()
+    for kin, colour in ((before, (255, 60, 60)), (after, (60, 255, 60))):
+        lab = renderer.render_frame(camera, kin, instruments).labels
+        for k in (1, 2, TIP_ID):
+            cs, _ = cv2.findContours((lab == k).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            cv2.drawContours(out, cs, -1, colour, 2 if k == TIP_ID else 1)
+    return out
+
+
+def camera_error(estimate: Pose, truth: Pose) -> tuple[float, float]:
+    """(mm, degrees) between two hand-eye corrections ``E`` (poses in the logged camera frame)."""
+    d = estimate.inverse() @ truth
+    return float(1000 * np.linalg.norm(d.position)), float(np.rad2deg(d.rotation.magnitude()))
+
+
+# ---------------------------------------------------------------------------------------------------
+# a procedure of a dataset
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class CalibrationResult:
+    calibration: Calibration  #: with its meta (frames, report, provenance): what the file holds
+    fit: CalibrationFit
+    chosen: list[int]  #: frame indices calibrated from
+    held_out: list[int]  #: labelled frame indices scored
+    held_out_rows: list[dict]
+
+
+def _logged(proc, index: int):
+    return proc.frame_kinematics(proc.record(index).timestamp_s, logged=True)
+
+
+def calibrate_procedure(dataset, procedure: str, frames: int | None = None, window: int | None = None,
+                        segment=None, config: CalibrationConfig | None = None, held_out: list[int] | None = None,
+                        source: str = "labels", progress: bool | None = None) -> CalibrationResult:
+    """Calibrate one procedure of a read dataset from ``frames`` frames chosen among its first ``window`` (default:
+    all): their LabelMe labels, or ``segment(frame)`` (a label map of the frame, e.g. a network's). Scores the
+    logged and the calibrated kinematics on the ``held_out`` labelled frames (default: every labelled frame not
+    chosen). ``source`` names the segmentation in the file."""
+    from tipseg.data.fingerprint import dataset_identity
+    from tipseg.data.splits import check_procedures
+    from tipseg.progress import track
+    from tipseg.provenance import provenance
+
+    cfg = config or CalibrationConfig()
+    n = frames or cfg.frames
+    check_procedures(dataset, [procedure])
+    proc = dataset.procedures[procedure]
+    if not proc.has_kinematics:
+        raise TipsegError(f"procedure {procedure} has no kinematics to calibrate (an image-only procedure)",
+                          proc.folder)
+    cam = proc.camera_left
+    candidates = list(range(len(proc.frames)))[: window or None]
+    kins, segs, idx = [], [], []
+    for i in track(candidates, f"reading {procedure}", enabled=progress):
+        fr = proc.load_frame(i, load_left=segment is not None, load_right=False)
+        seg = segment(fr) if segment is not None else fr.labels
+        if seg is None:
+            continue
+        kins.append(_logged(proc, i))
+        segs.append(seg)
+        idx.append(i)
+    if not idx:
+        raise TipsegError(f"procedure {procedure}: no labelled frame among the first {len(candidates)} to calibrate "
+                          "from (label some in LabelMe, or give --checkpoint to use a network's segmentation)",
+                          proc.folder)
+    tip_px = [int((np.asarray(s) == TIP_ID).sum()) if np.asarray(s).ndim == 2 else
+              int((CorrectionFitter.labels_of(s) == TIP_ID).sum()) for s in segs]
+    chosen_pos, reasons = select_frames(kins, tip_px, n, cfg.min_tip_px)
+    if not chosen_pos:
+        raise TipsegError(f"procedure {procedure}: no frame among the {len(idx)} read shows a tip ({cfg.min_tip_px} "
+                          "or more tip pixels); nothing to calibrate from", proc.folder)
+    instruments = dataset.instrument_models()
+    all_kin = [_logged(proc, i) for i in range(len(proc.frames))]
+    fit = calibrate_frames(cam, [kins[p] for p in chosen_pos], [segs[p] for p in chosen_pos], instruments, cfg,
+                           procedure=procedure, pivot_kinematics=all_kin)
+    chosen = [idx[p] for p in chosen_pos]
+    if held_out is None:
+        held_out = [i for i in range(len(proc.frames)) if i not in chosen and proc.record(i).label is not None]
+    rows, hk, hl, hi = [], [], [], []
+    for i in held_out:
+        fr = proc.load_frame(i, load_left=False, load_right=False)
+        if fr.labels is not None:
+            hk.append(_logged(proc, i))
+            hl.append(fr.labels)
+            hi.append(fr.instances)
+    rows = score_frames(cam, hk, hl, hi, instruments, fit.calibration)
+    frames_meta = [{"frame": proc.record(idx[r["position"]]).frame_id, "index": idx[r["position"]],
+                    **{k: v for k, v in r.items() if k != "position"}} for r in reasons]
+    identity = dataset_identity(dataset)
+    meta = {"source": source, "dataset": str(dataset.root), **identity,
+            "frames": {"chosen": [proc.record(i).frame_id for i in chosen], "candidates": frames_meta},
+            "pivots": {a: {"point_m": [round(float(x), 6) for x in p.point], "rms_mm": round(1000 * p.rms_m, 3),
+                           "shaft_spread_deg": round(p.spread_deg, 2), "frames": p.frames}
+                       for a, p in sorted(fit.pivots.items())},
+            "report": {"fit_cost_per_frame_before": round(fit.cost_before, 4),
+                       "fit_cost_per_frame_after": round(fit.cost_after, 4), "evaluations": fit.evaluations,
+                       "seconds": round(fit.seconds, 2), "held_out": summarise_scores(rows),
+                       "held_out_frames": [proc.record(i).frame_id for i in held_out]},
+            "observability": fit.observability, "rcm_check": fit.rcm_check}
+    if proc.static_camera is not None:  # camera.yaml's pose, corrected
+        meta["camera_yaml_pose"] = [float(f"{x:.9g}") for x in (proc.static_camera @ fit.calibration.camera).as_row()]
+    meta["provenance"] = provenance(cfg.model_dump(mode="json"), cfg.seed) | identity
+    cal = Calibration(procedure, fit.calibration.camera, fit.calibration.arms, fit.calibration.camera_sigma, meta)
+    return CalibrationResult(cal, fit, chosen, held_out, rows)
+
+
+def write_outputs(result: CalibrationResult, out, dataset, procedure: str, overlay_frames: int = 3) -> list:
+    """The calibration file ``out``, and beside it ``<out>.report.md`` (residuals before and after, the frames,
+    the RCM check, observability) and ``<out>.overlay.png`` (renders of the logged and the calibrated
+    kinematics over held-out frames). Each file whole or not at all."""
+    from pathlib import Path
+
+    from tipseg.atomic import write_png_atomic, write_text_atomic
+    from tipseg.correction.calibration_model import write_calibration
+
+    out = Path(out)
+    report, picture = report_paths(out)
+    write_calibration(out, result.calibration)
+    proc = dataset.procedures[procedure]
+    instruments = dataset.instrument_models()
+    picks = result.held_out[:: max(1, len(result.held_out) // overlay_frames)][:overlay_frames] or result.chosen[:1]
+    tiles = []
+    for i in picks:
+        fr = proc.load_frame(i, load_right=False)
+        k = _logged(proc, i)
+        tiles.append(overlay(fr.left, proc.camera_left, k, result.calibration.apply(k), instruments))
+    write_png_atomic(picture, cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR))
+    write_text_atomic(report, report_markdown(result, picture.name, [proc.record(i).frame_id for i in picks]))
+    return [out, report, picture]
+
+
+def report_paths(out):
+    from pathlib import Path
+
+    out = Path(out)
+    return out.with_name(out.name + ".report.md"), out.with_name(out.name + ".overlay.png")
+
+
+def report_markdown(result: CalibrationResult, picture: str, picked: list[str]) -> str:
+    cal, m = result.calibration, result.calibration.meta
+    rep, h = m["report"], m["report"]["held_out"]
+    d = cal.to_dict()
+    lines = [f"# Calibration of {cal.procedure}", "",
+             (f"From {len(result.chosen)} frames ({m['source']}); dataset {m['dataset']} (fingerprint "
+             f"{m['dataset_fingerprint']}, generator version {m['generator_version']})."), "",
+             (f"Hand-eye correction: {d['camera']['rotation_deg']:.3f} degrees, {d['camera']['translation_mm']:.2f} mm "
+             f"(sigma {d['camera'].get('sigma', {})})."), "",
+             "| held-out frames | tip IoU | median tip offset (px) |", "|---|---|---|",
+             f"| logged kinematics ({h['frames']} frames) | {h['tip_iou_before']} | {h['tip_offset_px_before_median']} |",
+             f"| calibrated | {h['tip_iou_after']} | {h['tip_offset_px_after_median']} |", "",
+             (f"Fit cost per frame (work px^2, soft-L1): {rep['fit_cost_per_frame_before']} -> "
+             f"{rep['fit_cost_per_frame_after']} ({rep['evaluations']} evaluations, {rep['seconds']} s)."), "",
+             f"![logged (red) and calibrated (green) renders on held-out frames {', '.join(picked)}]({picture})", "",
+             "## Per arm", ""]
+    for a, t in d["arms"].items():
+        lines.append(f"- {a}: " + ", ".join(f"{k} {v}" for k, v in t.items() if k not in ("sigma",)))
+    lines += ["", "## RCM check", ""]
+    if m["rcm_check"]["flagged"]:
+        lines += [f"- **{f['message']}** ({f['disagree_mm']} mm, sigma {f['sigma_mm']} mm)" for f in m["rcm_check"]["flagged"]]
+    else:
+        lines.append("- the arms' pivots agree (a shift common to every arm cannot be told from the hand-eye)")
+    o = m["observability"]
+    lines += ["", "## Observability", "", f"- set by the prior, not the images: {o['set_by_prior'] or 'none'}",
+              f"- weakest combination: {o['weakest_direction']}",
+              f"- strongest camera-arm correlations: {o['camera_arm_correlations'][:3]}", "", "## Frames", ""]
+    lines += [f"- {f['frame']}: {f['why']} (tip {f['tip_px']} px" +
+              (f", {f['nearest_chosen_mm']} mm from the nearest chosen" if f.get("nearest_chosen_mm") else "") + ")"
+              for f in m["frames"]["candidates"]]
+    return "\n".join(lines) + "\n"

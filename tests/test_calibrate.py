@@ -1,0 +1,177 @@
+"""`tipseg calibrate` (issue 21): a known hand-eye error and known joint offsets are recovered from a few
+rendered frames; a wrong RCM is flagged; the terms-to-correction Jacobian is checked against central
+differences; the calibration file round-trips and applies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tipseg.config import CalibrationConfig, RenderConfig
+from tipseg.correction.calibration import calibrate_frames, camera_error, score_frames, summarise_scores
+from tipseg.correction.calibration_model import (
+    ArmCalibration,
+    Calibration,
+    LoggedArm,
+    read_calibration,
+    write_calibration,
+)
+from tipseg.data.kinematics import ArmKinematics, FrameKinematics
+from tipseg.geometry import Pose, default_endoscope_camera
+from tipseg.instruments.builtin import builtin_model
+from tipseg.instruments.kinematics import PSMJoints, forward_kinematics
+from tipseg.instruments.scene import rcm_towards
+from tipseg.render import KinematicsRenderer
+
+#: two arms as in tipseg.instruments.scene.two_arm_scene: name, instrument, RCM, the wrist's mean position
+SETUP = (("PSM1", "large_needle_driver", (-0.075, -0.03, 0.01), (-0.016, 0.004, 0.062)),
+         ("PSM2", "maryland_bipolar_forceps", (0.075, -0.035, 0.012), (0.018, 0.008, 0.066)))
+#: the known errors: a hand-eye error of 1.2 degrees and 4.4 mm (what the logged camera carries, in its frame)
+HAND_EYE = Pose([0.001, -0.0015, 0.004], Rotation.from_rotvec(np.deg2rad(1.2) * np.array([0.6, -0.5, 0.62])
+                                                               / np.linalg.norm([0.6, -0.5, 0.62])).as_quat())
+#: and per arm joint offsets added to the logged joints: outer yaw, pitch (rad), insertion (m), roll, wrist pitch,
+#: wrist yaw, jaw (rad)
+OFFSETS = {"PSM1": np.deg2rad([0.3, -0.3, 0, 3.0, 4.0, -3.0, 5.0]) + np.array([0, 0, 0.001, 0, 0, 0, 0]),
+           "PSM2": np.deg2rad([-0.2, 0.3, 0, -2.0, -3.0, 4.0, -4.0]) + np.array([0, 0, -0.0008, 0, 0, 0, 0])}
+
+
+def shaft_angles(rcm: Pose, target) -> tuple[float, float]:
+    u = rcm.rotation.inv().apply(np.asarray(target) - rcm.position)
+    u /= np.linalg.norm(u)
+    return float(np.arctan2(-u[1], u[2])), float(np.arcsin(u[0]))
+
+
+def make_frames(n: int, offsets=None, hand_eye: Pose | None = None, rcm_error: dict | None = None, seed: int = 0,
+                width: int = 320, height: int = 240):
+    """``(camera, instruments, true kinematics, logged kinematics, labels, instances)`` of ``n`` frames: the
+    instruments wander about their mean wrist positions (1.2 cm), roll and bend, the endoscope moves a few mm and
+    turns about a degree; the labels are the exact render of the true kinematics; the logged kinematics carry
+    ``hand_eye`` (``C_logged = C_true @ hand_eye``), the joint ``offsets`` and, per arm, an RCM displaced by
+    ``rcm_error`` (metres, world)."""
+    rng = np.random.default_rng(seed)
+    cam = default_endoscope_camera(width, height)
+    models = {m: builtin_model(m) for _, m, _, _ in SETUP}
+    rcms = {name: rcm_towards(p, w) for name, _, p, w in SETUP}
+    H, offsets, rcm_error = hand_eye or Pose.identity(), offsets or {}, rcm_error or {}
+    truth, logged = [], []
+    for f in range(n):
+        C = Pose([0.004 * np.sin(f), 0.003 * np.cos(1.3 * f), -0.006 * np.sin(0.7 * f)],
+                 Rotation.from_rotvec(rng.normal(size=3) * 0.02).as_quat())
+        arms_t, arms_l = {}, {}
+        for name, model, _, w in SETUP:
+            target = np.asarray(w) + rng.uniform(-0.012, 0.012, 3) * [1, 1, 0.5]
+            rcm = rcms[name]
+            yaw, pitch = shaft_angles(rcm, target)
+            q = np.array([yaw, pitch, float(np.linalg.norm(target - rcm.position)) + 0.0156, rng.uniform(-1.5, 1.5),
+                          rng.uniform(-0.7, 0.7), rng.uniform(-0.7, 0.7), rng.uniform(0.2, 0.8)])
+            arms_t[name] = ArmKinematics(name, model, forward_kinematics(PSMJoints(*q), rcm), q[6], float(f))
+            ql = q + offsets.get(name, 0.0)
+            rl = Pose(rcm.position + np.asarray(rcm_error.get(name, np.zeros(3))), rcm.rotation.as_quat())
+            arms_l[name] = ArmKinematics(name, model, forward_kinematics(PSMJoints(*ql), rl), ql[6], float(f))
+        truth.append(FrameKinematics(float(f), C, arms_t))
+        logged.append(FrameKinematics(float(f), C @ H, arms_l))
+    ren = KinematicsRenderer(RenderConfig(decimation=1, scale=1))
+    labels, instances = [], []
+    for k in truth:
+        r = ren.render_frame(cam, k, models)
+        labels.append(r.labels)
+        instances.append(np.where(r.labels > 0, r.arm_ids, -1))
+    return cam, models, truth, logged, labels, instances
+
+
+@pytest.fixture(scope="module")
+def known_case():
+    frames = make_frames(6, OFFSETS, HAND_EYE)
+    cam, models, _truth, logged, labels, _ = frames
+    return frames, calibrate_frames(cam, logged, labels, models, CalibrationConfig(rounds=2))
+
+
+def _tip_errors_mm(cal, logged, truth):
+    out = []
+    for k, t in zip(logged, truth, strict=True):
+        kk = cal.apply(k) if cal is not None else k
+        out += [1000 * np.linalg.norm(kk.in_camera(n, "tip").position - t.in_camera(n, "tip").position) for n in t.arms]
+    return np.array(out)
+
+
+def test_a_known_hand_eye_and_joint_offsets_are_recovered(known_case):
+    (cam, models, truth, logged, labels, instances), fit = known_case
+    # the hand-eye: the correction E is the inverse of what the log carries. Tolerance: the issue's target for
+    # 20 labelled frames (1 mm, 0.3 degrees); measured 0.5 mm / 0.14 degrees from 8 frames at 640x480
+    mm, deg = camera_error(fit.calibration.camera, HAND_EYE.inverse())
+    assert mm < 1.0 and deg < 0.3, (mm, deg)
+    # the joint offsets the log added, taken off again (roll and wrist offsets of 2-4 degrees; within 1 degree, a
+    # fifth of the smallest, as the per-frame fit's test asks of its wrist terms)
+    a = fit.calibration.arms["PSM1"]
+    assert abs(np.rad2deg(a.roll) + 3.0) < 1.0 and abs(np.rad2deg(a.wrist_pitch) + 4.0) < 1.0, (a.roll, a.wrist_pitch)
+    # the wrist yaw: the log's +d is a -d turn about the tip frame's x, so its correction is +3 degrees
+    assert abs(np.rad2deg(a.wrist_yaw) - 3.0) < 1.5, a.wrist_yaw
+    # every tip, in the camera frame: 4-5 mm off in the log, under 1 mm calibrated (two pixels at these depths,
+    # the per-frame fit's test's tolerance)
+    before, after = _tip_errors_mm(None, logged, truth), _tip_errors_mm(fit.calibration, logged, truth)
+    assert before.min() > 3.0 and np.median(after) < 1.0 and after.max() < 1.5, (before, after)
+    s = summarise_scores(score_frames(cam, logged, labels, instances, models, fit.calibration))
+    assert s["tip_iou_before"] < 0.3 and s["tip_iou_after"] > 0.75, s
+    assert not fit.rcm_check["flagged"], fit.rcm_check  # the RCMs were right
+    # every estimated term is reported with a standard deviation and its data share
+    assert set(fit.observability["data_share"]) == set(fit.names) and np.all(np.asarray(fit.calibration.camera_sigma) > 0)
+
+
+def test_a_wrong_rcm_is_flagged():
+    """One arm's log comes from an RCM 6 mm off (a wrong base frame of the kind an importer gets from a guess):
+    the RCM check names the pair of arms whose pivots disagree, by about that much."""
+    cam, models, _truth, logged, labels, _ = make_frames(6, rcm_error={"PSM1": [0.0, 0.006, 0.0]}, seed=1)
+    fit = calibrate_frames(cam, logged, labels, models, CalibrationConfig(rounds=1))
+    flagged = fit.rcm_check["flagged"]
+    assert len(flagged) == 1 and flagged[0]["arms"] == ["PSM1", "PSM2"], fit.rcm_check
+    assert 4.0 < flagged[0]["disagree_mm"] < 8.0, flagged
+
+
+def test_the_terms_jacobian_matches_central_differences():
+    """The derivative of the per-frame correction with respect to the terms, which chains the per-frame fit's
+    Jacobian into the calibration's (right perturbations of the base rotation; tau, wrist and jaw additive)."""
+    _, _, _, logged, _, _ = make_frames(2, OFFSETS, HAND_EYE)
+    rng = np.random.default_rng(3)
+    k = logged[1]
+    for name, arm in k.arms.items():
+        la = LoggedArm.of(k.camera, arm.parts)
+        cal = ArmCalibration(tuple(arm.parts["base"].position + rng.normal(size=3) * 0.05)).with_vector(
+            rng.normal(size=12) * 0.02)
+        D = cal.terms_jacobian(la)
+        R0, *_rest0 = cal.terms(la)
+        num = np.zeros_like(D)
+        h = 1e-6
+        for j in range(12):
+            cols = []
+            for s in (1, -1):
+                v = cal.vector.copy()
+                v[j] += s * h
+                R, tau, p, y, jaw = cal.with_vector(v).terms(la)
+                cols.append(np.concatenate([Rotation.from_matrix(R0.T @ R).as_rotvec(), tau, [p, y, jaw]]))
+            num[:, j] = (cols[0] - cols[1]) / (2 * h)
+        assert np.abs(D - num).max() < 1e-6, (name, np.abs(D - num).max())
+
+
+def test_the_calibration_file_round_trips_and_applies(known_case, tmp_path):
+    (_cam, _models, _truth, logged, _labels, _), fit = known_case
+    written = Calibration("proc", fit.calibration.camera, fit.calibration.arms, fit.calibration.camera_sigma,
+                          {"note": "x"})
+    back = read_calibration(write_calibration(tmp_path / "c.yaml", written))
+    assert back.procedure == "proc" and back.meta == {"note": "x"} and back.digest == written.digest
+    for k in logged[:2]:
+        a, b = fit.calibration.apply(k), back.apply(k)
+        assert a.camera.distance_to(b.camera)[0] < 1e-8
+        for n in k.arms:
+            for p in ("base", "wrist", "tip"):
+                assert a.arms[n].parts[p].distance_to(b.arms[n].parts[p])[0] < 1e-8
+
+
+def test_the_zero_calibration_changes_nothing():
+    _, _, _, logged, _, _ = make_frames(1)
+    k = logged[0]
+    cal = Calibration("p", Pose.identity(), {n: ArmCalibration((0.0, 0.0, 0.0)) for n in k.arms})
+    kk = cal.apply(k)
+    for n in k.arms:
+        for p in ("base", "wrist", "tip"):
+            assert kk.arms[n].parts[p].distance_to(k.arms[n].parts[p])[0] < 1e-12
