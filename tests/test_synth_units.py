@@ -207,3 +207,52 @@ def test_metal_is_worn_and_only_the_jaws_are_serrated():
     jaw = _metal_texture(pts, surfaces, np.ones(len(z), np.int64))
     assert wrist.std() > 0.02  # worn, not uniform
     assert np.abs(np.diff(jaw)).mean() > 2 * np.abs(np.diff(wrist)).mean()  # fine teeth on the jaws
+
+
+def test_distractors_are_painted_where_the_instruments_work_and_only_as_the_profile_asks():
+    """Suture, needle, gauze and clips change the tissue maps near the field's centre; a profile without
+    distractors leaves the maps untouched, and the counts follow the profile."""
+    from tipseg.synth.distractors import paint_distractors
+    from tipseg.synth.profiles import DistractorProfile
+    from tipseg.synth.tissue import TissueMaps
+
+    def maps():
+        T = 600  # 6 cm at 0.1 mm
+        return TissueMaps(0.03, 0.0001, np.full((T, T, 3), 0.5, np.float32), np.zeros((T, T), np.float32),
+                          np.zeros((T, T, 2), np.float32), np.ones((T, T), np.float32))
+
+    bare = maps()
+    assert paint_distractors(bare, DistractorProfile(), np.random.default_rng(0)) == \
+        {"suture": 0, "needle": 0, "gauze": 0, "clips": 0}
+    assert np.all(bare.albedo == 0.5) and not bare.bump_grad.any()
+    busy = maps()
+    counts = paint_distractors(busy, DistractorProfile(suture_strands=3, needle_probability=1.0, gauze_probability=1.0,
+                                                       clips=2, polymer_clip_share=1.0), np.random.default_rng(1))
+    assert counts["needle"] == 1 and counts["gauze"] == 1 and counts["suture"] + counts["clips"] >= 1
+    changed = np.any(np.abs(busy.albedo - 0.5) > 0.05, axis=-1)
+    assert 0.005 < changed.mean() < 0.5  # something is there, but the field is mostly tissue
+    assert busy.wet[changed].max() >= 1.2  # thread, needle and clips glint
+    assert np.abs(busy.bump_grad).max() > 0  # and stand proud
+
+
+def test_a_profile_fov_sets_that_procedures_camera():
+    from tipseg.config import SynthConfig
+    from tipseg.synth.generator import stereo_cameras
+
+    cfg = SynthConfig()
+    wide = PORCINE.model_copy(update={"scene": PORCINE.scene.model_copy(update={"fov_deg": 90.0})})
+    assert stereo_cameras(cfg, wide)[0].fx < stereo_cameras(cfg, PORCINE)[0].fx == stereo_cameras(cfg)[0].fx
+
+
+def test_a_close_focus_dive_stops_short_of_the_instruments(tissue):
+    """The instruments come from the endoscope's side: a dive must not carry the lens past a wrist or jaw."""
+    from tipseg.synth.motion import LENS_CLEARANCE_M
+
+    plan = plan_motion(PORCINE.scene, PORCINE.artefacts.model_copy(update={"close_focus": 1.0}), tissue,
+                       np.random.default_rng(2), slots=10, frame_period=2.0, t0=1.0)
+    assert len(plan.camera.close_events) == 10
+    for t in np.linspace(1.0, 19.0, 37):
+        cam = plan.camera_pose(t)
+        for k in range(len(plan.arms)):
+            depth = cam.inverse().transform_points(plan._wrist_and_jaws(k, t))[:, 2]
+            assert depth.min() >= LENS_CLEARANCE_M - 1e-6, (t, k, depth)

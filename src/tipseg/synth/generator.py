@@ -50,19 +50,22 @@ from tipseg.synth.profiles import ProcedureProfile, load_profiles
 #: against real frames (issue 18): highlights roll off instead of clipping, the processor's edge enhancement,
 #: closer instruments nearer the view's centre, flatter ports, smoother tissue. 3: ports on the endoscope's side
 #: of the field (shafts from the image's lower corners, as in a robotic set-up), longer working distances,
-#: wider jaws, worn dull steel with serrated jaws, hover kept off the lens.
+#: wider jaws, worn dull steel with serrated jaws, hover kept off the lens, per-procedure scopes (field of view,
+#: 0 or 30 degrees) and distractors on the tissue (suture, needle, gauze, clips), softer edge enhancement.
 GENERATOR_VERSION = "3"
 #: Random streams per procedure (the third seed word).
-_TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT = 0, 1, 2, 3, 4
+_TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT, _DISTRACTORS = 0, 1, 2, 3, 4, 5
 #: First frame time (s): leaves kinematics rows before the first frame.
 T0 = 1.0
 #: Frame slots per pool task.
 CHUNK = 3
 
 
-def stereo_cameras(cfg: SynthConfig) -> tuple[PinholeCamera, Pose | None]:
-    """The left camera (same intrinsics on the right) and T_left_right (right camera in the left frame)."""
-    cam = default_endoscope_camera(cfg.width, cfg.height, cfg.fov_deg)
+def stereo_cameras(cfg: SynthConfig, profile: ProcedureProfile | None = None) -> tuple[PinholeCamera, Pose | None]:
+    """The left camera (same intrinsics on the right) and T_left_right (right camera in the left frame); the
+    field of view is the procedure's scope's where its profile gives one."""
+    fov = profile.scene.fov_deg if profile is not None and profile.scene.fov_deg is not None else cfg.fov_deg
+    cam = default_endoscope_camera(cfg.width, cfg.height, fov)
     return cam, (Pose([cfg.baseline_mm * 1e-3, 0.0, 0.0]) if cfg.stereo else None)
 
 
@@ -90,6 +93,7 @@ class ProcedureWorld:
     def __init__(self, job: ProcedureJob):
         from tipseg.instruments import builtin_model
         from tipseg.synth.deviation import sample_deviation
+        from tipseg.synth.distractors import paint_distractors
         from tipseg.synth.frame import FrameRenderer
         from tipseg.synth.motion import plan_motion
         from tipseg.synth.tissue import build_tissue
@@ -98,9 +102,10 @@ class ProcedureWorld:
         self.job = job
         seed = lambda stream: np.random.default_rng([cfg.seed, job.index, stream])
         self.tissue = build_tissue(p.tissue, seed(_TISSUE), cell=cfg.tissue_cell_mm * 1e-3, texel=cfg.texel_mm * 1e-3)
+        self.distractors = paint_distractors(self.tissue.maps, p.distractors, seed(_DISTRACTORS))
         self.plan = plan_motion(p.scene, p.artefacts, self.tissue, seed(_MOTION), max_slots(cfg), 1 / cfg.frame_fps, T0)
         self.deviation = sample_deviation(cfg.deviation, len(self.plan.arms), seed(_DEVIATION))
-        self.camera, self.T_left_right = stereo_cameras(cfg)
+        self.camera, self.T_left_right = stereo_cameras(cfg, p)
         models = {a.instrument_type: builtin_model(a.instrument_type) for a in self.plan.arms}
         self.renderer = FrameRenderer(p, self.tissue, self.plan, models, self.camera,
                                       self.T_left_right or Pose.identity())
@@ -434,7 +439,6 @@ def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite
     meta = {"generator": "tipseg synth", "generator_version": GENERATOR_VERSION, "provenance": provenance(config.model_dump(mode="json"), config.seed),
             "profiles": {p.name: p.model_dump(mode="json") for p in profiles}}
     meta = json.loads(json.dumps(meta, default=str))  # plain types only (dataset.yaml is safe-dumped)
-    camera, T_lr = stereo_cameras(config)
     start = time.perf_counter()
     with DatasetWriter(root, name="synthetic", instruments=instruments, overwrite=overwrite, meta=meta,
                        resume_key=config_key(config, profiles, instruments), warn=warn or _warn_stderr) as dw:
@@ -444,7 +448,10 @@ def generate(root: str | Path, config: SynthConfig, extra_profiles=(), overwrite
             reports[j.index] = ProcedureReport(**done) if done else ProcedureReport(j.profile.name)
             if not done:
                 todo.append(j)
-        writers = {j.index: dw.procedure(j.profile.name, camera, camera if T_lr else None, T_lr) for j in todo}
+        writers = {}
+        for j in todo:
+            camera, T_lr = stereo_cameras(config, j.profile)
+            writers[j.index] = dw.procedure(j.profile.name, camera, camera if T_lr else None, T_lr)
 
         def finish(i: int) -> None:
             r = reports[i]

@@ -31,6 +31,8 @@ ARM_NAMES = ("psm1", "psm2", "psm3")
 _INSERTION_OFFSET = 0.0156
 #: Jaw end in the tip frame (the jaws run along tip z; 10-13 mm long).
 _JAW_END = np.array([[0.0, 0.0, 0.011], [0.0, 0.0, 0.0]])
+#: How far in front of the lens (m, along the view) the nearest wrist or jaw stays in a close-focus dive.
+LENS_CLEARANCE_M = 0.015
 #: How long an event (occlusion, close focus) takes to build up and fade, and how long it holds (s).
 EVENT_RAMP_S, EVENT_HOLD_S = 0.6, 0.6
 
@@ -100,9 +102,24 @@ class MotionPlan:
         return np.array([xy[0], xy[1], float(self.tissue.height_at(xy)[0])])
 
     def camera_distance(self, t: float) -> float:
+        """The lens's distance from the work point: the working distance, less in a close-focus dive, which
+        stops :data:`LENS_CLEARANCE_M` short of the nearest wrist or jaw (the instruments come from the
+        endoscope's side; a dive must not pass them)."""
         c = self.camera
         w = float(event_weight(t, c.close_events))
-        return float(c.distance(t)) * (1.0 - w * (1.0 - c.close_factor))
+        d = float(c.distance(t)) * (1.0 - w * (1.0 - c.close_factor))
+        if w <= 0.0:
+            return d
+        target = self.work_point(t)
+        horiz = np.array([np.cos(c.azimuth), np.sin(c.azimuth), 0.0])
+        view_from = np.sin(c.tilt) * horiz + np.array([0.0, 0.0, np.cos(c.tilt)])
+        nearest = max(float((p - target) @ view_from) for k in range(len(self.arms))
+                      for p in self._wrist_and_jaws(k, t))
+        return max(d, nearest + LENS_CLEARANCE_M)
+
+    def _wrist_and_jaws(self, arm: int, t: float) -> np.ndarray:
+        poses, _ = self.part_poses(arm, t)
+        return np.vstack([poses["wrist"].position[None], poses["tip"].transform_points(_JAW_END)])
 
     def camera_pose(self, t: float) -> Pose:
         c = self.camera
@@ -124,7 +141,7 @@ class MotionPlan:
         ground = float(self.tissue.height_at(xy)[0])
         # softplus: 1 mm .. ~1.5 cm above, and never more than a fifth of the way to the lens (the instruments
         # come from the endoscope's side: a hovering wrist would fill the image)
-        hover = min(0.001 + 0.005 * np.log1p(np.exp(float(a.hover(t)))), 0.2 * self.camera_distance(t))
+        hover = min(0.001 + 0.005 * np.log1p(np.exp(float(a.hover(t)))), 0.2 * float(self.camera.distance(t)))
         target = np.array([xy[0], xy[1], ground + hover])
         yaw, pitch = shaft_angles(a.rcm, target)
         insertion = float(np.linalg.norm(target - a.rcm.position)) + _INSERTION_OFFSET - 0.012
@@ -166,7 +183,7 @@ def event_times(rng: np.random.Generator, rate: float, slots: int, period: float
 
 #: Instrument ports seen from the work point: angle from the endoscope's axis, to the left and right of the
 #: image (degrees), how far towards the image bottom (degrees), and their distance from the work point (m).
-PORT_SPREAD_DEG, PORT_DROP_DEG, PORT_DISTANCE_M = (28.0, 50.0), (4.0, 22.0), (0.11, 0.17)
+PORT_SPREAD_DEG, PORT_DROP_DEG, PORT_DISTANCE_M = (28.0, 50.0), (10.0, 30.0), (0.11, 0.17)
 #: Lowest elevation of a port above the work point (sine of the angle): ports are in the abdominal wall.
 _MIN_PORT_RISE = 0.30
 
@@ -181,7 +198,7 @@ def camera_axes(camera: CameraPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return right, down, back
 
 
-def instrument_port(camera: CameraPlan, arm: int, rng: np.random.Generator) -> np.ndarray:
+def instrument_port(camera: CameraPlan, arm: int, rng: np.random.Generator, scope_angle_deg: float = 0.0) -> np.ndarray:
     """Where arm ``arm``'s remote centre of motion sits: on the endoscope's side of the field, as the ports
     of a robotic procedure are (a triangle of ports in the abdominal wall, 8-10 cm apart, 10-20 cm from the
     target). Arms 0 and 1 enter from the lower right and lower left of the image at 22-42 degrees to the
@@ -189,6 +206,9 @@ def instrument_port(camera: CameraPlan, arm: int, rng: np.random.Generator) -> n
     nearer the lens (the reference frame's shaft takes 14 % of the image); a third arm comes from the top.
     """
     right, down, back = camera_axes(camera)
+    if scope_angle_deg:  # an angled scope looks down past its shaft: the ports sit around the shaft's axis
+        a = np.deg2rad(scope_angle_deg)
+        back, down = np.cos(a) * back - np.sin(a) * down, np.cos(a) * down + np.sin(a) * back
     spread = np.deg2rad(rng.uniform(*PORT_SPREAD_DEG))
     drop = np.deg2rad(rng.uniform(*PORT_DROP_DEG))
     side = (1.0, -1.0, rng.choice([-1.0, 1.0]) * 0.3)[arm]
@@ -228,7 +248,7 @@ def plan_motion(scene: SceneProfile, artefact_rates, tissue: Tissue, rng: np.ran
     back = camera_axes(camera)[2]
     arms = []
     for i in range(n_arms):
-        port = instrument_port(camera, i, rng)
+        port = instrument_port(camera, i, rng, scene.scope_angle_deg)
         across = port - np.array([*camera.centre, 0.0])
         across -= float(across @ back) * back  # the port's direction across the image
         toward = across[:2] / max(float(np.linalg.norm(across[:2])), 1e-9)

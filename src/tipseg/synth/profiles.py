@@ -94,6 +94,10 @@ class SceneProfile(StrictModel):
     camera_tilt_deg: Range  # angle of the view direction from straight down onto the tissue
     instrument_mix: dict[str, float]  # instrument type -> relative frequency (arms draw from it)
     third_arm_probability: Unit
+    #: the endoscope: horizontal field of view (degrees; None = the synth config's) and the angle of its
+    #: view to its shaft (0 or 30 degrees on robotic scopes): the ports sit around the shaft's axis
+    fov_deg: float | None = Field(default=None, ge=40.0, le=110.0)
+    scope_angle_deg: float = Field(default=0.0, ge=0.0, le=45.0)
 
     @field_validator("instrument_mix")
     @classmethod
@@ -124,6 +128,16 @@ class ArtefactRates(StrictModel):
     motion_blur: Unit
 
 
+class DistractorProfile(StrictModel):
+    """What the procedure leaves on the tissue (synth/distractors.py): unlabelled, like tissue."""
+
+    suture_strands: float = Field(default=0.0, ge=0.0, le=10.0)  # mean number of suture threads in the field
+    needle_probability: Unit = 0.0  # a curved needle (with its thread) lies in the field
+    gauze_probability: Unit = 0.0  # a gauze swab lies in the field
+    clips: float = Field(default=0.0, ge=0.0, le=10.0)  # mean number of clip pairs on ligated vessels
+    polymer_clip_share: Unit = 0.0  # share of purple polymer clips (the rest titanium)
+
+
 class ProcedureProfile(StrictModel):
     """One procedure: how its images look and how often its hard scenarios happen."""
 
@@ -133,6 +147,7 @@ class ProcedureProfile(StrictModel):
     lighting: LightingProfile
     scene: SceneProfile
     artefacts: ArtefactRates
+    distractors: DistractorProfile = DistractorProfile()
 
 
 #: The paper's five procedures, in its order.

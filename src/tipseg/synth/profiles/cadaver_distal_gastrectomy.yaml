@@ -29,12 +29,15 @@ lighting:
   ambient: 0.10
   noise_std: 0.010
   jpeg_quality: 90
-  sharpening: 0.7
+  sharpening: 0.45
 scene:
   working_distance_mm: {low: 50, high: 78}
   camera_tilt_deg: {low: 15, high: 40}
   instrument_mix: {large_needle_driver: 0.35, maryland_bipolar_forceps: 0.35, curved_scissors: 0.3}
   third_arm_probability: 0.2
+  # a 30-degree scope over the stomach, wider field; vessel ligation (gastric and gastroepiploic) leaves clips, titanium and polymer
+  fov_deg: 75
+  scope_angle_deg: 30
 artefacts:
   occlusion: 0.12
   close_focus: 0.05
@@ -43,3 +46,10 @@ artefacts:
   blood_on_instruments: 0.05
   reflections: 0.10
   motion_blur: 0.06
+# what the procedure leaves on the tissue (unlabelled): synth/distractors.py
+distractors:
+  suture_strands: 0.2
+  needle_probability: 0.05
+  gauze_probability: 0.4
+  clips: 1.2
+  polymer_clip_share: 0.5

@@ -29,12 +29,15 @@ lighting:
   ambient: 0.07
   noise_std: 0.012
   jpeg_quality: 85
-  sharpening: 0.6
+  sharpening: 0.35
 scene:
   working_distance_mm: {low: 54, high: 85}
   camera_tilt_deg: {low: 25, high: 50}
   instrument_mix: {large_needle_driver: 0.5, cadiere_forceps: 0.3, maryland_bipolar_forceps: 0.2}
   third_arm_probability: 0.3
+  # a 30-degree scope looking down at the hiatus under the liver; the wrap is sutured: threads and a needle, no clips
+  fov_deg: 70
+  scope_angle_deg: 30
 artefacts:
   occlusion: 0.10
   close_focus: 0.04
@@ -43,3 +46,10 @@ artefacts:
   blood_on_instruments: 0.05
   reflections: 0.12
   motion_blur: 0.06
+# what the procedure leaves on the tissue (unlabelled): synth/distractors.py
+distractors:
+  suture_strands: 1.5
+  needle_probability: 0.4
+  gauze_probability: 0.2
+  clips: 0.0
+  polymer_clip_share: 0.0

@@ -29,12 +29,15 @@ lighting:
   ambient: 0.04
   noise_std: 0.018
   jpeg_quality: 82
-  sharpening: 0.4
+  sharpening: 0.15
 scene:
   working_distance_mm: {low: 44, high: 66}
   camera_tilt_deg: {low: 10, high: 35}
   instrument_mix: {large_needle_driver: 0.3, maryland_bipolar_forceps: 0.4, curved_scissors: 0.3}
   third_arm_probability: 0.3
+  # a 30-degree scope down into the narrow pelvis, narrower field; polymer clips on the pedicles, the anastomosis suture and its needle
+  fov_deg: 65
+  scope_angle_deg: 30
 artefacts:
   occlusion: 0.25
   close_focus: 0.12
@@ -43,3 +46,10 @@ artefacts:
   blood_on_instruments: 0.20
   reflections: 0.10
   motion_blur: 0.08
+# what the procedure leaves on the tissue (unlabelled): synth/distractors.py
+distractors:
+  suture_strands: 1.2
+  needle_probability: 0.5
+  gauze_probability: 0.1
+  clips: 1.0
+  polymer_clip_share: 0.9

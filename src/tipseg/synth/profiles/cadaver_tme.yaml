@@ -29,12 +29,15 @@ lighting:
   ambient: 0.06
   noise_std: 0.014
   jpeg_quality: 85
-  sharpening: 0.7
+  sharpening: 0.45
 scene:
   working_distance_mm: {low: 46, high: 70}
   camera_tilt_deg: {low: 15, high: 40}
   instrument_mix: {curved_scissors: 0.4, maryland_bipolar_forceps: 0.3, cadiere_forceps: 0.3}
   third_arm_probability: 0.25
+  # a 0-degree scope with a wide field along the mesorectal planes; few clips, a swab now and then
+  fov_deg: 80
+  scope_angle_deg: 0
 artefacts:
   occlusion: 0.15
   close_focus: 0.10
@@ -43,3 +46,10 @@ artefacts:
   blood_on_instruments: 0.10
   reflections: 0.10
   motion_blur: 0.10
+# what the procedure leaves on the tissue (unlabelled): synth/distractors.py
+distractors:
+  suture_strands: 0.1
+  needle_probability: 0.0
+  gauze_probability: 0.3
+  clips: 0.3
+  polymer_clip_share: 0.3

@@ -29,12 +29,14 @@ lighting:
   ambient: 0.22
   noise_std: 0.012
   jpeg_quality: 88
-  sharpening: 0.8
+  sharpening: 0.55
 scene:
   working_distance_mm: {low: 48, high: 74}
   camera_tilt_deg: {low: 15, high: 40}
   instrument_mix: {large_needle_driver: 0.4, maryland_bipolar_forceps: 0.3, cadiere_forceps: 0.3}
   third_arm_probability: 0.2
+  # live-animal lab: a 0-degree scope, neutral LED light; the lab ligates with titanium clips and swabs with gauze
+  scope_angle_deg: 0
 artefacts:
   occlusion: 0.15
   close_focus: 0.05
@@ -43,3 +45,10 @@ artefacts:
   blood_on_instruments: 0.15
   reflections: 0.15
   motion_blur: 0.08
+# what the procedure leaves on the tissue (unlabelled): synth/distractors.py
+distractors:
+  suture_strands: 0.3
+  needle_probability: 0.1
+  gauze_probability: 0.3
+  clips: 0.8
+  polymer_clip_share: 0.0
