@@ -175,3 +175,24 @@ def test_the_zero_calibration_changes_nothing():
     for n in k.arms:
         for p in ("base", "wrist", "tip"):
             assert kk.arms[n].parts[p].distance_to(k.arms[n].parts[p])[0] < 1e-12
+
+
+def test_the_closed_loop_keeps_an_online_calibration(known_case):
+    """``ClosedLoop(..., calibration_window=3)`` (predict --correct-kinematics --calibrate-window 3): every three
+    frames the constant terms are estimated again over the last three, and each later frame's correction
+    starts from the calibrated kinematics."""
+    from tipseg.correction import ClosedLoop
+
+    (cam, models, truth, logged, labels, instances), _ = known_case
+    loop = ClosedLoop(models, RenderConfig(decimation=10, scale=1), calibration_window=3, calibration_every=3)
+    starts = []
+    for k, lab, inst in zip(logged, labels, instances, strict=True):
+        cal = loop.online.calibration
+        starts.append(_tip_errors_mm(cal, [k], [truth[len(starts)]]).mean())
+        loop.step(cam, k, lab, lab, inst)
+    assert [h["frames_seen"] for h in loop.online.history] == [3, 6]
+    # frames 0-2 start from the log (4-5 mm off), frames 3-5 from the calibration of frames 0-2
+    assert min(starts[:3]) > 3.0 and max(starts[3:]) < 1.5, starts
+    mm, deg = camera_error(loop.online.calibration.camera, HAND_EYE.inverse())
+    assert mm < 1.5 and deg < 0.5, (mm, deg)
+    assert len(loop.history) == 6  # the per-frame hand-eye rows go on across the updates

@@ -924,6 +924,10 @@ def predict_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of another checkpoint or "
                                    "other settings in --out (a rerun of the same one resumes)."),
     calibration: str = _calibration_option(),
+    calibrate_window: int = typer.Option(0, "--calibrate-window", min=0, help="With --correct-kinematics: keep a "
+                                         "calibration of the constant terms up to date over the last N frames' "
+                                         "segmentations (refitted every 10 frames); each frame's correction starts "
+                                         "from it (docs/correction.md)."),
 ):
     """Segment every frame: label PNGs, overlays, an MP4 and one JSON line per frame; resumable.
 
@@ -937,6 +941,8 @@ def predict_cmd(
         raise TipsegError(f"unknown --match {match!r}; choose nearest or interpolate")
     if backend not in ("torch", "onnx") or (backend == "onnx") != (onnx is not None):
         raise TipsegError("--backend onnx needs --onnx FILE (and --onnx needs --backend onnx); backends: torch, onnx")
+    if calibrate_window and not correct_kinematics:
+        raise TipsegError("--calibrate-window needs --correct-kinematics (it updates the loop's starting point)")
     if calibration is not None and procedure is None:
         raise TipsegError("--calibration applies to a dataset's procedure: give SOURCE as a dataset with -p")
     src = open_source(_calibrated(source, calibration), procedure, kinematics=kinematics, camera=camera,
@@ -944,7 +950,8 @@ def predict_cmd(
                       start=start, instruments=instruments, tolerance_s=tolerance)
     res = predict_source(checkpoint, src, out, fmt, match, tolerance, device, onnx=onnx, precision=precision,
                          compile=compile_net, warn=lambda m: typer.echo(f"warning: {m}", err=True),
-                         correction=_correction_config(correct_kinematics, correction_config), overwrite=overwrite)
+                         correction=_correction_config(correct_kinematics, correction_config), overwrite=overwrite,
+                         calibration_window=calibrate_window)
     n_problems = len(res["problems"])
     extra = f", {n_problems} frame(s) skipped with a warning" if n_problems else ""
     if res["unassigned_frames"]:

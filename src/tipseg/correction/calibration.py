@@ -17,9 +17,10 @@ to that correction are the per-frame fit's own (:meth:`CorrectionFitter.problem`
 chained through the derivative of the terms-to-correction map (central differences, in the fit's
 right-perturbation coordinates). Minimised by ``scipy.optimize.least_squares`` (trust region, soft-L1 loss
 weighted as the per-frame cost, Gaussian priors), in ``rounds``: each round re-renders the points under the
-current estimate. The covariance is ``(J^T J / s^2 + P)^-1`` with ``s^2`` the inlier residual variance and
-``P`` the prior precision, every sampled point taken as an independent observation (so it is optimistic:
-neighbouring outline points are not independent; the bench compares it with the true errors).
+current estimate. Two covariances (:func:`_covariance`): ``(J^T J / s^2 + P)^-1`` with ``s^2`` the inlier
+residual variance and ``P`` the prior precision, every sampled point taken as an independent observation (so
+optimistic: neighbouring outline points are not independent), which gives the observability; and the
+sandwich over frames, which gives the reported standard deviations and the RCM check.
 """
 
 from __future__ import annotations
@@ -234,6 +235,7 @@ class _Window:
         r = np.concatenate(rs) if rs else np.zeros(0)
         J = (np.concatenate(Js) if Js else np.zeros((0, self.terms.n))) if with_jacobian else None
         w = np.concatenate(ws) if ws else np.zeros(0)
+        self.lengths = [len(x) for x in rs]  # the rows of each frame, in order
         self._cache = (key, r, J, w)
         return r, J, w
 
@@ -296,16 +298,38 @@ def _solve(window: _Window, v0: np.ndarray, free: np.ndarray, sigma: np.ndarray,
 
 
 def _covariance(window: _Window, v: np.ndarray, free: np.ndarray, sigma: np.ndarray, cfg: CalibrationConfig):
-    """``(covariance over the free terms, data information in prior units)``: ``(J^T J / s^2 + P)^-1`` over the
-    inlier rows (|r| < 3 loss scales), ``s^2`` their residual variance."""
+    """``(covariance, covariance of the points, data information in prior units, s^2)`` over the free terms.
+
+    * the covariance of the points: ``(J^T J / s^2 + P)^-1`` over the inlier rows (|r| < 3 loss scales), ``s^2``
+      their residual variance, ``P`` the prior precision: every sampled point an independent observation;
+    * the covariance: the sandwich ``H^-1 (F / (F - 1) sum_f g_f g_f^T) H^-1`` of the fitted cost (``H`` its
+      Gauss-Newton Hessian, ``g_f`` frame f's gradient), frames as the independent units: what the spread
+      between the frames' pulls says (neighbouring outline points of a frame are not independent).
+    """
     idx = np.flatnonzero(free)
     r, J, w = window.evaluate(v, with_jacobian=True)
     inl = (w > 0) & (np.abs(r) < 3 * cfg.loss_px)
     Ji, ri = J[inl][:, idx], r[inl]
     s2 = float(ri @ ri / max(len(ri) - len(idx), 1))
     info = Ji.T @ Ji / max(s2, 1e-12)
-    cov = np.linalg.inv(info + np.diag(1 / sigma[idx] ** 2))
-    return cov, info * np.outer(sigma[idx], sigma[idx]), s2
+    cov_points = np.linalg.inv(info + np.diag(1 / sigma[idx] ** 2))
+    # the fitted cost's weights (soft-L1's IRLS weights times the frame weights) and its Hessian
+    irls = w / np.sqrt(1 + (r / cfg.loss_px) ** 2)
+    Jf = J[:, idx]
+    H = Jf.T @ (Jf * irls[:, None]) + np.diag(cfg.prior_weight / sigma[idx] ** 2)
+    grads, o = [], 0
+    for n in window.lengths:
+        grads.append(Jf[o:o + n].T @ (irls[o:o + n] * r[o:o + n]))
+        o += n
+    G = np.array(grads)
+    F = len(G)
+    meat = G.T @ G * (F / max(F - 1, 1))
+    if F < 2:
+        return cov_points, cov_points, info * np.outer(sigma[idx], sigma[idx]), s2
+    Hi = np.linalg.inv(H)
+    cov = Hi @ meat @ Hi
+    cov = cov + np.diag(np.maximum(np.diag(cov_points) - np.diag(cov), 0))  # never below what the points allow
+    return cov, cov_points, info * np.outer(sigma[idx], sigma[idx]), s2
 
 
 def _observability(names: list[str], cov: np.ndarray, info_prior_units: np.ndarray, sigma: np.ndarray) -> dict:
@@ -332,10 +356,12 @@ def _observability(names: list[str], cov: np.ndarray, info_prior_units: np.ndarr
 
 def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: list, instruments: dict,
                      config: CalibrationConfig | None = None, pivots: dict[str, Pivot] | None = None,
-                     procedure: str = "", pivot_kinematics: list | None = None, progress=None) -> CalibrationFit:
+                     procedure: str = "", pivot_kinematics: list | None = None, progress=None,
+                     init: Calibration | None = None) -> CalibrationFit:
     """Estimate the constant terms from frames given as logged kinematics and part segmentations (label maps of
     ``camera``'s size, or probabilities). ``pivots``: per arm (default: from ``pivot_kinematics``, by
-    default the frames' own). ``progress``: called with a short description after each step."""
+    default the frames' own). ``progress``: called with a short description after each step. ``init``: start
+    from this calibration (its camera and the main terms of its arms; the priors stay centred on zero)."""
     cfg = config or CalibrationConfig()
     t0 = time.perf_counter()
     if not kinematics:
@@ -348,6 +374,11 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
     fitter = CorrectionFitter(cfg.correction)
     free = np.concatenate([np.ones(6, bool)] + [_MAIN] * len(names))
     v = np.zeros(terms.n)
+    if init is not None:
+        v[:6] = Correction.camera_vector(init.camera)
+        for i, n in enumerate(names):
+            if n in init.arms:
+                v[6 + N_ARM * i: 6 + N_ARM * (i + 1)] = terms.arm_vector(n, init.arms[n]) * _MAIN
     cost0 = None
     evals = 0
     with _one_blas_thread():
@@ -359,12 +390,12 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
             evals += n
             if progress:
                 progress(f"round {r + 1}: data cost {c0:.3g} -> {c1:.3g}")
-        cov, info, s2 = _covariance(window, v, free, sigma, cfg)
+        cov, cov_points, info, s2 = _covariance(window, v, free, sigma, cfg)
         # the RCM check: free each arm's pivot shift as well, from the main estimate
         free_all = np.ones(terms.n, bool)
         v_check, _, c_check, n = _solve(window, v, free_all, sigma, cfg)
         evals += n
-        cov_check, _, _ = _covariance(window, v_check, free_all, sigma, cfg)
+        cov_check, _, _, _ = _covariance(window, v_check, free_all, sigma, cfg)
     all_names = list(CAMERA_FREE) + [f"{a}.{t}" for a in names for t in ARM_FREE]
     fnames = [n for n, f in zip(all_names, free, strict=True) if f]
     cal = terms.calibration(v)
@@ -384,8 +415,11 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
     check = _rcm_check(names, v_check, cov_check, cfg, pivots)
     fit = CalibrationFit(cal, float(cost0) / len(kinematics), float(c1) / len(kinematics), evals,
                          time.perf_counter() - t0, cov, fnames, sigma[free], check,
-                         _observability(fnames, cov, info, sigma[free]))
+                         _observability(fnames, cov_points, info, sigma[free]))
     fit.observability["residual_rms_px"] = round(float(np.sqrt(s2)), 3)
+    sp = np.sqrt(np.diag(cov_points))
+    fit.observability["camera_sigma_points"] = {"rotation_deg": [round(float(x), 5) for x in np.rad2deg(sp[:3])],
+                                                "translation_mm": [round(float(x), 5) for x in 1000 * sp[3:6]]}
     fit.pivots = pivots
     fit.rcm_check["data_cost_with_shifts"] = round(float(c_check) / len(kinematics), 5)
     return fit
@@ -623,3 +657,39 @@ def report_markdown(result: CalibrationResult, picture: str, picked: list[str]) 
               (f", {f['nearest_chosen_mm']} mm from the nearest chosen" if f.get("nearest_chosen_mm") else "") + ")"
               for f in m["frames"]["candidates"]]
     return "\n".join(lines) + "\n"
+
+
+class OnlineCalibration:
+    """A calibration kept up to date over a sliding window of a stream's frames: :meth:`add` each frame's logged
+    kinematics and segmentation; every ``every`` frames (once ``min(window, every)`` are in) the terms are
+    estimated again over the last ``window`` frames, from the current estimate, and :attr:`calibration` is
+    replaced. The pivots come from every frame seen so far."""
+
+    def __init__(self, instruments: dict, window: int = 20, every: int = 10, config: CalibrationConfig | None = None):
+        from collections import deque
+
+        self.instruments, self.window, self.every = instruments, window, every
+        self.config = config or CalibrationConfig()
+        self.calibration: Calibration | None = None
+        self._frames: deque = deque(maxlen=window)
+        self._seen: list = []
+        self._count = 0
+        self.history: list[dict] = []  #: one row per update: frames seen, seconds, the hand-eye estimate
+
+    def add(self, camera: PinholeCamera, kinematics, segmentation) -> bool:
+        """Take one frame (logged kinematics); True when the calibration was updated."""
+        self._frames.append((kinematics, CorrectionFitter.labels_of(segmentation)))
+        self._seen.append(kinematics)
+        self._count += 1
+        if self._count % self.every or len(self._frames) < min(self.window, self.every):
+            return False
+        names = sorted({a for k in self._seen for a in k.arms})
+        if any(sum(n in k.arms for k in self._seen) < 2 for n in names):
+            return False  # an arm's pivot needs two of its frames
+        ks, segs = zip(*self._frames, strict=True)
+        fit = calibrate_frames(camera, list(ks), list(segs), self.instruments, self.config,
+                               pivot_kinematics=self._seen, init=self.calibration)
+        self.calibration = fit.calibration
+        self.history.append({"frames_seen": self._count, "window": len(ks), "seconds": round(fit.seconds, 2),
+                             "hand_eye": Correction.camera_vector(fit.calibration.camera).tolist()})
+        return True

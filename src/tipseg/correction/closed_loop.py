@@ -117,8 +117,17 @@ class ClosedLoop:
     """
 
     def __init__(self, instruments: dict, render: RenderConfig | KinematicsRenderer | None = None,
-                 config: CorrectionConfig | None = None, score_render: RenderConfig | KinematicsRenderer | None = None):
+                 config: CorrectionConfig | None = None, score_render: RenderConfig | KinematicsRenderer | None = None,
+                 calibration_window: int = 0, calibration_every: int = 10):
         self.instruments = instruments
+        #: with ``calibration_window`` frames: the constant terms, re-estimated over a sliding window of the frames'
+        #: segmentations (tipseg.correction.calibration.OnlineCalibration); each frame's correction then starts from
+        #: the calibrated kinematics
+        self.online = None
+        if calibration_window:
+            from tipseg.correction.calibration import OnlineCalibration
+
+            self.online = OnlineCalibration(instruments, calibration_window, calibration_every)
         self.config = config or CorrectionConfig()
         self.corrector = StreamCorrector(instruments, self.config)
         self.renderer = _renderer(render or RenderConfig())
@@ -132,9 +141,18 @@ class ClosedLoop:
         return self.corrector.history
 
     def correct(self, camera: PinholeCamera, kinematics, segmentation: np.ndarray):
-        """Fit the correction to ``segmentation`` (a label map of ``camera``'s size) and apply it: ``C(k)``."""
-        fixed = self.corrector.correct(camera, kinematics, segmentation).correction.apply(kinematics)
+        """Fit the correction to ``segmentation`` (a label map of ``camera``'s size) and apply it: ``C(k)`` (from the
+        online calibration's kinematics, when there is one)."""
+        start = kinematics
+        if self.online is not None and self.online.calibration is not None:
+            start = self.online.calibration.apply(kinematics)
+        fixed = self.corrector.correct(camera, start, segmentation).correction.apply(start)
         self.corrected.append(fixed)
+        if self.online is not None and self.online.add(camera, kinematics, segmentation):
+            # the per-frame state was relative to the old calibration: start the filter and warm start afresh
+            old = self.corrector
+            self.corrector = StreamCorrector(self.instruments, self.config, old.fitter)
+            self.corrector.history = old.history
         return fixed
 
     def step(self, camera: PinholeCamera, kinematics, segmentation: np.ndarray, labels: np.ndarray | None = None,

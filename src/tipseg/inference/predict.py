@@ -169,7 +169,7 @@ def open_source(source, procedure: str | None = None, *, kinematics=None, camera
 def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "nearest", tolerance_s: float = DEFAULT_TOLERANCE_S,
                    device: str = "cpu", progress: bool | None = None, onnx=None, warn=None,
                    precision: str | None = None, compile: bool = False, correction=None,
-                   overwrite: bool = False) -> dict:
+                   overwrite: bool = False, calibration_window: int = 0) -> dict:
     """Segment every frame of ``src`` (see :func:`open_source`) into ``out``; resumable. ``correction`` (a
     CorrectionConfig) closes the loop; the corrected poses go to ``out/corrected_kinematics.csv`` and the
     hand-eye estimate to ``out/hand_eye.csv`` / ``hand_eye.png`` (of the frames segmented in this run).
@@ -186,9 +186,11 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     if seg.uses_kinematics and src.kinematics is None:
         raise TipsegError(f"{seg.config.label} needs kinematics; the source has none")
     if correction is not None:
-        seg.correct_kinematics(correction)
-    prepare_folder(out, run_record(checkpoint, src, fmt, match, tolerance_s, precision, onnx, correction),
-                   overwrite, warn)
+        seg.correct_kinematics(correction, calibration_window)
+    record = run_record(checkpoint, src, fmt, match, tolerance_s, precision, onnx, correction)
+    if calibration_window and correction is not None:  # the online calibration changes every corrected frame
+        record["correction"]["calibration_window"] = calibration_window
+    prepare_folder(out, record, overwrite, warn)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     (out / "overlays").mkdir(exist_ok=True)
     jsonl = out / "predictions.jsonl"

@@ -99,13 +99,15 @@ class Segmenter:
         self._renderer = None
         self.loop = None  #: a tipseg.correction.ClosedLoop while the loop is closed (None: open loop)
 
-    def correct_kinematics(self, config=None) -> None:
+    def correct_kinematics(self, config=None, calibration_window: int = 0) -> None:
         """Close the loop (docs/correction.md): each :meth:`predict` segments, corrects the kinematics from
         that segmentation (warm-started, hand-eye filtered over the frames), re-renders R and segments
-        again; the prediction carries the corrected kinematics. ``self.loop = None`` opens the loop again."""
+        again; the prediction carries the corrected kinematics. ``self.loop = None`` opens the loop again.
+        ``calibration_window``: also keep a calibration of the constant terms up to date over that many of the
+        last frames' first-pass segmentations, and start each frame's correction from it."""
         if not self.uses_kinematics:
             raise TipsegError(f"--correct-kinematics needs a kinematics method; {self.config.label} uses no R")
-        self.loop = ClosedLoop(self.instruments, self.config.render, config)
+        self.loop = ClosedLoop(self.instruments, self.config.render, config, calibration_window=calibration_window)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", instruments=None, onnx: str | Path | None = None,
