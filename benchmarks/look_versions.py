@@ -1,7 +1,7 @@
 """The look figures of several datasets side by side: generator versions, seeds, real frames.
 
     python benchmarks/look_versions.py --out docs/results/look_versions.json \
-        v1=/tmp/small v2=/work/bench/small-v2 real=/work/real/endovis17-5
+        v1=/tmp/small v2=/work/bench/small-v2 v3=/work/bench/small-v3 real=/work/real/endovis17-duggalrahul-ours
 
 Each dataset's :func:`tipseg.synth.stats.dataset_statistics` (the reference's statistics over evenly spaced
 frames, image quality included) per procedure, and the mean over its procedures, beside the figures of the
