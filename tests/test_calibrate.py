@@ -119,13 +119,14 @@ def test_a_known_hand_eye_and_joint_offsets_are_recovered(known_case):
 
 
 def test_a_wrong_rcm_is_flagged():
-    """One arm's log comes from an RCM 6 mm off (a wrong base frame of the kind an importer gets from a guess):
-    the RCM check names the pair of arms whose pivots disagree, by about that much."""
-    cam, models, _truth, logged, labels, _ = make_frames(6, rcm_error={"PSM1": [0.0, 0.006, 0.0]}, seed=1)
+    """One arm's log comes from an RCM 1 cm off (a port guessed wrong, as an importer would take it): the RCM
+    check names the pair of arms whose pivots disagree, by about that much (it flags above 5 mm: right pivots
+    disagreed by up to 2.65 mm on the development set)."""
+    cam, models, _truth, logged, labels, _ = make_frames(6, rcm_error={"PSM1": [0.0, 0.01, 0.0]}, seed=1)
     fit = calibrate_frames(cam, logged, labels, models, CalibrationConfig(rounds=1))
     flagged = fit.rcm_check["flagged"]
     assert len(flagged) == 1 and flagged[0]["arms"] == ["PSM1", "PSM2"], fit.rcm_check
-    assert 4.0 < flagged[0]["disagree_mm"] < 8.0, flagged
+    assert 7.0 < flagged[0]["disagree_mm"] < 13.0, flagged
 
 
 def test_the_terms_jacobian_matches_central_differences():
@@ -196,3 +197,18 @@ def test_the_closed_loop_keeps_an_online_calibration(known_case):
     mm, deg = camera_error(loop.online.calibration.camera, HAND_EYE.inverse())
     assert mm < 1.5 and deg < 0.5, (mm, deg)
     assert len(loop.history) == 6  # the per-frame hand-eye rows go on across the updates
+
+
+def test_the_rcm_check_flags_only_disagreements_above_its_threshold():
+    """Right pivots disagree by a few mm after a fit (2.65 mm on the development set, with a standard deviation of
+    a tenth of that): under ``flag_mm`` (5 mm) a disagreement is not flagged, however small its sigma."""
+    from tipseg.correction.calibration import N_ARM, Pivot, _rcm_check
+
+    names = ["a", "b"]
+    pivot = Pivot(np.zeros(3), 0.0, 10.0, np.array([0.0, 0.0, 1.0]), 10)
+    cov = np.eye(6 + 2 * N_ARM) * (1e-4) ** 2  # 0.1 mm
+    for gap_mm, flagged in ((3.0, False), (8.0, True)):
+        v = np.zeros(6 + 2 * N_ARM)
+        v[6 + 8] = gap_mm * 1e-3  # arm a's pivot shift along x
+        out = _rcm_check(names, v, cov, CalibrationConfig(), {"a": pivot, "b": pivot})
+        assert bool(out["flagged"]) == flagged, (gap_mm, out)

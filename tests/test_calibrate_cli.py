@@ -95,6 +95,10 @@ def test_every_verb_takes_calibration(tiny_dataset, calibrated, tmp_path, tipseg
     assert code == 0, err
     # evaluate read the calibrated R (the same cache key), not the logged one (it would have added a folder)
     assert len(list((tmp_path / "cache" / "render").iterdir())) == 1
+    # and without the calibration it renders under another key: the logged R never stands in for the calibrated
+    code, _, err = tipseg_main("evaluate", ckpt, tiny_dataset, "-p", proc, "--json", "--cache-dir", tmp_path / "cache")
+    assert code == 0, err
+    assert len(list((tmp_path / "cache" / "render").iterdir())) == 2
     code, _, err = tipseg_main("predict", ckpt, tiny_dataset, "-p", proc, "--out", tmp_path / "pred",
                                "--calibration", calib)
     assert code == 0, err
