@@ -1,0 +1,182 @@
+"""Does the part graph matter? Measures on a trained VKGL that say whether its nodes carry the image.
+
+The raw cosine between two images' node states says little: vectors with a large common mean have cosines
+near 1 even when they vary. These measures are centred, and one of them is causal:
+
+* **between-image share** of node v in a graph: ``tr Cov_n(h_v) / E_n ||h_v||^2`` over the test images n,
+  the part of the node's second moment that changes from image to image (0: a fixed slot, the same vector
+  for every frame; 1: no common part at all);
+* **attention spread**: the channel attention ``a = sigmoid(H)`` of the graph, its standard deviation over
+  images averaged over channels, and the share of channels that are saturated (``a < 0.02`` or
+  ``a > 0.98`` on every image: constant gates);
+* **intervention**: at test time the graph's node states (all three, or one node at a time) are replaced
+  by their mean over the procedure's images, ``a`` is recomputed from them, and the procedure is scored
+  again. The paired change of tip Dice (intervened - normal, over the images, with a t interval) is what
+  the graph's image-to-image variation is worth to the output. Near 0: the graph acts as a fixed
+  channel scale, whatever its node statistics say.
+
+Written by hand: no library computes these for a PyG part graph; forward hooks on the two
+:class:`~tipseg.models.part_graph.PartGraph` modules do the capture and the intervention, so the network's
+code is not touched.
+"""
+
+from __future__ import annotations
+
+import copy
+from contextlib import contextmanager
+
+import numpy as np
+import torch
+from scipy import stats
+
+from tipseg.config import TestTimeConfig, TrainConfig
+from tipseg.data.torch_dataset import FrameSet
+from tipseg.engine.evaluate import _adaptation_batches, labelled_frames, predict_frames
+from tipseg.engine.metrics import image_scores
+from tipseg.engine.test_time import adapt
+from tipseg.errors import TipsegError
+from tipseg.models.part_graph import NUM_PARTS, PartGraphOutput
+from tipseg.parts import PARTS
+
+#: The graphs of a VKGL by the attribute that holds them.
+GRAPHS = {"image": "image_graph", "kinematics": "kin_graph"}
+#: A gate this close to 0 or 1 on every image counts as saturated.
+SATURATED = 0.02
+
+
+def graphs_of(net) -> dict:
+    """``{"image": PartGraph, "kinematics": PartGraph}`` for the graphs ``net`` has (none for other methods)."""
+    return {name: getattr(net, attr) for name, attr in GRAPHS.items() if getattr(net, attr, None) is not None}
+
+
+def node_statistics(nodes: torch.Tensor) -> dict:
+    """Centred statistics of one graph's node states ``(N, 3, D)`` over N images (module docstring)."""
+    h = nodes.double()
+    if h.ndim != 3 or h.shape[1] != NUM_PARTS or h.shape[0] < 2:
+        raise ValueError(f"need (N >= 2, {NUM_PARTS}, D) node states, got {tuple(h.shape)}")
+    centred = h - h.mean(0, keepdim=True)
+    between = centred.pow(2).sum(-1).mean(0) / h.pow(2).sum(-1).mean(0).clamp_min(1e-12)  # (3,)
+    a = torch.sigmoid(h)  # (N, 3, D): the graph's channel attention, partition by partition
+    spread = a.std(0)  # (3, D)
+    saturated = ((a < SATURATED).all(0) | (a > 1 - SATURATED).all(0)).double()  # (3, D)
+    out = {}
+    for v, part in enumerate(PARTS):
+        out[part] = {"between_image_share": round(float(between[v]), 4),
+                     "attention_std": round(float(spread[v].mean()), 4),
+                     "attention_saturated_share": round(float(saturated[v].mean()), 4)}
+    return out
+
+
+@contextmanager
+def capture_nodes(graphs: dict):
+    """Append each graph's node states (B, 3, D) per forward pass to ``store[name]``."""
+    store = {name: [] for name in graphs}
+    handles = [g.register_forward_hook(lambda m, i, o, name=name: store[name].append(o.nodes.detach().cpu()))
+               for name, g in graphs.items()]
+    try:
+        yield store
+    finally:
+        for h in handles:
+            h.remove()
+
+
+@contextmanager
+def replace_nodes(graph, mean_nodes: torch.Tensor, which: tuple[int, ...]):
+    """While active, ``graph``'s nodes ``which`` are its procedure means ``mean_nodes`` (3, D) for every image:
+    the attention and the deep-supervision heads are recomputed from them (equation 1 with H^K fixed)."""
+
+    def hook(module, inputs, out: PartGraphOutput):
+        f = inputs[0]
+        nodes = out.nodes.clone()
+        for v in which:
+            nodes[:, v] = mean_nodes[v].to(nodes)
+        attended = f * torch.sigmoid(nodes).reshape(f.shape[0], -1, 1, 1)
+        return PartGraphOutput(attended, nodes, module.ds_head(attended))
+
+    handle = graph.register_forward_hook(hook)
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def _paired(a: np.ndarray, b: np.ndarray) -> dict:
+    """Mean of ``b - a`` with a 95 % t interval over the images."""
+    d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
+    mean = float(d.mean())
+    if len(d) < 2 or float(d.std(ddof=1)) == 0.0:
+        return {"mean": round(mean, 4), "t_low": round(mean, 4), "t_high": round(mean, 4), "n": len(d)}
+    half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)))
+    return {"mean": round(mean, 4), "t_low": round(mean - half, 4), "t_high": round(mean + half, 4), "n": len(d)}
+
+
+def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, test_time: str = "bn",
+                     batch_size: int | None = None, device="cpu") -> dict:
+    """The module docstring's measures for ``net`` (a VKGL with at least one graph) on ``procedure``.
+
+    ``net`` is adapted (test-time ``test_time``) on a copy, as :func:`tipseg.engine.evaluate.evaluate_network`
+    does; every pass then scores the same adapted weights."""
+    batch_size = batch_size or cfg.model.batch_size
+    graphs = graphs_of(net)
+    if not graphs:
+        raise TipsegError(f"{cfg.label} has no part graph to diagnose (variants with one: vis+gcn, vis+kin+gcn, full)")
+    proc = dataset.procedures[procedure]
+    refs = [(procedure, i) for i in range(len(proc.frames))]
+    if len(refs) < 2:
+        raise TipsegError(f"procedure {procedure} has {len(refs)} frame(s); the diagnostics need at least 2",
+                          proc.folder / "frames.csv")
+    inputs = FrameSet(dataset, refs, cfg.model.input_hw, renders, labels=False)
+    labelled = labelled_frames(dataset, procedure, inputs.tolerance_s)
+    net = copy.deepcopy(net).to(device)
+    adapted = adapt(net, _adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
+    graphs = graphs_of(net)
+
+    def tip_dice() -> np.ndarray:
+        scores = {i: image_scores(pred, labelled[i].labels)["tip_dice"]
+                  for i, pred in predict_frames(net, inputs, batch_size, device)}
+        return np.array([scores[i] for i in range(len(refs))])
+
+    with capture_nodes(graphs) as store:
+        normal = tip_dice()
+    nodes = {name: torch.cat(store[name]) for name in graphs}
+    result = {"procedure": procedure, "images": len(refs), "test_time": adapted,
+              "tip_dice": round(float(normal.mean()), 4), "graphs": {}}
+    for name, graph in graphs.items():
+        mean_nodes = nodes[name].mean(0)
+        interventions = {}
+        for label, which in (("all_nodes", tuple(range(NUM_PARTS))), *((p, (v,)) for v, p in enumerate(PARTS))):
+            with replace_nodes(graph, mean_nodes, which):
+                interventions[label] = _paired(normal, tip_dice())
+        result["graphs"][name] = {"nodes": node_statistics(nodes[name]),
+                                  "tip_dice_change_with_mean_nodes": interventions}
+    return result
+
+
+def diagnose_checkpoint(ckpt_path, dataset, procedures: list[str], test_time: str = "bn", cache_dir=None,
+                        device: str = "cpu") -> dict:
+    """:func:`diagnose_network` of a checkpoint on each of ``procedures``, with provenance."""
+    from tipseg.data import read_dataset
+    from tipseg.data.fingerprint import dataset_identity
+    from tipseg.data.format import require_kinematics
+    from tipseg.data.render_cache import RenderCache
+    from tipseg.data.splits import check_procedures
+    from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+    from tipseg.models import uses_kinematics
+    from tipseg.models.registry import IMAGE_ONLY_LABELS
+    from tipseg.progress import track
+    from tipseg.provenance import provenance
+
+    ckpt = load_checkpoint(ckpt_path)
+    ds = read_dataset(dataset) if not hasattr(dataset, "procedures") else dataset
+    check_procedures(ds, procedures)
+    needs_r = uses_kinematics(ckpt.config.method, ckpt.config.model)
+    if needs_r:
+        require_kinematics(ds, procedures, ckpt.config.label, IMAGE_ONLY_LABELS)
+    net = build_from_checkpoint(ckpt)
+    renders = RenderCache(ds, ckpt.config.render, cache_dir) if needs_r else None
+    per = {p: diagnose_network(net, ckpt.config, ds, p, renders, test_time, device=device)
+           for p in track(procedures, "diagnosing", total=len(procedures))}
+    return {"checkpoint": str(ckpt.path), "method": ckpt.config.method, "label": ckpt.config.label,
+            "preset": ckpt.preset, "dataset": str(ds.root), **dataset_identity(ds), "test_time": test_time,
+            "procedures": per,
+            "provenance": provenance(ckpt.config.model_dump(mode="json"), ckpt.config.seed)}

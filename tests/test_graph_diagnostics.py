@@ -1,0 +1,65 @@
+"""The part-graph diagnostics (issue 20 step 1): centred node statistics and the mean-node intervention."""
+
+from __future__ import annotations
+
+import torch
+
+from tipseg.engine.graph_diagnostics import capture_nodes, diagnose_checkpoint, graphs_of, node_statistics, replace_nodes
+
+
+def test_between_image_share_is_zero_for_fixed_slots_and_near_one_without_a_common_part():
+    g = torch.Generator().manual_seed(0)
+    fixed = torch.randn(1, 3, 16, generator=g).repeat(50, 1, 1)  # every image the same vector: raw cosine 1
+    varying = torch.randn(50, 3, 16, generator=g)
+    offset = varying * 0.1 + 5.0  # a large common mean: raw cosines near 1, but it does vary
+    s_fixed, s_var, s_off = node_statistics(fixed), node_statistics(varying), node_statistics(offset)
+    for part in ("base", "wrist", "tip"):
+        assert s_fixed[part]["between_image_share"] < 1e-9
+        assert s_fixed[part]["attention_std"] < 1e-9
+        assert s_var[part]["between_image_share"] > 0.9
+        assert 0.0 < s_off[part]["between_image_share"] < 0.01  # it varies, a little, around a big mean
+        assert s_off[part]["attention_saturated_share"] == 1.0  # sigmoid(~5) > 0.98 on every image
+        assert s_var[part]["attention_saturated_share"] == 0.0
+
+
+def test_mean_node_intervention_replaces_the_gates_and_own_nodes_change_nothing(tiny_vkgl, tiny_dataset):
+    """Under the intervention the graph's output features are F * sigmoid(the given nodes): a node set to its
+    own value leaves the network's output as it was, a node set to -30 shuts its partition's channels."""
+    from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+
+    best, _, procs = tiny_vkgl
+    net = build_from_checkpoint(load_checkpoint(best)).eval()
+    graphs = graphs_of(net)
+    assert set(graphs) == {"image", "kinematics"}
+    g = torch.Generator().manual_seed(1)
+    image = torch.randn(2, 3, *net.cfg.input_hw, generator=g)
+    render = torch.randint(0, 4, (2, *net.cfg.input_hw), generator=g)
+    fused: list = []
+    net.fusion.register_forward_hook(lambda m, i, o: fused.append(i[0]))  # [F'_img ; F'_kin]
+    with torch.no_grad(), capture_nodes(graphs) as store:
+        ref = net(image, render).logits
+    nodes = store["image"][0]  # (2, 3, D)
+    d, c = nodes.shape[-1], net.cfg.embed_dim
+    with torch.no_grad(), replace_nodes(graphs["image"], nodes[0], (0, 1, 2)):
+        one = net(image[:1], render[:1]).logits  # image 0 with its own nodes: unchanged
+    with torch.no_grad(), replace_nodes(graphs["image"], torch.full_like(nodes[0], -30.0), (2,)):
+        net(image, render)
+    assert torch.allclose(one, ref[:1], atol=1e-5)
+    before, shut = fused[0], fused[-1]
+    assert before[:, 2 * d:c].abs().max() > 1e-3  # the tip partition carried something
+    assert shut[:, 2 * d:c].abs().max() < 1e-9  # and is shut
+    assert torch.allclose(shut[:, :2 * d], before[:, :2 * d]) and torch.allclose(shut[:, c:], before[:, c:])
+
+
+def test_diagnose_checkpoint_reports_both_graphs_every_node_and_its_provenance(tiny_vkgl, tiny_dataset):
+    best, _, procs = tiny_vkgl
+    res = diagnose_checkpoint(best, tiny_dataset, procs[:1], test_time="none")
+    assert res["generator_version"] and res["dataset_fingerprint"] and res["provenance"]["git_commit"]
+    per = res["procedures"][procs[0]]
+    assert 0.0 <= per["tip_dice"] <= 1.0 and per["images"] >= 2
+    for name in ("image", "kinematics"):
+        g = per["graphs"][name]
+        assert set(g["nodes"]) == {"base", "wrist", "tip"}
+        assert set(g["tip_dice_change_with_mean_nodes"]) == {"all_nodes", "base", "wrist", "tip"}
+        for d in g["tip_dice_change_with_mean_nodes"].values():
+            assert d["t_low"] <= d["mean"] <= d["t_high"] and d["n"] == per["images"]
