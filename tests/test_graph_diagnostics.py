@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import torch
 
-from tipseg.engine.graph_diagnostics import capture_nodes, diagnose_checkpoint, graphs_of, node_statistics, replace_nodes
+from tipseg.engine.graph_diagnostics import (
+    capture_nodes,
+    diagnose_checkpoint,
+    graphs_of,
+    node_statistics,
+    replace_nodes,
+)
 
 
 def test_between_image_share_is_zero_for_fixed_slots_and_near_one_without_a_common_part():
@@ -22,12 +28,12 @@ def test_between_image_share_is_zero_for_fixed_slots_and_near_one_without_a_comm
         assert s_var[part]["attention_saturated_share"] == 0.0
 
 
-def test_mean_node_intervention_replaces_the_gates_and_own_nodes_change_nothing(tiny_vkgl, tiny_dataset):
+def test_mean_node_intervention_replaces_the_gates_and_own_nodes_change_nothing(tiny_vkgl):
     """Under the intervention the graph's output features are F * sigmoid(the given nodes): a node set to its
     own value leaves the network's output as it was, a node set to -30 shuts its partition's channels."""
     from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
 
-    best, _, procs = tiny_vkgl
+    best, _, _ = tiny_vkgl
     net = build_from_checkpoint(load_checkpoint(best)).eval()
     graphs = graphs_of(net)
     assert set(graphs) == {"image", "kinematics"}
