@@ -69,3 +69,25 @@ def test_diagnose_checkpoint_reports_both_graphs_every_node_and_its_provenance(t
         assert set(g["tip_dice_change_with_mean_nodes"]) == {"all_nodes", "base", "wrist", "tip"}
         for d in g["tip_dice_change_with_mean_nodes"].values():
             assert d["t_low"] <= d["mean"] <= d["t_high"] and d["n"] == per["images"]
+
+
+def test_bench_graph_error_contract_through_the_entry_point(tipseg_main, tiny_vkgl, tiny_dataset, tmp_path):
+    import json
+
+    best, _, procs = tiny_vkgl
+    code, _, err = tipseg_main("bench", "graph", tmp_path / "nope.ckpt", tiny_dataset, "-p", procs[0])
+    assert code == 2 and "nope.ckpt" in err and "Traceback" not in err
+    taken = tmp_path / "taken.json"
+    taken.write_text("{}")
+    code, _, err = tipseg_main("bench", "graph", best, tiny_dataset, "-p", procs[0], "--out", taken)
+    assert code == 2 and "exists" in err and taken.read_text() == "{}"
+    code, _, err = tipseg_main("bench", "graph", best, tiny_dataset, "-p", procs[0], "--out", tmp_path)
+    assert code == 2 and "folder" in err
+    code, _, err = tipseg_main("bench", "graph", best, tiny_dataset, "-p", procs[0], "--test-time", "tent")
+    assert code == 2 and "--test-time" in err
+    code, _, err = tipseg_main("bench", "graph", best, tiny_dataset, "-p", "no_such_procedure")
+    assert code == 2 and "no_such_procedure" in err
+    code, out, _ = tipseg_main("bench", "graph", best, tiny_dataset, "-p", procs[1], "--test-time", "none", "--json",
+                               "--out", tmp_path / "g.json")
+    assert code == 0 and json.loads(out)["procedures"][procs[1]]["graphs"].keys() == {"image", "kinematics"}
+    assert json.loads((tmp_path / "g.json").read_text())["label"] == json.loads(out)["label"]

@@ -685,6 +685,47 @@ def bench_kinematics_error_cmd(
                    f"(p90 {s['rotation_deg']['p90']:.2f}); {s['n']} arm-frames")
 
 
+@bench_app.command("graph")
+def bench_graph_cmd(
+    checkpoint: str = typer.Argument(..., help="A VKGL checkpoint with a part graph (vis+gcn, vis+kin+gcn, full)."),
+    dataset: str = typer.Argument(..., help="Dataset folder (score it on a procedure the network did not train on)."),
+    procedures: list[str] = typer.Option(..., "--procedure", "-p", help="Procedures to diagnose on (repeatable)."),
+    test_time: str = typer.Option("bn", "--test-time", help="none or bn (default): the weights every pass scores."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    cache_dir: str = typer.Option(None, "--cache-dir"),
+):
+    """Does the part graph matter? Centred node statistics and tip Dice with each graph's nodes fixed to their mean.
+
+    \b
+    Example: tipseg bench graph runs/vkgl/checkpoints/best.ckpt /tmp/tiny -p cadaver_tme
+    (after tipseg synth /tmp/tiny --preset tiny and
+    tipseg train /tmp/tiny -p porcine_distal_gastrectomy --preset tiny --epochs 1 --out runs/vkgl)
+    """
+    from tipseg.engine.graph_diagnostics import diagnose_checkpoint
+
+    if test_time not in ("none", "bn"):
+        raise TipsegError(f"unknown --test-time {test_time!r}; choose none or bn")
+    _refuse_out(out, overwrite)
+    result = diagnose_checkpoint(checkpoint, dataset, list(procedures), test_time, cache_dir)
+    _save_json(result, out)
+    if as_json:
+        emit_json(result)
+        return
+    for p, r in result["procedures"].items():
+        typer.echo(f"{result['label']} on {p} (test-time {test_time}): tip Dice {100 * r['tip_dice']:.1f}, {r['images']} images")
+        for g, d in r["graphs"].items():
+            for part, s in d["nodes"].items():
+                c = d["tip_dice_change_with_mean_nodes"][part]
+                typer.echo(f"  {g} graph, {part} node: between-image share {s['between_image_share']:.3f}, attention "
+                           f"std {s['attention_std']:.3f} ({100 * s['attention_saturated_share']:.0f} % saturated); "
+                           f"tip Dice with its mean {100 * c['mean']:+.1f} [{100 * c['t_low']:+.1f}, {100 * c['t_high']:+.1f}]")
+            c = d["tip_dice_change_with_mean_nodes"]["all_nodes"]
+            typer.echo(f"  {g} graph, all nodes at their mean: tip Dice {100 * c['mean']:+.1f} "
+                       f"[{100 * c['t_low']:+.1f}, {100 * c['t_high']:+.1f}]")
+
+
 @bench_app.command("sim-to-real")
 def bench_sim_to_real_cmd(
     model_or_dataset: str = typer.Argument(..., help="An image-only checkpoint, or a synthetic dataset to train "
