@@ -5,8 +5,10 @@ smooth function of time (sums of random sinusoids, :class:`~tipseg.synth.noise.S
 frames (0.5 fps) and kinematics rows (5 Hz, jittered) sample one and the same continuous motion.
 
 * The endoscope looks at a slowly wandering work point from its working distance and tilt; in a
-  close-focus event it dives to about half that distance for a second or two.
-* Each arm's instrument enters through a remote centre of motion (RCM, the port) outside the view.
+  close-focus event it dives to about half that distance for a second or two, stopping short of the
+  nearest wrist or jaw.
+* Each arm's instrument enters through a remote centre of motion (RCM, the port) outside the view, on
+  the endoscope's side of the field (:func:`instrument_port`), so its shaft runs in from an image corner.
   Its outer yaw/pitch aim the shaft at a target near the work point (solved in closed form for the
   dVRK chain's shaft direction), insertion brings the jaws there, and a clamp against the tissue
   height keeps the jaws on or above the surface, except in occlusion events, where they are pushed
