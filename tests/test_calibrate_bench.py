@@ -17,6 +17,7 @@ def test_bench_calibrate_on_tiny(tiny_dataset, tmp_path, tipseg_main):
     for name, p in res["per_procedure"].items():
         assert p["truth_tip_iou"] > 0.7, name  # the replay is the generator that drew these frames
         two = p["from_labels"]["2"]
+        assert two["frames_used"] == 2 and two["tip_error_frames"] == 3, two
         # from two frames: the tips (camera frame) within half the logged error, the hand-eye translation nearer
         # the truth than the log (measured: 3.7 -> 0.9 and 6.2 -> 0.7 mm; 0.6-1.3 mm left of 2.7-5.0; the
         # rotation is poorly told from the arms' own motion on so few frames, docs/correction.md)

@@ -84,13 +84,14 @@ def _arm_errors(cal, dev, arm_names: list[str]) -> dict:
     return out
 
 
-def _fit_row(fit, H, window_truth, kins, truths, dev, arm_names, read_s: float) -> dict:
+def _fit_row(fit, H, window_truth, kins, truths, dev, arm_names, read_s: float, used: int) -> dict:
+    """One calibration against the truth: ``used`` frames calibrated from; the tip error over every frame."""
     E = fit.calibration.camera
     mm, deg = camera_error(E, H.inverse())
     wmm, wdeg = camera_error(E, window_truth)
     sd = np.asarray(fit.calibration.camera_sigma)
     tips = _tip_errors_mm(kins, truths, fit.calibration)
-    return {"frames": len(kins), "hand_eye_mm": _r(mm), "hand_eye_deg": _r(deg, 4),
+    return {"frames_used": used, "tip_error_frames": len(kins), "hand_eye_mm": _r(mm), "hand_eye_deg": _r(deg, 4),
             "vs_window_truth_mm": _r(wmm), "vs_window_truth_deg": _r(wdeg, 4),
             "sigma_mm": _r(1000 * np.linalg.norm(sd[3:]), 4), "sigma_deg": _r(np.rad2deg(np.linalg.norm(sd[:3])), 5),
             "tip_error_mm_median": _r(np.median(tips)), "tip_error_mm_p90": _r(np.percentile(tips, 90)),
@@ -171,7 +172,7 @@ def bench_calibrate(dataset: str | Path, procedures: list[str] | tuple[str, ...]
             fits[n] = fit
             if n in frame_counts:
                 row["from_labels"][str(n)] = _fit_row(fit, H, _mean_correction([exact_E[i] for i in chosen]),
-                                                      kins, truths, dev, arm_names, read_s * len(chosen))
+                                                      kins, truths, dev, arm_names, read_s * len(chosen), len(chosen))
         if segmenter is not None:
             segs = [segmenter.predict(f.left, k, cam).labels for f, k in zip(frames, kins, strict=True)]
             for n in [c for c in frame_counts if c <= len(frames)]:
@@ -180,7 +181,8 @@ def bench_calibrate(dataset: str | Path, procedures: list[str] | tuple[str, ...]
                     fit = calibrate_frames(cam, [kins[i] for i in chosen], [segs[i] for i in chosen], instruments, cfg,
                                            procedure=name, pivot_kinematics=kins)
                     row["from_network"][str(n)] = _fit_row(fit, H, _mean_correction([exact_E[i] for i in chosen]),
-                                                           kins, truths, dev, arm_names, read_s * len(chosen))
+                                                           kins, truths, dev, arm_names, read_s * len(chosen),
+                                                           len(chosen))
         # held out: calibrate on the first frames, apply to the rest
         fit = fits.get(calibrate_on)
         held = [i for i in range(calibrate_on, len(frames)) if frames[i].labels is not None]
