@@ -89,7 +89,10 @@ def test_camera_yaml_carries_the_coefficients(tiny_dataset, tmp_path, tipseg_mai
 
     root = tmp_path / "d"
     shutil.copytree(tiny_dataset, root)
-    proc = min(p for p in root.iterdir() if (p / "camera.yaml").is_file())
+    # the procedure with the narrowest field (largest fx): DIST is a 70-degree endoscope's, and a wider scope's
+    # field (cadaver_tme's 80 degrees, generator version 3) folds under it, as it should
+    proc = max((p for p in root.iterdir() if (p / "camera.yaml").is_file()),
+               key=lambda p: yaml.safe_load((p / "camera.yaml").read_text())["left"]["fx"])
     cam = yaml.safe_load((proc / "camera.yaml").read_text())
     cam["left"]["distortion"] = list(DIST)
     (proc / "camera.yaml").write_text(yaml.safe_dump(cam))
