@@ -40,7 +40,7 @@ def _batches(frames: FrameSet, batch_size: int, device):
         yield batch["image"].to(device), batch["render"].to(device), batch["index"].tolist()
 
 
-def _adaptation_batches(frames: FrameSet, batch_size: int, device):
+def adaptation_batches(frames: FrameSet, batch_size: int, device):
     """(image, render) batches for test-time BN; a trailing batch of one image is left out when there are
     others (BatchNorm cannot take the statistics of one value per channel, e.g. DeepLabV3's pooled branch)."""
     for image, render, _ in _batches(frames, max(2, batch_size), device):
@@ -137,7 +137,7 @@ def evaluate_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
     labelled = labelled_frames(dataset, procedure, inputs.tolerance_s)
     net = copy.deepcopy(net).to(device)
     t0 = time.perf_counter()
-    adapted = adapt(net, _adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
+    adapted = adapt(net, adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
     closed = correction is not None and renders is not None
     nodes: list = []
 

@@ -31,7 +31,7 @@ from scipy import stats
 
 from tipseg.config import TestTimeConfig, TrainConfig
 from tipseg.data.torch_dataset import FrameSet
-from tipseg.engine.evaluate import _adaptation_batches, labelled_frames, predict_frames
+from tipseg.engine.evaluate import adaptation_batches, labelled_frames, predict_frames
 from tipseg.engine.metrics import image_scores
 from tipseg.engine.test_time import adapt
 from tipseg.errors import TipsegError
@@ -128,7 +128,7 @@ def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
     inputs = FrameSet(dataset, refs, cfg.model.input_hw, renders, labels=False)
     labelled = labelled_frames(dataset, procedure, inputs.tolerance_s)
     net = copy.deepcopy(net).to(device)
-    adapted = adapt(net, _adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
+    adapted = adapt(net, adaptation_batches(inputs, batch_size, device), TestTimeConfig(mode=test_time))
     graphs = graphs_of(net)
 
     def tip_dice() -> np.ndarray:

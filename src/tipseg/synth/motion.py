@@ -113,8 +113,7 @@ class MotionPlan:
         if w <= 0.0:
             return d
         target = self.work_point(t)
-        horiz = np.array([np.cos(c.azimuth), np.sin(c.azimuth), 0.0])
-        view_from = np.sin(c.tilt) * horiz + np.array([0.0, 0.0, np.cos(c.tilt)])
+        view_from = camera_axes(c)[2]
         nearest = max(float((p - target) @ view_from) for k in range(len(self.arms))
                       for p in self._wrist_and_jaws(k, t))
         return max(d, nearest + LENS_CLEARANCE_M)
