@@ -91,8 +91,10 @@ class FrameRenderer:
     """Renders frames of one procedure (tissue, instruments, cameras fixed; motion from the plan)."""
 
     def __init__(self, profile: ProcedureProfile, tissue: Tissue, plan: MotionPlan,
-                 models: dict[str, InstrumentModel], camera: PinholeCamera, T_left_right: Pose | None):
+                 models: dict[str, InstrumentModel], camera: PinholeCamera, T_left_right: Pose | None,
+                 shaft_grey: np.ndarray | None = None):
         self.profile, self.tissue, self.plan, self.models = profile, tissue, plan, models
+        self.shaft_grey = shaft_grey  # per arm, the albedo of its shaft (shading.shade)
         self.camera, self.T_left_right = camera, T_left_right
         self._tissue = StaticScene(Surface(tissue.vertices, tissue.triangles, tissue.vertex_normals, TISSUE))
         self._directions = camera.pixel_rays().reshape(-1, 6)[:, 3:].copy()  # camera frame, cached
@@ -112,7 +114,7 @@ class FrameRenderer:
     def _image(self, hits: Hits, scene: FrameScene, t: float, effects: FrameEffects, seed: int) -> np.ndarray:
         rng = np.random.default_rng(seed)  # the same effect draws for both eyes
         p = self.profile
-        img = shade(hits, scene.surfaces, self.tissue.maps, p)
+        img = shade(hits, scene.surfaces, self.tissue.maps, p, shaft_grey=self.shaft_grey)
         if effects.blood_arms:
             img = artefacts.blood_on_instruments(img, hits, scene.surfaces, set(effects.blood_arms), rng,
                                                  p.tissue.blood_rgb)

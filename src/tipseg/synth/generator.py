@@ -52,9 +52,9 @@ from tipseg.synth.profiles import ProcedureProfile, load_profiles
 #: of the field (shafts from the image's lower corners, as in a robotic set-up), longer working distances,
 #: wider jaws, worn dull steel with serrated jaws, hover kept off the lens, per-procedure scopes (field of view,
 #: 0 or 30 degrees) and distractors on the tissue (suture, needle, gauze, clips), softer edge enhancement.
-GENERATOR_VERSION = "3"
+GENERATOR_VERSION = "4"
 #: Random streams per procedure (the third seed word).
-_TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT, _DISTRACTORS = 0, 1, 2, 3, 4, 5
+_TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT, _DISTRACTORS, _FINISH = 0, 1, 2, 3, 4, 5, 6
 #: First frame time (s): leaves kinematics rows before the first frame.
 T0 = 1.0
 #: Frame slots per pool task.
@@ -107,8 +107,9 @@ class ProcedureWorld:
         self.deviation = sample_deviation(cfg.deviation, len(self.plan.arms), seed(_DEVIATION))
         self.camera, self.T_left_right = stereo_cameras(cfg, p)
         models = {a.instrument_type: builtin_model(a.instrument_type) for a in self.plan.arms}
+        shaft_grey = seed(_FINISH).uniform(p.scene.shaft_grey.low, p.scene.shaft_grey.high, len(self.plan.arms))
         self.renderer = FrameRenderer(p, self.tissue, self.plan, models, self.camera,
-                                      self.T_left_right or Pose.identity())
+                                      self.T_left_right or Pose.identity(), shaft_grey=shaft_grey)
 
     def render_slot(self, slot: int):
         from tipseg.synth.frame import draw_effects

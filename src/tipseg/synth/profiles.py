@@ -98,6 +98,9 @@ class SceneProfile(StrictModel):
     #: view to its shaft (0 or 30 degrees on robotic scopes): the ports sit around the shaft's axis
     fov_deg: float | None = Field(default=None, ge=40.0, le=110.0)
     scope_angle_deg: float = Field(default=0.0, ge=0.0, le=45.0)
+    #: the albedo of each instrument's shaft finish, drawn per arm (display space, 0-1): black painted or
+    #: fibre-wound shafts near 0.04, the grey textured shafts of newer systems near 0.3
+    shaft_grey: Range = Range(low=0.04, high=0.30)
 
     @field_validator("instrument_mix")
     @classmethod
@@ -106,6 +109,13 @@ class SceneProfile(StrictModel):
             raise ValueError("needs at least one instrument type")
         if any(w < 0 for w in v.values()) or sum(v.values()) <= 0:
             raise ValueError("weights must be >= 0 with a positive sum")
+        return v
+
+    @field_validator("shaft_grey")
+    @classmethod
+    def _grey(cls, v):
+        if v.low < 0.01 or v.high > 0.6:
+            raise ValueError(f"must lie within [0.01, 0.6], got [{v.low}, {v.high}]")
         return v
 
     @field_validator("working_distance_mm")

@@ -20,8 +20,8 @@ from tipseg.synth.tissue import TissueMaps
 #: Materials of the robot instruments (display-space albedo, specular lobes (weight, exponent)).
 METAL_ALBEDO = np.array([0.27, 0.27, 0.28], np.float32)
 SHAFT_ALBEDO = np.array([0.045, 0.045, 0.05], np.float32)
-METAL_LOBES = ((0.30, 10.0), (1.0, 90.0), (2.4, 700.0))  # worn steel: duller than polished chrome
-SHAFT_LOBES = ((0.10, 8.0), (0.35, 60.0), (1.2, 600.0))
+METAL_LOBES = ((0.30, 10.0), (1.5, 60.0), (2.4, 500.0))  # worn steel: duller than polished chrome
+SHAFT_LOBES = ((0.10, 8.0), (0.5, 40.0), (1.2, 400.0))  # satin
 
 
 def _lobes(ndv: np.ndarray, lobes) -> np.ndarray:
@@ -66,12 +66,35 @@ def _metal_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray)
     return out
 
 
+def _shaft_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray) -> np.ndarray:
+    """Albedo factor of the shafts, in the part's own frame: the fibre-wound or bead-blasted finish of a real
+    shaft, fine streaks along it mottled every few millimetres (the reference's shafts are textured grey or
+    dark, not a uniform paint)."""
+    out = np.ones(len(points), np.float32)
+    for k in np.unique(sid):
+        s = surfaces[k]
+        if s.part_pose is None:
+            continue
+        sel = sid == k
+        local = s.part_pose.inverse().transform_points(points[sel]).astype(np.float32)
+        theta, z = np.arctan2(local[:, 1], local[:, 0]), local[:, 2]
+        phase = 2.3 * (s.arm + 1)
+        streaks = np.sin(97 * theta + 3.1 * np.sin(2 * np.pi * z / 0.0131 + phase)) * \
+            np.sin(2 * np.pi * z / 0.0023 + 41 * theta + phase)
+        mottle = np.sin(2 * np.pi * z / 0.0071 + 5 * theta + phase) + np.sin(13 * theta - 2 * np.pi * z / 0.0043)
+        out[sel] = 0.82 + 0.16 * streaks + 0.07 * mottle
+    return out
+
+
 def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: ProcedureProfile,
-          env_rgb: np.ndarray | None = None, exposure_distance: float | None = None) -> np.ndarray:
+          env_rgb: np.ndarray | None = None, exposure_distance: float | None = None,
+          shaft_grey: np.ndarray | None = None) -> np.ndarray:
     """The linear display image (H, W, 3) float32 in [0, ~3] before vignetting and sensor.
 
     ``env_rgb``: the colour reflected by metal (the surrounding tissue; default the profile's base).
     ``exposure_distance``: distance the auto exposure normalises to (default: the median hit).
+    ``shaft_grey``: per arm, the albedo of its shaft's finish (default :data:`SHAFT_ALBEDO` for every arm;
+    unlabelled non-robotic shafts keep it).
     """
     light, tis_p = profile.lighting, profile.tissue
     H, W = hits.height, hits.width
@@ -102,7 +125,15 @@ def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: Proced
         if not len(m):
             continue
         ndv = np.clip(np.einsum("ij,ij->i", normals[m], hits.view[m]), 0.0, 1.0)
-        a = albedo[None, :] * (_metal_texture(hits.points[m], surfaces, sid[m])[:, None] if kind == METAL else 1.0)
+        if kind == METAL:
+            a = albedo[None, :] * _metal_texture(hits.points[m], surfaces, sid[m])[:, None]
+        else:
+            a = np.broadcast_to(albedo, (len(m), 3))
+            if shaft_grey is not None:
+                arm = np.array([s.arm for s in surfaces], np.int64)[sid[m]]
+                grey = np.where(arm >= 0, np.asarray(shaft_grey, np.float32)[np.maximum(arm, 0)], albedo[0])
+                a = (albedo / albedo[0])[None, :] * grey[:, None]
+            a = a * _shaft_texture(hits.points[m], surfaces, sid[m])[:, None]
         diffuse = a * (light.ambient + E[m] * ndv)[:, None]
         # metal mirrors the pink surroundings at grazing angles, the light itself near the normal
         reflect = env[None, :] * (env_w * E[m] * (1 - ndv) ** 2)[:, None]

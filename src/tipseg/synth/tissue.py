@@ -164,6 +164,18 @@ def _capillaries(rng: np.random.Generator, size: int, px: float) -> np.ndarray:
     return net * patchy
 
 
+def _striation(rng: np.random.Generator, size: int, px: float) -> np.ndarray:
+    """Fine fibres of connective tissue: noise stretched about 12:1 along a direction that turns slowly
+    over the field, in [-1, 1] (zero mean); patchy, as membranes show them in places."""
+    across = value_noise(rng, (size, max(2, size // 12)), 0.35 * px)  # ~0.35 mm across, ~4 mm along
+    streaks = cv2.resize(across, (size, size), interpolation=cv2.INTER_LINEAR)
+    angle = float(rng.uniform(0.0, 180.0))
+    rot = cv2.getRotationMatrix2D((size / 2, size / 2), angle, 1.0)
+    streaks = cv2.warpAffine(streaks, rot, (size, size), borderMode=cv2.BORDER_REFLECT)
+    patchy = np.clip(0.5 + 0.7 * value_noise(rng, (size, size), 10 * px), 0.0, 1.0)
+    return np.clip(streaks / 2.0, -1.0, 1.0) * patchy
+
+
 def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ: np.ndarray, half: float,
           map_half: float, texel: float) -> TissueMaps:
     size = round(2 * map_half / texel)
@@ -185,7 +197,7 @@ def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ
         1.0 + 0.5 * p.colour_variation * slow[..., None]) * organ_tex[..., None]
 
     # fat: lobulated yellow patches, slightly raised and glistening
-    fat = quantile_mask(fractal_noise(rng, (size, size), cell=12 * px, octaves=3), p.fat_fraction, softness=0.3)
+    fat = quantile_mask(fractal_noise(rng, (size, size), cell=12 * px, octaves=3), p.fat_fraction, softness=0.6)
     lobules = np.clip(0.5 + 0.5 * np.abs(value_noise(rng, (size, size), 2.0 * px)), 0.0, 1.0)
     fat_rgb = np.asarray(p.fat_rgb, np.float32) * (0.85 + 0.15 * lobules)[..., None]
     albedo = albedo * (1 - fat[..., None]) + fat_rgb * fat[..., None]
@@ -208,11 +220,16 @@ def _maps(p: TissueProfile, rng: np.random.Generator, heights: np.ndarray, organ
                           p.blood_fraction, softness=0.6)
     albedo = albedo * (1 - blood[..., None]) + np.asarray(p.blood_rgb, np.float32) * blood[..., None]
 
-    # wet micro-relief: bumps (~0.1 mm) break speculars into many small spots
-    bump = 0.00008 * fractal_noise(rng, (size, size), cell=1.5 * px, octaves=3)
+    # wet micro-relief: bumps (~0.1 mm) break speculars into many small spots, on the wet zones; elsewhere the
+    # surface is a smooth membrane with fine fibrous striation (the reference: "mostly smooth membranes with
+    # fine fibrous striation, not bumpy everywhere; glints sit on the wet zones only")
+    micro = fractal_noise(rng, (size, size), cell=1.5 * px, octaves=3)
+    wet = np.clip(quantile_mask(value_noise(rng, (size, size), 6 * px), p.wetness, softness=0.5) + 0.5 * blood, 0, 1.5)
+    fibres = _striation(rng, size, px) * (1.0 - fat) * (1.0 - vessels)
+    albedo = albedo * (1.0 + 0.07 * fibres)[..., None]
+    bump = 0.00008 * micro * (0.25 + 0.75 * np.clip(wet, 0.0, 1.0)) + 0.00002 * fibres
     bump += 0.00015 * fat * lobules  # fat lobules bulge and glisten
     gy, gx = np.gradient(bump, texel)
-    wet = np.clip(quantile_mask(value_noise(rng, (size, size), 6 * px), p.wetness, softness=0.5) + 0.5 * blood, 0, 1.5)
     return TissueMaps(half=map_half, texel=texel, albedo=np.clip(albedo, 0, 1).astype(np.float32),
                       wet=wet.astype(np.float32), bump_grad=np.stack([gx, gy], -1).astype(np.float32),
                       cavity=cavity)

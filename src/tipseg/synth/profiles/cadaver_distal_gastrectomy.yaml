@@ -21,7 +21,7 @@ tissue:
   fold_height_mm: 4.0
   organ_count: 3
   organ_height_mm: 20
-  roughness_mm: 0.5
+  roughness_mm: 0.25  # version 4: halved (smooth membranes, not bumps everywhere)
 lighting:
   exposure: 0.85
   white_balance: [1.0, 1.0, 0.95]

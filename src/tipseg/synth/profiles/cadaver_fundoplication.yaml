@@ -21,7 +21,7 @@ tissue:
   fold_height_mm: 4.0
   organ_count: 2
   organ_height_mm: 30
-  roughness_mm: 0.4
+  roughness_mm: 0.2  # version 4: halved (smooth membranes, not bumps everywhere)
 lighting:
   exposure: 1.1
   white_balance: [0.92, 1.0, 1.08]

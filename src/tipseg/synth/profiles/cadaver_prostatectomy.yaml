@@ -21,7 +21,7 @@ tissue:
   fold_height_mm: 6.0
   organ_count: 4
   organ_height_mm: 28
-  roughness_mm: 0.7
+  roughness_mm: 0.35  # version 4: halved (smooth membranes, not bumps everywhere)
 lighting:
   exposure: 0.85
   white_balance: [1.05, 1.0, 0.92]

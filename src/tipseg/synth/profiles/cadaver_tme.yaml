@@ -21,7 +21,7 @@ tissue:
   fold_height_mm: 5.0
   organ_count: 3
   organ_height_mm: 25
-  roughness_mm: 0.8
+  roughness_mm: 0.4  # version 4: halved (smooth membranes, not bumps everywhere)
 lighting:
   exposure: 1.0
   white_balance: [1.0, 1.0, 0.95]

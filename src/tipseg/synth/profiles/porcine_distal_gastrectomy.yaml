@@ -21,7 +21,7 @@ tissue:
   fold_height_mm: 5.0
   organ_count: 3
   organ_height_mm: 22
-  roughness_mm: 0.6
+  roughness_mm: 0.3  # version 4: halved (smooth membranes, not bumps everywhere)
 lighting:
   exposure: 0.9
   white_balance: [1.0, 1.0, 1.0]
