@@ -162,7 +162,7 @@ def test_the_byte_defining_libraries_are_the_pinned_versions():
 #: OpenBLAS picked (threadpoolctl's ``architecture``), with constraints.txt's versions. Update an entry
 #: deliberately, and say in the commit that committed benchmark runs on regenerated data start over.
 TINY_BYTES_BY_BLAS = {
-    "SkylakeX": "f3f598521102b574",  # Intel Xeon with AVX-512, generator version 3 (522fe7fd04ce0589 at 2, fce3b96afd7f5ebd at 1)
+    "SkylakeX": "59f38d68c2b0ea25",  # Intel Xeon with AVX-512, generator version 4 (f3f598521102b574 at 3, 522fe7fd04ce0589 at 2, fce3b96afd7f5ebd at 1)
 }
 
 

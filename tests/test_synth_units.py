@@ -256,3 +256,56 @@ def test_a_close_focus_dive_stops_short_of_the_instruments(tissue):
         for k in range(len(plan.arms)):
             depth = cam.inverse().transform_points(plan._wrist_and_jaws(k, t))[:, 2]
             assert depth.min() >= LENS_CLEARANCE_M - 1e-6, (t, k, depth)
+
+
+def _shaft_hits(n_per_arm: int = 300):
+    """Hits of two shafts (arms 0 and 1) seen at 60 degrees: a 2 x n image, one row per arm."""
+    from tipseg.synth.scene import SHAFT, Hits
+
+    theta = np.linspace(-0.5, 0.5, n_per_arm)
+    z = np.linspace(-0.05, -0.01, n_per_arm)
+    pts = np.concatenate([np.stack([0.004 * np.cos(theta), 0.004 * np.sin(theta), z], 1)] * 2).astype(np.float32)
+    normals = np.tile([1.0, 0.0, 0.0], (len(pts), 1)).astype(np.float32)
+    view = np.tile([0.5, 0.866, 0.0], (len(pts), 1)).astype(np.float32)  # 60 degrees off: diffuse, not the glint
+    surfaces = [Surface(np.zeros((3, 3), np.float32), np.zeros((1, 3), np.uint32), np.zeros((3, 3), np.float32), SHAFT,
+                        label=1, arm=a, part_pose=Pose.identity()) for a in (0, 1)]
+    sid = np.repeat([0, 1], n_per_arm).reshape(2, n_per_arm).astype(np.int32)
+    hits = Hits(2, n_per_arm, np.ones((2, n_per_arm), bool), sid, np.full((2, n_per_arm), 0.05, np.float32), pts, normals,
+                view, np.full(len(pts), 0.05, np.float32), np.ones((2, n_per_arm), np.uint8),
+                sid.astype(np.int16))
+    return hits, surfaces
+
+
+def test_each_arms_shaft_has_its_own_textured_finish(tissue):
+    """Version 4: ``shaft_grey`` sets each arm's shaft albedo (a grey textured shaft beside a black one, as in
+    the reference frame), the finish is textured, and without it every shaft keeps the black default."""
+    from tipseg.synth.shading import shade
+
+    hits, surfaces = _shaft_hits()
+    img = shade(hits, surfaces, tissue.maps, PORCINE, shaft_grey=np.array([0.05, 0.30]))
+    black, grey = img[0].mean(), img[1].mean()
+    assert grey > 2.0 * black  # the greyer finish is brighter under the same light
+    assert img[1, :, 1].std() / img[1, :, 1].mean() > 0.03  # textured, not a uniform paint
+    default = shade(hits, surfaces, tissue.maps, PORCINE)
+    np.testing.assert_allclose(default[0].mean(), default[1].mean(), rtol=0.05)  # both black by default
+
+
+def test_shaft_grey_is_validated():
+    from pydantic import ValidationError
+
+    from tipseg.synth.profiles import ProcedureProfile
+
+    raw = PORCINE.model_dump(mode="json")
+    raw["scene"]["shaft_grey"] = {"low": 0.0, "high": 0.9}
+    with pytest.raises(ValidationError, match="shaft_grey"):
+        ProcedureProfile.model_validate(raw)
+
+
+def test_tissue_micro_relief_sits_on_the_wet_zones(tissue):
+    """Version 4: the bumps that break speculars into spots are about four times stronger on wet tissue than on
+    dry membrane (the reference: glints on the wet zones only, smooth membranes elsewhere)."""
+    maps = tissue.maps
+    slope = np.linalg.norm(maps.bump_grad, axis=-1)
+    wet, dry = maps.wet > 0.9, maps.wet < 0.1
+    assert wet.mean() > 0.05 and dry.mean() > 0.05
+    assert np.median(slope[wet]) > 2.0 * np.median(slope[dry])
