@@ -766,9 +766,12 @@ def bench_sim_to_real_cmd(
 def _train_config(preset_name: str, method: str, variant: str | None, epochs: int | None, batch_size: int | None,
                   seed: int, config: str | None = None, **extra):
     """The TrainConfig of a preset (or of a YAML file) with the command line's overrides."""
-    from tipseg.config import TrainConfig, load_yaml_config, override_train_config, train_config
+    from tipseg.config import TrainConfig, load_yaml_config, override_train_config, split_variant, train_config
 
-    over = {"method": method, "variant": variant, "epochs": epochs, "batch_size": batch_size, "seed": seed} | extra
+    fields: dict = {}
+    if variant is not None:
+        variant, fields = split_variant(variant)
+    over = {"method": method, "variant": variant, "epochs": epochs, "batch_size": batch_size, "seed": seed} | fields | extra
     if config:
         return override_train_config(load_yaml_config(TrainConfig, config).model_dump(), config, **over)
     return train_config(preset_name, **over)
@@ -776,7 +779,9 @@ def _train_config(preset_name: str, method: str, variant: str | None, epochs: in
 
 _METHOD_HELP = ("vkgl (ours) or a baseline of the method registry (tipseg.models.METHODS; docs/extending.md); "
                 "an unknown name is answered with the list.")
-_VARIANT_HELP = "VKGL ablation (Table III): vis, vis+gcn, vis+kin, vis+kin+gcn, full."
+_VARIANT_HELP = ("VKGL ablation (Table III): vis, vis+gcn, vis+kin, vis+kin+gcn, full; then modifiers beyond the paper "
+                 "(+skips: R at every decoder scale, gated per part; +kinaug: R re-rendered from perturbed kinematics "
+                 "in training; +batchneg), e.g. full+skips+kinaug.")
 
 
 @app.command("train")

@@ -113,6 +113,13 @@ class ModelConfig(StrictModel):
     ``nc_negatives`` ``nodes`` takes the negatives of an anchor from the other nodes of the same sample
     (the paper), ``batch`` also from every node of the other samples in the batch. ``ds_kinematics``
     also puts deep supervision on the kinematics graph's partitions (the paper supervises G only).
+
+    Beyond the paper (issue 20; docs/model.md, "Variants beyond the paper"): ``kin_skips`` gives the decoder
+    R at every scale, each part's channel gated by a per-frame trust in that part's render (VKGL variants
+    with the kinematics branch). ``kin_augment``: during training, R is re-rendered from the logged
+    kinematics perturbed along the instrument chain and the camera, at a random scale in ``[0, kin_augment]``
+    of the synthetic error model (0 = off; the cached R). Written as run-label modifiers
+    (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
     """
 
     variant: ModelVariant = "full"
@@ -131,6 +138,8 @@ class ModelConfig(StrictModel):
     similarity: Literal["dot", "cosine"] = "dot"
     nc_negatives: Literal["nodes", "batch"] = "nodes"
     ds_kinematics: bool = False
+    kin_skips: bool = False
+    kin_augment: float = Field(0.0, ge=0.0, le=10.0)
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -162,6 +171,39 @@ class ModelConfig(StrictModel):
     @property
     def uses_contrastive(self) -> bool:
         return self.variant == "full"
+
+
+#: Modifiers of a VKGL variant, written after it in a run label (``vkgl[full+skips+kinaug]``):
+#: name -> (ModelConfig field, value). A modifier names a change beyond the paper; the label lists the
+#: modifiers whose field differs from its default, in this order.
+VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
+    "skips": ("kin_skips", True),
+    "kinaug": ("kin_augment", 3.0),
+    "batchneg": ("nc_negatives", "batch"),
+}
+
+
+def split_variant(text: str) -> tuple[str, dict[str, object]]:
+    """``"full+skips+kinaug"`` -> ``("full", {"kin_skips": True, "kin_augment": 3.0})``: the Table III variant
+    and the ModelConfig fields its trailing modifiers set (:data:`VARIANT_MODIFIERS`)."""
+    tokens = text.split("+")
+    fields: dict[str, object] = {}
+    while len(tokens) > 1 and tokens[-1] in VARIANT_MODIFIERS:
+        name, value = VARIANT_MODIFIERS[tokens.pop()]
+        fields[name] = value
+    return "+".join(tokens), fields
+
+
+def variant_modifiers(model: ModelConfig) -> list[str]:
+    """The modifiers of ``model`` that a run label lists (those whose field is not at its default)."""
+    out = []
+    for mod, (name, _) in VARIANT_MODIFIERS.items():
+        if getattr(model, name) == ModelConfig.model_fields[name].default:
+            continue
+        if name == "nc_negatives" and not model.uses_contrastive:
+            continue  # the negatives only matter with the contrastive loss
+        out.append(mod)
+    return out
 
 
 # Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset (144 training
@@ -435,7 +477,7 @@ class TrainConfig(StrictModel):
         """Display name of the run: ``vkgl`` for the full model, ``vkgl[<variant>]`` for an ablation."""
         if self.method != "vkgl":
             return self.method
-        extra = "+batchneg" if self.model.nc_negatives == "batch" and self.model.uses_contrastive else ""
+        extra = "".join(f"+{m}" for m in variant_modifiers(self.model))
         if self.model.variant == "full" and not extra:
             return "vkgl"
         return f"vkgl[{self.model.variant}{extra}]"

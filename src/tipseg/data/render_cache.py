@@ -73,13 +73,19 @@ class RenderCache:
         rec = self.dataset.procedures[procedure].record(index)
         return self.folder(procedure) / f"{rec.frame_id}.png"
 
-    def _render(self, procedure: str, index: int) -> np.ndarray:
+    def _render(self, procedure: str, index: int, transform=None) -> np.ndarray:
         if self._renderer is None:
             self._renderer = KinematicsRenderer(self.config)
             self._instruments = {t: load_instrument(s, self.dataset.root) for t, s in self.dataset.instruments.items()}
         proc = self.dataset.procedures[procedure]  # the kinematics alone: no image is decoded to render R
         frame = proc.load_frame(index, self.tolerance_s, load_left=False, load_right=False, load_labels=False)
-        return self._renderer.render_frame(proc.camera_left, frame.kinematics, self._instruments).labels
+        kinematics = frame.kinematics if transform is None else transform(frame.kinematics)
+        return self._renderer.render_frame(proc.camera_left, kinematics, self._instruments).labels
+
+    def render_changed(self, procedure: str, index: int, transform) -> np.ndarray:
+        """R of the frame's kinematics passed through ``transform(FrameKinematics) -> FrameKinematics``, rendered
+        afresh and not cached (training's kinematics-error augmentation)."""
+        return self._render(procedure, index, transform)
 
     def labels(self, procedure: str, index: int) -> np.ndarray:
         path = self.path(procedure, index)

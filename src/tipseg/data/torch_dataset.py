@@ -38,8 +38,11 @@ def normalise(image_u8: torch.Tensor) -> torch.Tensor:
 class FrameSet(TorchDataset):
     def __init__(self, dataset: Dataset, frames: list[FrameRef], input_hw: tuple[int, int],
                  renders: RenderCache | None, augment: JointAugment | None = None, labels: bool = True,
-                 tolerance_s: float | None = None):
+                 tolerance_s: float | None = None, rerender=None):
+        """``rerender(procedure, index, rng) -> R or None``: with a seeded item (training), R drawn afresh at
+        the frame's own size (kinematics-error augmentation), None keeping the cached R."""
         self.dataset = dataset
+        self.rerender = rerender
         self.frames = list(frames)
         self.input_hw = tuple(input_hw)
         self.renders = renders
@@ -96,6 +99,10 @@ class FrameSet(TorchDataset):
         seed alone then draws the item's augmentation (the global RNG is left as it was)."""
         i, seed = key if isinstance(key, tuple) else (key, None)
         image, target, render = self._load(i)
+        if self.rerender is not None and seed is not None:
+            fresh = self.rerender(*self.frames[i], np.random.default_rng([seed, 1]))
+            if fresh is not None:
+                render = torch.from_numpy(self.letterbox(i).labels(fresh).astype(np.int64))
         if self.augment is not None and seed is not None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)

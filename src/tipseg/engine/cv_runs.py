@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tipseg.atomic import write_json_atomic
-from tipseg.config import TrainConfig, load_config
+from tipseg.config import VARIANT_MODIFIERS, TrainConfig, load_config, split_variant
 from tipseg.data.format import Dataset
 from tipseg.data.render_cache import RenderCache
 from tipseg.engine import evaluate  # as a module: tests replace its functions (measure_fps) for one call
@@ -34,11 +34,12 @@ from tipseg.provenance import provenance
 
 _SPEC = re.compile(r"^(?P<method>[a-z0-9]+)(\[(?P<variant>[a-z+]+)\])?$")
 _COMPARED = ("method", "seed")  # fields that may differ between the runs of one table
-_MODEL_COMPARED = ("variant", "nc_negatives")
+_MODEL_COMPARED = ("variant", *(name for name, _ in VARIANT_MODIFIERS.values()))
 
 
 def parse_method(spec: str, base: TrainConfig) -> TrainConfig:
-    """``unet`` | ``vkgl`` | ``vkgl[vis+gcn]`` | ``vkgl[full+batchneg]`` -> the run's config."""
+    """``unet`` | ``vkgl`` | ``vkgl[vis+gcn]`` | ``vkgl[full+skips+kinaug]`` -> the run's config (modifiers:
+    :data:`tipseg.config.VARIANT_MODIFIERS`)."""
     m = _SPEC.match(spec.strip())
     if not m or m["method"] not in METHODS:
         variants = ", ".join(lab for lab in (*ABLATION_LADDER, *EXTRA_LABELS) if lab != OURS)
@@ -48,8 +49,8 @@ def parse_method(spec: str, base: TrainConfig) -> TrainConfig:
     if variant is not None:
         if m["method"] != OURS:
             raise TipsegError(f"{spec!r}: only {OURS} has variants")
-        if variant.endswith("+batchneg"):
-            variant, model["nc_negatives"] = variant[: -len("+batchneg")], "batch"
+        variant, fields = split_variant(variant)
+        model |= fields
         model["variant"] = variant
     else:
         model["variant"] = "full"

@@ -20,9 +20,11 @@ from tipseg.engine.statistics import Row
 from tipseg.models.registry import KNOWN_LABELS
 
 DPI = 150
-#: fixed colours (matplotlib tab10) so a label keeps its colour in every figure
+#: fixed colours (matplotlib tab10, then tab20's lighter ones) so a label keeps its colour in every figure
 _PALETTE = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd",
-            "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
+            "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf",
+            "#ff9896", "#aec7e8", "#ffbb78", "#98df8a", "#c5b0d5",
+            "#c49c94", "#f7b6d2", "#c7c7c7", "#dbdb8d", "#9edae5")
 _KNOWN = KNOWN_LABELS  # the registry's labels, in its order: each keeps its colour
 
 _STYLE = {"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 12, "xtick.labelsize": 10,
@@ -32,11 +34,11 @@ _STYLE = {"font.size": 11, "axes.titlesize": 12, "axes.labelsize": 12, "xtick.la
 def label_colours(labels: Iterable[str]) -> dict[str, str]:
     """A colour per label, fixed for the known labels so a label looks the same in every figure."""
     labels = list(dict.fromkeys(labels))
-    free = [c for c in _PALETTE if c not in {_PALETTE[_KNOWN.index(lab)] for lab in labels if lab in _KNOWN}]
+    free = [c for c in _PALETTE if c not in {_PALETTE[_KNOWN.index(lab) % len(_PALETTE)] for lab in labels if lab in _KNOWN}]
     out, k = {}, 0
     for lab in labels:
         if lab in _KNOWN:
-            out[lab] = _PALETTE[_KNOWN.index(lab)]
+            out[lab] = _PALETTE[_KNOWN.index(lab) % len(_PALETTE)]
         else:
             out[lab] = (free or list(_PALETTE))[k % len(free or _PALETTE)]
             k += 1

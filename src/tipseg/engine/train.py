@@ -102,7 +102,12 @@ def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress
         renders.fill(train_refs + val_refs, progress)
     hw = cfg.model.input_hw
     bs = cfg.model.batch_size
-    train_set = FrameSet(dataset, train_refs, hw, renders, JointAugment(cfg.augment))
+    rerender = None
+    if renders is not None and cfg.model.kin_augment > 0:
+        from tipseg.engine.kinematics_augment import KinematicsErrorAugment
+
+        rerender = KinematicsErrorAugment(renders, cfg.model.kin_augment)
+    train_set = FrameSet(dataset, train_refs, hw, renders, JointAugment(cfg.augment), rerender=rerender)
     kw = {"num_workers": cfg.num_workers}
     sampler = EpochSampler(len(train_set), cfg.seed, start_epoch)
     train_loader = DataLoader(train_set, batch_size=bs, sampler=sampler, drop_last=len(train_set) > bs, **kw)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import get_args
 
-from tipseg.config import MODEL_PRESETS, ModelConfig, ModelVariant, preset
+from tipseg.config import MODEL_PRESETS, ModelConfig, ModelVariant, preset, split_variant
 from tipseg.errors import TipsegError
 from tipseg.models.base import SegmentationModel
 from tipseg.models.colleoni import Colleoni
@@ -31,8 +31,10 @@ OURS = VKGL.name
 ABLATION_LADDER: tuple[str, ...] = tuple(f"{OURS}[{v}]" if v != "full" else OURS for v in get_args(ModelVariant))
 """The ablation ladder of our method, from the image-only model to the full one (run labels)."""
 
-EXTRA_LABELS: tuple[str, ...] = (f"{OURS}[full+batchneg]",)
-"""Other run labels of our method that the CLI takes (the batch-negative contrastive loss)."""
+EXTRA_LABELS: tuple[str, ...] = (f"{OURS}[full+batchneg]", f"{OURS}[full+skips]", f"{OURS}[full+kinaug]",
+                                 f"{OURS}[full+skips+kinaug]", f"{OURS}[vis+kin+gcn+skips+kinaug]")
+"""Other run labels of our method that the CLI takes: variants with modifiers beyond the paper
+(:data:`tipseg.config.VARIANT_MODIFIERS`; any combination parses, these have fixed colours in figures)."""
 
 KNOWN_LABELS: tuple[str, ...] = (*METHODS, *(lab for lab in ABLATION_LADDER if lab != OURS), *EXTRA_LABELS)
 """Every run label the CLI takes, methods first (figures give each a fixed colour in this order)."""
@@ -67,7 +69,8 @@ def label_uses_kinematics(label: str) -> bool:
     method, _, variant = label.partition("[")
     cfg = MODEL_PRESETS["tiny"]
     if variant:
-        cfg = cfg.model_copy(update={"variant": variant.rstrip("]").split("+batchneg")[0]})
+        base, fields = split_variant(variant.rstrip("]"))
+        cfg = ModelConfig.model_validate(cfg.model_dump() | fields | {"variant": base})
     return uses_kinematics(method, cfg)
 
 

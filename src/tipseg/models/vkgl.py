@@ -10,7 +10,11 @@ frame I, the kinematics branch on R, the one-hot part mask rendered from the rob
 
 Fusion: concatenation followed by a learned 1x1 conv-BN-ReLU (the paper does not specify it); the
 decoder takes its skips from the image encoder only, because the rendered mask's fine detail is its
-outline, which the kinematics errors shift by tens of pixels. Ablations remove modules (not just
+outline, which the kinematics errors shift by tens of pixels. With ``kin_skips`` (beyond the paper) the
+decoder also gets R at every scale, each part gated by a per-frame trust (:mod:`tipseg.models.render_gate`)::
+
+    t         = Trust(onehot(R), ds_img, H, H')         (B, 3), without graphs t = 1
+    logits    = Head(Decoder(Z, skips, guide = R~(t))) Ablations remove modules (not just
 losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin`` fuses the raw
 encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
 """
@@ -27,6 +31,7 @@ from tipseg.models.base import NUM_CLASSES, SegmentationModel, VKGLOutput, rende
 from tipseg.models.decoder import CascadedDecoder
 from tipseg.models.encoder import HybridEncoder
 from tipseg.models.part_graph import PartGraph
+from tipseg.models.render_gate import RenderTrust, gate_render
 
 
 def _encoder(cfg: ModelConfig, in_channels: int) -> HybridEncoder:
@@ -57,7 +62,10 @@ class VKGL(SegmentationModel):
         self.kin_encoder = _encoder(cfg, NUM_CLASSES) if cfg.uses_kinematics else None
         self.kin_graph = PartGraph(c, cfg.gcn_layers) if cfg.uses_kinematics and cfg.uses_graph else None
         self.fusion = Conv2dReLU(2 * c, c, kernel_size=1) if cfg.uses_kinematics else None
-        self.decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels)
+        skips = cfg.kin_skips and cfg.uses_kinematics
+        self.trust = RenderTrust(c // 3) if skips and cfg.uses_graph else None
+        self.decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels,
+                                       guide_channels=NUM_CLASSES if skips else 0)
         self.head = SegmentationHead(self.decoder.out_channels, NUM_CLASSES, kernel_size=3)
 
     @classmethod
@@ -70,15 +78,19 @@ class VKGL(SegmentationModel):
 
     def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         f, skips = self.image_encoder(image)
-        ds_img = ds_kin = nodes_img = nodes_kin = None
+        ds_img = ds_kin = nodes_img = nodes_kin = guide = None
         if self.image_graph is not None:
             f, nodes_img, ds_img = self.image_graph(f)
         if self.kin_encoder is not None:
-            f_kin, _ = self.kin_encoder(render_one_hot(render, image.dtype))
+            one_hot = render_one_hot(render, image.dtype)
+            f_kin, _ = self.kin_encoder(one_hot)
             if self.kin_graph is not None:
                 f_kin, nodes_kin, ds_kin = self.kin_graph(f_kin)
             f = self.fusion(torch.cat([f, f_kin], dim=1))
-        logits = self.head(self.decoder(f, skips, image.shape[-2:]))
+            if self.decoder.guide_channels:
+                trust = self.trust(one_hot, ds_img, nodes_img, nodes_kin) if self.trust is not None else None
+                guide = gate_render(one_hot, trust)
+        logits = self.head(self.decoder(f, skips, image.shape[-2:], guide))
         return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin)
 
 

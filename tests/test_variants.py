@@ -1,0 +1,116 @@
+"""The VKGL variants beyond the paper (issue 20): run-label modifiers, R at every decoder scale gated per
+part (``+skips``), and R re-rendered from perturbed kinematics in training (``+kinaug``); each also trains one
+`tiny` cv fold through the entry point."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tipseg.config import MODEL_PRESETS, TrainConfig, split_variant, train_config
+from tipseg.errors import TipsegError
+
+FAST = ("--preset", "tiny", "--epochs", "1", "--max-batches", "1")
+
+
+@pytest.fixture(autouse=True)
+def _dirty_tree_allowed(monkeypatch):
+    monkeypatch.setenv("TIPSEG_ALLOW_DIRTY", "1")
+
+
+def test_modifiers_parse_into_config_fields_and_the_label_round_trips():
+    from tipseg.engine.cv_runs import parse_method
+
+    assert split_variant("vis+kin+gcn") == ("vis+kin+gcn", {})
+    assert split_variant("full+skips+kinaug") == ("full", {"kin_skips": True, "kin_augment": 3.0})
+    base = train_config("tiny")
+    for label in ("vkgl[full+skips]", "vkgl[full+skips+kinaug]", "vkgl[vis+kin+gcn+skips+kinaug]",
+                  "vkgl[full+batchneg]", "vkgl[vis+kin]"):
+        cfg = parse_method(label, base)
+        assert cfg.label == label
+        assert TrainConfig.model_validate(cfg.model_dump()).label == label  # survives a save and load
+    assert parse_method("vkgl[full+skips]", base).model.kin_skips is True
+    with pytest.raises(TipsegError):
+        parse_method("vkgl[full+shortcut]", base)
+
+
+def test_gated_render_reaches_every_decoder_scale_and_trust_scales_each_part():
+    from tipseg.models.registry import build_network
+    from tipseg.models.render_gate import RenderTrust, gate_render
+
+    blocks = torch.randint(0, 4, (2, 8, 8)).repeat_interleave(4, 1).repeat_interleave(4, 2)  # parts in 4x4 cells
+    blocks[:, 0:4, 0:4], blocks[:, 0:4, 4:8], blocks[:, 4:8, 0:4] = 1, 2, 3  # every part present
+    one_hot = torch.nn.functional.one_hot(blocks, 4).permute(0, 3, 1, 2).float()
+    gated = gate_render(one_hot, torch.tensor([[1.0, 0.5, 0.0], [0.0, 0.0, 0.0]]))
+    assert torch.equal(gated[:, 0], one_hot[:, 0])  # background kept
+    assert torch.allclose(gated[0, 2], 0.5 * one_hot[0, 2]) and not gated[0, 3].any() and not gated[1, 1:].any()
+    # agreement: 1 for a mask the image graph predicts exactly, ~0 for one it does not see at all
+    ds = torch.where(torch.nn.functional.adaptive_avg_pool2d(one_hot[:, 1:], (8, 8)) > 0.5, 20.0, -20.0)
+    agree = RenderTrust.agreement(one_hot, ds)
+    assert agree.min() > 0.6
+    assert RenderTrust.agreement(one_hot, torch.full_like(ds, -20.0)).max() < 0.01
+
+    cfg = MODEL_PRESETS["tiny"].model_copy(update={"kin_skips": True})
+    net = build_network("vkgl", cfg).eval()
+    assert net.trust is not None and net.decoder.guide_channels == 4
+    image, render = torch.randn(1, 3, 64, 64), torch.randint(0, 4, (1, 64, 64))
+    seen = []
+    hooks = [b.register_forward_pre_hook(lambda m, a, k: seen.append(k["skip_connection"].shape[1]), with_kwargs=True)
+             for b in net.decoder.blocks]
+    with torch.no_grad():
+        a = net(image, render).logits
+        b = net(image, torch.zeros_like(render)).logits
+    for h in hooks:
+        h.remove()
+    assert seen[:4] == [128 + 4, 64 + 4, 64 + 4, 4]  # the image skips (s3, s2, s1) and full resolution, each with R~
+    assert not torch.allclose(a, b)  # R reaches the logits
+    plain = build_network("vkgl", MODEL_PRESETS["tiny"])
+    assert plain.trust is None and plain.decoder.guide_channels == 0  # the paper's network is unchanged
+
+
+def test_kinematics_error_augmentation_moves_r_by_its_scale_and_is_seeded(tiny_dataset):
+    from tipseg.data import read_dataset
+    from tipseg.data.render_cache import RenderCache
+    from tipseg.engine.kinematics_augment import KinematicsErrorAugment, random_error
+    from tipseg.overlap import iou
+
+    ds = read_dataset(tiny_dataset)
+    proc = next(iter(ds.procedures))
+    cache = RenderCache(ds, root=tiny_dataset.parent / "cache-kinaug")
+    logged = cache.labels(proc, 0)
+    same = cache.render_changed(proc, 0, lambda k: random_error(k, 0.0, np.random.default_rng(0)).apply(k))
+    np.testing.assert_array_equal(same, logged)  # scale 0: the logged R exactly
+    moved = [cache.render_changed(proc, 0, lambda k, s=s: random_error(k, 3.0, np.random.default_rng(s)).apply(k))
+             for s in range(4)]
+    ious = [iou(m > 0, logged > 0) for m in moved]
+    assert max(ious) < 0.95, ious  # three times the error model visibly moves the instruments
+
+    aug = KinematicsErrorAugment(cache, 3.0, probability=1.0)
+    r1, r2 = aug(proc, 0, np.random.default_rng(5)), aug(proc, 0, np.random.default_rng(5))
+    np.testing.assert_array_equal(r1, r2)  # the item's seed decides the draw
+    assert KinematicsErrorAugment(cache, 3.0, probability=0.0)(proc, 0, np.random.default_rng(5)) is None
+
+
+@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug"])
+def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
+    import yaml
+
+    from tipseg.data.render_cache import RenderCache
+
+    rerendered = []
+    original = RenderCache.render_changed
+    monkeypatch.setattr(RenderCache, "render_changed", lambda self, *a: rerendered.append(a[:2]) or original(self, *a))
+
+    fold = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    out = tmp_path / "cv"
+    code, stdout, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", f"vkgl[{variant}]", *FAST)
+    assert code == 0, err
+    metrics = json.loads(next((out / "runs").glob("vkgl-*/*/metrics.json")).read_text())
+    model = metrics["provenance"]["config"]["model"]
+    assert model.get("kin_skips", False) == ("skips" in variant)
+    assert model.get("kin_augment", 0.0) == (3.0 if "kinaug" in variant else 0.0)
+    assert f"vkgl[{variant}]" in (out / "table3.md").read_text()
+    assert bool(rerendered) == ("kinaug" in variant)  # training re-rendered R from perturbed kinematics
