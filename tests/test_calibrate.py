@@ -4,19 +4,31 @@ differences; the calibration file round-trips and applies."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial.transform import Rotation
 
 from tipseg.config import CalibrationConfig, RenderConfig
-from tipseg.correction.calibration import calibrate_frames, camera_error, score_frames, summarise_scores
+from tipseg.correction.calibration import (
+    DriftPrior,
+    calibrate_frames,
+    camera_error,
+    score_frames,
+    summarise_scores,
+)
 from tipseg.correction.calibration_model import (
     ArmCalibration,
     Calibration,
+    CameraDrift,
     LoggedArm,
+    drift_jacobians,
     read_calibration,
     write_calibration,
 )
+from tipseg.correction.parameters import Correction
 from tipseg.data.kinematics import ArmKinematics, FrameKinematics
 from tipseg.geometry import Pose, default_endoscope_camera
 from tipseg.instruments.builtin import builtin_model
@@ -43,12 +55,14 @@ def shaft_angles(rcm: Pose, target) -> tuple[float, float]:
 
 
 def make_frames(n: int, offsets=None, hand_eye: Pose | None = None, rcm_error: dict | None = None, seed: int = 0,
-                width: int = 320, height: int = 240):
+                width: int = 320, height: int = 240, camera_drift=None):
     """``(camera, instruments, true kinematics, logged kinematics, labels, instances)`` of ``n`` frames: the
     instruments wander about their mean wrist positions (1.2 cm), roll and bend, the endoscope moves a few mm and
     turns about a degree; the labels are the exact render of the true kinematics; the logged kinematics carry
     ``hand_eye`` (``C_logged = C_true @ hand_eye``), the joint ``offsets`` and, per arm, an RCM displaced by
-    ``rcm_error`` (metres, world)."""
+    ``rcm_error`` (metres, world). Frame ``f`` is at time ``f`` seconds; ``camera_drift`` (a rate: rad/s, m/s) makes
+    the hand-eye drift linearly about the frames' mean time: the exact correction of frame f is
+    ``hand_eye^-1 Exp((f - t_ref) camera_drift)`` (``C_logged = C_true @ Exp(..)^-1 @ hand_eye``)."""
     rng = np.random.default_rng(seed)
     cam = default_endoscope_camera(width, height)
     models = {m: builtin_model(m) for _, m, _, _ in SETUP}
@@ -70,7 +84,9 @@ def make_frames(n: int, offsets=None, hand_eye: Pose | None = None, rcm_error: d
             rl = Pose(rcm.position + np.asarray(rcm_error.get(name, np.zeros(3))), rcm.rotation.as_quat())
             arms_l[name] = ArmKinematics(name, model, forward_kinematics(PSMJoints(*ql), rl), ql[6], float(f))
         truth.append(FrameKinematics(float(f), C, arms_t))
-        logged.append(FrameKinematics(float(f), C @ H, arms_l))
+        G = Pose.identity() if camera_drift is None else Correction.camera_from_vector(
+            (f - (n - 1) / 2) * np.asarray(camera_drift)).inverse()
+        logged.append(FrameKinematics(float(f), C @ G @ H, arms_l))
     ren = KinematicsRenderer(RenderConfig(decimation=1, scale=1))
     labels, instances = [], []
     for k in truth:
@@ -118,6 +134,42 @@ def test_a_known_hand_eye_and_joint_offsets_are_recovered(known_case):
     assert set(fit.observability["data_share"]) == set(fit.names) and np.all(np.asarray(fit.calibration.camera_sigma) > 0)
 
 
+#: a hand-eye drift of 0.8 degrees and 1.6 mm over 7 s (frames 0-7; twice the generator's drift magnitudes, so that
+#: it is well above the tolerances below): rad/s and m/s
+DRIFT_RATE = np.concatenate([np.deg2rad(0.8) / 7 * np.array([0.6, 0.0, -0.8]), 1.6e-3 / 7 * np.array([0.0, 0.6, 0.8])])
+
+
+def test_a_known_hand_eye_drift_is_recovered():
+    """Eight frames 1 s apart whose hand-eye drifts linearly (as well as the known hand-eye error and joint offsets):
+    the drift term recovers each frame's hand-eye and the drift itself; without it the constant hand-eye cannot
+    follow it. Tolerances: the drift over the window within 0.4 degrees and 0.6 mm of its 0.8 degrees and 1.6 mm
+    (more than half of it recovered; measured 0.24 degrees, 0.24 mm), each frame's hand-eye rotation within the
+    issue's target, 0.3 degrees (measured 0.26 at worst; 0.70 without the drift term)."""
+    cam, models, truth, logged, labels, _ = make_frames(8, OFFSETS, HAND_EYE, seed=2, camera_drift=DRIFT_RATE)
+    exact = [k.camera.inverse() @ t.camera for k, t in zip(logged, truth, strict=True)]
+    errs = {}
+    # a prior ten times the error model's (DRIFT), so that the test checks the term, its time and its derivatives
+    # rather than the prior's pull (with DRIFT's prior most of this drift, twice the model's, is left: 0.68 of 0.8
+    # degrees)
+    for tag, drift in (("drift", DriftPrior(4.0, 8.0)), ("constant", None)):
+        fit = calibrate_frames(cam, logged, labels, models, CalibrationConfig(rounds=2), drift=drift)
+        errs[tag] = np.array([camera_error(fit.calibration.camera_at(k.timestamp_s), e) for k, e in
+                              zip(logged, exact, strict=True)])
+        if drift is not None:
+            d = fit.calibration.drift
+            assert d is not None and (d.start, d.end, d.t_ref) == (0.0, 7.0, 3.5), d
+            got = np.asarray(d.rate) * 7
+            want = DRIFT_RATE * 7
+            rot_err = np.rad2deg(np.linalg.norm(got[:3] - want[:3]))
+            mm_err = 1000 * np.linalg.norm(got[3:] - want[3:])
+            assert rot_err < 0.4 and mm_err < 0.6, (rot_err, mm_err, got, want)
+    # each frame's rotation within the issue's target; the translation within 1.5 mm: this seed's hand-eye
+    # translation is left at 1.0 mm with no drift in the data either (the camera-arm trade, docs/correction.md)
+    assert errs["drift"][:, 0].max() < 1.5 and errs["drift"][:, 1].max() < 0.3, errs["drift"]
+    # the constant hand-eye is off at the window's ends by about half the drift (0.4 degrees, 0.8 mm)
+    assert errs["constant"][:, 1].max() > 0.3 and errs["constant"][:, 1].max() > 1.5 * errs["drift"][:, 1].max(), errs
+
+
 def test_a_wrong_rcm_is_flagged():
     """One arm's log comes from an RCM 1 cm off (a port guessed wrong, as an importer would take it): the RCM
     check names the pair of arms whose pivots disagree, by about that much (it flags above 5 mm: right pivots
@@ -156,16 +208,68 @@ def test_the_terms_jacobian_matches_central_differences():
 
 def test_the_calibration_file_round_trips_and_applies(known_case, tmp_path):
     (_cam, _models, _truth, logged, _labels, _), fit = known_case
+    assert fit.calibration.drift is None  # a constant hand-eye unless asked for
+    drift = CameraDrift((0.002, -0.001, 0.003, 1e-4, -2e-4, 5e-5), t_ref=2.5, start=0.0, end=5.0)
     written = Calibration("proc", fit.calibration.camera, fit.calibration.arms, fit.calibration.camera_sigma,
-                          {"note": "x"})
+                          {"note": "x"}, drift)
     back = read_calibration(write_calibration(tmp_path / "c.yaml", written))
     assert back.procedure == "proc" and back.meta == {"note": "x"} and back.digest == written.digest
+    bd, wd = back.drift, written.drift
+    assert np.allclose([*bd.rate, bd.t_ref, bd.start, bd.end], [*wd.rate, wd.t_ref, wd.start, wd.end], rtol=1e-8, atol=0)
+    assert bd.beyond == wd.beyond == "clamp"
     for k in logged[:2]:
-        a, b = fit.calibration.apply(k), back.apply(k)
+        a, b = written.apply(k), back.apply(k)
         assert a.camera.distance_to(b.camera)[0] < 1e-8
         for n in k.arms:
             for p in ("base", "wrist", "tip"):
                 assert a.arms[n].parts[p].distance_to(b.arms[n].parts[p])[0] < 1e-8
+    # without a drift the file is format 1, as before, and keeps its digest (render cache keys) whatever the drift
+    assert yaml.safe_load((tmp_path / "c.yaml").read_text())["tipseg_calibration"] == 2
+    const = replace(written, drift=None)
+    write_calibration(tmp_path / "c1.yaml", const)
+    d = yaml.safe_load((tmp_path / "c1.yaml").read_text())
+    assert d["tipseg_calibration"] == 1 and "camera_drift" not in d
+    assert read_calibration(tmp_path / "c1.yaml").drift is None and const.digest != written.digest
+
+
+def test_the_drift_is_held_at_the_window_ends():
+    """Beyond the window the drift holds its end value (``beyond="clamp"``) or extrapolates the line."""
+    drift = CameraDrift((0.01, -0.02, 0.005, 1e-4, 0.0, -2e-4), t_ref=5.0, start=2.0, end=8.0)
+    cal = Calibration("p", Pose([0.001, 0.0, 0.002], Rotation.from_rotvec([0.0, 0.01, 0.0]).as_quat()), drift=drift)
+    assert cal.camera_at(5.0).distance_to(cal.camera)[0] < 1e-12
+    assert cal.camera_at(20.0).distance_to(cal.camera_at(8.0))[0] < 1e-12
+    assert cal.camera_at(-3.0).distance_to(cal.camera_at(2.0))[0] < 1e-12
+    ext = replace(cal, drift=replace(drift, beyond="extrapolate"))
+    want = cal.camera @ Correction.camera_from_vector(15.0 * np.asarray(drift.rate))
+    assert ext.camera_at(20.0).distance_to(want)[0] < 1e-12 and ext.camera_at(8.0).distance_to(cal.camera_at(8.0))[0] < 1e-12
+
+
+def test_the_drift_jacobians_match_central_differences():
+    """The derivative of ``E(t) = E0 Exp(dt r)`` (right perturbation of its rotation, its translation) with
+    respect to ``E0``'s vector and the rate, which chains the per-frame fit's camera Jacobian into the drift."""
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        e0 = np.concatenate([rng.normal(size=3) * 0.05, rng.normal(size=3) * 0.004])  # a few degrees, mm
+        rate, dt = rng.normal(size=6) * [0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4], 7.0
+        D0, Dr = drift_jacobians(e0, rate, dt)
+
+        def E(e, r, dt=dt):
+            return Correction.camera_from_vector(e) @ Correction.camera_from_vector(dt * np.asarray(r))
+
+        base = E(e0, rate)
+        h = 1e-6
+        for D, which in ((D0, 0), (Dr, 1)):
+            num = np.zeros((6, 6))
+            for j in range(6):
+                cols = []
+                for s in (1, -1):
+                    x = [e0.copy(), rate.copy()]
+                    x[which][j] += s * h
+                    p = E(*x)
+                    cols.append(np.concatenate([(base.rotation.inv() * p.rotation).as_rotvec(),
+                                                np.asarray(p.position) - np.asarray(base.position)]))
+                num[:, j] = (cols[0] - cols[1]) / (2 * h)
+            assert np.abs(D - num).max() < 1e-7, (which, np.abs(D - num).max())
 
 
 def test_the_zero_calibration_changes_nothing():

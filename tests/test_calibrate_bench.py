@@ -9,7 +9,7 @@ import json
 def test_bench_calibrate_on_tiny(tiny_dataset, tmp_path, tipseg_main):
     out = tmp_path / "b.json"
     code, stdout, err = tipseg_main("bench", "calibrate", tiny_dataset, "--frames", "2", "--calibrate-on", "2",
-                                    "--json", "--out", out)
+                                    "--json", "--out", out, "--drift")
     assert code == 0, err
     res = json.loads(stdout)  # one JSON object on stdout, nothing else
     assert res == json.loads(out.read_text()) and res["benchmark"] == "calibrate"
@@ -23,11 +23,18 @@ def test_bench_calibrate_on_tiny(tiny_dataset, tmp_path, tipseg_main):
         # rotation is poorly told from the arms' own motion on so few frames, docs/correction.md)
         assert two["tip_error_mm_median"] < 0.5 * p["tip_error_mm_logged_median"], (name, two)
         assert two["vs_window_truth_mm"] < 0.6 * p["drawn_hand_eye"]["mm"], (name, two, p["drawn_hand_eye"])
+        # the hand-eye scored both ways: against the frames' mean exact correction and each frame's at its time;
+        # with --drift the drift term is fitted and reported over the window
+        assert two["vs_frame_truth_mm"] is not None and two["vs_frame_truth_deg"] is not None, two
+        assert set(two["drift_over_window"]) == {"mm", "deg"}, two
         h = p["held_out"]
+        assert set(h["hand_eye_vs_frame_truth"]) == {"as_applied", "mid_window", "extrapolated"}, h
+        assert set(h["calibration_extrapolated"]) == {"tip_iou", "tip_offset_px_median"}, h
         assert h["frames"] == 1 and h["calibration"]["tip_iou"] > h["logged"]["tip_iou"], (name, h)
         assert h["tip_error_mm_median"]["calibration"] < 0.5 * h["tip_error_mm_median"]["logged"], (name, h)
         assert set(h) >= {"per_frame_correction", "calibration_then_per_frame"}
         assert set(p["observability"]) == {"1", "2"}
-    assert set(res["summary"]["from_labels"]) == {"2"}
+    assert set(res["summary"]["from_labels"]) == {"2"} and res["drift"]["beyond"] == "clamp"
+    assert res["summary"]["from_labels"]["2"]["vs_frame_truth_mm_median"] is not None
     code, _, err = tipseg_main("bench", "calibrate", tiny_dataset, "--frames", "2", "--out", out)
     assert code == 2 and "exists" in err and len(err.strip().splitlines()) == 1, err

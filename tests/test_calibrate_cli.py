@@ -37,6 +37,7 @@ def test_calibrate_writes_the_file_report_and_picture(tiny_dataset, tmp_path, ti
     assert code == 0, err
     d = yaml.safe_load(out.read_text())
     assert d["tipseg_calibration"] == 1 and d["procedure"] == proc and d["camera"]["sigma"]
+    assert "camera_drift" not in d and d["drift_prior"] is None  # a constant hand-eye by default: format 1
     assert len(d["frames"]["chosen"]) == 2 and d["report"]["held_out"]["frames"] == 1  # the third frame is held out
     assert d["provenance"]["dataset_fingerprint"] == d["dataset_fingerprint"] and "git_commit" in d["provenance"]
     assert d["generator_version"] is not None
@@ -48,8 +49,12 @@ def test_calibrate_writes_the_file_report_and_picture(tiny_dataset, tmp_path, ti
     # the existing file is refused without --overwrite, replaced with it
     code, _, err = tipseg_main("calibrate", tiny_dataset, "-p", proc, "--frames", "2", "--out", out)
     _one_line_error(code, err, str(out), "exists", "--overwrite")
-    code, _, err = tipseg_main("calibrate", tiny_dataset, "-p", proc, "--frames", "1", "--out", out, "--overwrite")
-    assert code == 0, err and len(yaml.safe_load(out.read_text())["frames"]["chosen"]) == 1
+    code, stdout, err = tipseg_main("calibrate", tiny_dataset, "-p", proc, "--frames", "2", "--out", out,
+                                    "--overwrite", "--drift")
+    assert code == 0, err
+    d = yaml.safe_load(out.read_text())  # with the hand-eye drift term: format 2
+    assert d["tipseg_calibration"] == 2 and d["camera_drift"]["beyond"] == "clamp" and d["drift_prior"], d
+    assert len(d["frames"]["chosen"]) == 2 and "drifting" in stdout
 
 
 def test_calibrate_errors_are_one_line(tiny_dataset, tmp_path, tipseg_main):

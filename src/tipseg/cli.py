@@ -211,6 +211,9 @@ def import_endovis_cmd(
                f"({', '.join(f'{k}: {v}' for k, v in res.procedures.items())}); check it with: tipseg validate {out}")
 
 
+_DRIFT_HELP = ("Fit the hand-eye's drift over the frames too: E(t) = E0 Exp((t - t_ref) rate), held at the "
+               "window's ends beyond it (default: a constant hand-eye, better on the development set; "
+               "docs/correction.md).")
 _CALIBRATION_HELP = ("A calibration file from tipseg calibrate: its procedure's kinematics are read calibrated "
                      "(hand-eye and per-arm offsets; docs/correction.md).")
 
@@ -617,6 +620,7 @@ def bench_calibrate_cmd(
                                      "score the rest."),
     checkpoint: str = typer.Option(None, "--checkpoint", help="Also calibrate from this network's segmentation."),
     config: str = typer.Option(None, "--config", help="A CalibrationConfig YAML file."),
+    drift: bool = typer.Option(False, "--drift/--no-drift", help=_DRIFT_HELP),
     out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
 ):
@@ -628,11 +632,12 @@ def bench_calibrate_cmd(
     """
     from tipseg.bench.calibrate import bench_calibrate
     from tipseg.config import CalibrationConfig, load_yaml_config
+    from tipseg.correction.calibration import DRIFT
 
     _refuse_out(out, overwrite)
     cfg = load_yaml_config(CalibrationConfig, config) if config else None
     result = bench_calibrate(dataset, tuple(procedures or ()), tuple(frame_counts or (5, 10, 20, 40)), calibrate_on,
-                             checkpoint, cfg)
+                             checkpoint, cfg, drift=DRIFT if drift else None)
     _save_json(result, out)
     if as_json:
         emit_json(result)
@@ -640,7 +645,8 @@ def bench_calibrate_cmd(
     for p, r in result["per_procedure"].items():
         for n, f in r["from_labels"].items():
             typer.echo(f"{p}: {n} labelled frames: hand-eye error {f['hand_eye_mm']} mm, {f['hand_eye_deg']} degrees "
-                       f"({f['seconds_fit']} s)")
+                       f"(each frame's: {f['vs_frame_truth_mm']} mm, {f['vs_frame_truth_deg']} degrees; "
+                       f"{f['seconds_fit']} s)")
         if "held_out" in r:
             h = r["held_out"]
             typer.echo(f"{p}: held out ({h['frames']}): tip IoU logged {h['logged']['tip_iou']}, calibration "
@@ -1021,6 +1027,7 @@ def calibrate_cmd(
                                    "instead of reading their labels."),
     device: str = typer.Option("cpu", "--device", help="With --checkpoint: cpu or cuda."),
     config: str = typer.Option(None, "--config", help="A CalibrationConfig YAML file (priors, loss, rounds)."),
+    drift: bool = typer.Option(False, "--drift/--no-drift", help=_DRIFT_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing calibration file at --out."),
 ):
     """Estimate one procedure's constant kinematics errors (hand-eye, per-arm RCM and joint offsets) from frames.
@@ -1035,7 +1042,7 @@ def calibrate_cmd(
     from pathlib import Path
 
     from tipseg.config import CalibrationConfig, load_yaml_config
-    from tipseg.correction.calibration import calibrate_procedure, report_paths, write_outputs
+    from tipseg.correction.calibration import DRIFT, calibrate_procedure, report_paths, write_outputs
     from tipseg.data import read_dataset
 
     _refuse_out(out, overwrite)
@@ -1055,12 +1062,15 @@ def calibrate_cmd(
             return seg.predict(frame.left, frame.kinematics, cam).labels
 
         source = f"segmentation of {checkpoint}"
-    res = calibrate_procedure(ds, procedure, frames, window, segment, cfg, source=source, progress=None)
+    res = calibrate_procedure(ds, procedure, frames, window, segment, cfg, source=source, progress=None,
+                              drift=DRIFT if drift else None)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     paths = write_outputs(res, out, ds, procedure)
     d, h = res.calibration.to_dict(), res.calibration.meta["report"]["held_out"]
     typer.echo(f"calibrated {procedure} from {len(res.chosen)} frames in {res.fit.seconds:.1f} s: hand-eye "
-               f"correction {d['camera']['rotation_deg']:.2f} degrees, {d['camera']['translation_mm']:.2f} mm")
+               f"correction {d['camera']['rotation_deg']:.2f} degrees, {d['camera']['translation_mm']:.2f} mm" +
+               (f", drifting {d['camera_drift']['rotation_deg_over_window']:.2f} degrees and "
+                f"{d['camera_drift']['translation_mm_over_window']:.2f} mm over the window" if "camera_drift" in d else ""))
     if h["frames"]:
         typer.echo(f"held-out frames ({h['frames']}): rendered tip IoU {h['tip_iou_before']} -> {h['tip_iou_after']}, "
                    f"median tip offset {h['tip_offset_px_before_median']} -> {h['tip_offset_px_after_median']} px")

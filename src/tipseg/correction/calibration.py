@@ -5,7 +5,8 @@ camera rotation and the same motion of every arm look alike, so its camera estim
 Here the terms constant over the procedure (tipseg.correction.calibration_model) are estimated jointly over
 many frames, so that the instruments' motion separates the camera from the arms:
 
-* the hand-eye correction ``E`` (6);
+* the hand-eye correction ``E`` (6), and optionally its drift over the window (6: :class:`DriftPrior`):
+  ``E(t) = E0 Exp((t - t_ref) r)``, ``t_ref`` the window's mean time, ``r`` a rotation and a translation rate;
 * per arm: a rotation about its pivot across the mean shaft (2: the outer yaw and pitch offsets), the
   insertion, roll, wrist pitch, wrist yaw and jaw offsets and a wrist gain (cable stretch): 8;
 * the RCM check, after the main fit: a shift of each arm's pivot (3), freed with the rest.
@@ -32,8 +33,15 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from tipseg.config import CalibrationConfig, RenderConfig
-from tipseg.correction.calibration_model import ArmCalibration, Calibration, LoggedArm, left_jacobian
+from tipseg.config import CalibrationConfig, DeviationConfig, RenderConfig
+from tipseg.correction.calibration_model import (
+    ArmCalibration,
+    Calibration,
+    CameraDrift,
+    LoggedArm,
+    drift_jacobians,
+    left_jacobian,
+)
 from tipseg.correction.fit import ARM_PARAMS, CorrectionFitter, _one_blas_thread, _State
 from tipseg.correction.metrics import tip_iou, tip_offsets
 from tipseg.correction.parameters import Correction
@@ -47,8 +55,36 @@ from tipseg.render import KinematicsRenderer
 ARM_FREE = ("rcm_rotation_a", "rcm_rotation_b", "insertion", "roll", "wrist_pitch", "wrist_yaw", "wrist_gain", "jaw",
             "rcm_shift_x", "rcm_shift_y", "rcm_shift_z")
 CAMERA_FREE = ("camera_rx", "camera_ry", "camera_rz", "camera_tx", "camera_ty", "camera_tz")
+#: the hand-eye drift's rate (rad/s, m/s), after the arms' terms in the vector
+DRIFT_FREE = ("camera_drift_rx", "camera_drift_ry", "camera_drift_rz", "camera_drift_tx", "camera_drift_ty",
+              "camera_drift_tz")
 N_ARM = len(ARM_FREE)
 _MAIN = np.array([True] * 8 + [False] * 3)
+
+
+@dataclass(frozen=True)
+class DriftPrior:
+    """The hand-eye drift term and its Gaussian prior: per axis, the hand-eye may change by ``rotation_deg`` and
+    ``translation_mm`` (one standard deviation) across the window, i.e. its rate has the prior standard
+    deviation of these over the window's span. The defaults are the error model's drift magnitudes
+    (:class:`tipseg.config.DeviationConfig`: the drift's RMS over all three axes, periods of 1-10 minutes).
+    ``beyond``: frames after (or before) the window hold the window's end value (``"clamp"``) or extrapolate
+    the line (``"extrapolate"``). ``min_span_s``: a window shorter than this (one frame) fits no drift."""
+
+    rotation_deg: float = DeviationConfig().drift_rotation_deg
+    translation_mm: float = DeviationConfig().drift_translation_mm
+    beyond: str = "clamp"
+    min_span_s: float = 1e-3
+
+    def as_dict(self) -> dict:
+        return {"rotation_deg": self.rotation_deg, "translation_mm": self.translation_mm, "beyond": self.beyond}
+
+
+#: the prior of ``tipseg calibrate --drift`` (and ``bench calibrate --drift``). The API's and the verbs' default is no
+#: drift term (``drift=None``): on the development set (two procedures, 20 labelled frames) the term made the
+#: hand-eye against each frame's exact correction and the held-out renders worse on both, at every prior width
+#: tried (docs/correction.md)
+DRIFT = DriftPrior()
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -154,10 +190,15 @@ class CalibrationFit:
 class _Terms:
     """The vector of every term (camera 6, then :data:`ARM_FREE` per arm) and the calibration it is."""
 
-    def __init__(self, procedure: str, names: list[str], pivots: dict[str, Pivot]):
+    def __init__(self, procedure: str, names: list[str], pivots: dict[str, Pivot], times: list[float] | None = None,
+                 drift: DriftPrior | None = None):
         self.procedure, self.names, self.pivots = procedure, names, pivots
         self.basis = {n: _across(pivots[n].direction) for n in names}
-        self.n = 6 + N_ARM * len(names)
+        self.n_main = 6 + N_ARM * len(names)
+        t = np.asarray(times if times is not None else [], dtype=np.float64)
+        self.drift = drift if drift is not None and len(t) and np.ptp(t) >= drift.min_span_s else None
+        self.window = (float(t.min()), float(t.max()), float(t.mean())) if self.drift is not None else None
+        self.n = self.n_main + (6 if self.drift is not None else 0)
         self.to_model = {}  # (12, 11): the estimated terms -> ArmCalibration.vector
         for n in names:
             M = np.zeros((12, N_ARM))
@@ -171,8 +212,19 @@ class _Terms:
         return ArmCalibration(tuple(self.pivots[name].point), tuple(self.basis[name] @ a[0:2]), *map(float, a[2:8]),
                               tuple(a[8:11]))
 
+    def camera_drift(self, v: np.ndarray, sigma=None) -> CameraDrift | None:
+        if self.drift is None:
+            return None
+        start, end, ref = self.window
+        return CameraDrift(tuple(float(x) for x in v[self.n_main:self.n_main + 6]), ref, start, end, self.drift.beyond,
+                           None if sigma is None else tuple(float(x) for x in sigma))
+
     def calibration(self, v: np.ndarray) -> Calibration:
-        return Calibration(self.procedure, Correction.camera_from_vector(v[:6]), {n: self.arm(n, v) for n in self.names})
+        return Calibration(self.procedure, Correction.camera_from_vector(v[:6]), {n: self.arm(n, v) for n in self.names},
+                           drift=self.camera_drift(v))
+
+    def drift_span(self) -> float:
+        return self.window[1] - self.window[0] if self.window else 0.0
 
     def arm_vector(self, name: str, cal: ArmCalibration) -> np.ndarray:
         ab = self.basis[name].T @ np.asarray(cal.rcm_rotation)
@@ -188,6 +240,7 @@ class _Window:
                  instruments: dict, terms: _Terms, cfg: CalibrationConfig):
         self.fitter, self.kin, self.instruments, self.terms, self.cfg = fitter, kinematics, instruments, terms, cfg
         self.targets = [fitter.target(camera, s) for s in segmentations]
+        self.times = [k.timestamp_s for k in kinematics]
         self.logged = [{n: LoggedArm.of(k.camera, a.parts) for n, a in k.arms.items()} for k in kinematics]
         self.rng = np.random.default_rng(cfg.seed)
         self.problems: list = []
@@ -195,7 +248,7 @@ class _Window:
         self._cache: tuple | None = None
 
     def correction(self, cal: Calibration, f: int) -> Correction:
-        return Correction(cal.camera, {n: cal.arms[n].correction_of(la) for n, la in self.logged[f].items()})
+        return Correction(cal.camera_at(self.times[f]), {n: cal.arms[n].correction_of(la) for n, la in self.logged[f].items()})
 
     def build(self, v: np.ndarray) -> None:
         """Render each frame's points under the terms ``v`` and fix the round's residual weights."""
@@ -216,6 +269,7 @@ class _Window:
         cal = self.terms.calibration(v)
         Dc = np.eye(6)
         Dc[0:3, 0:3] = left_jacobian(-np.asarray(v[0:3]))  # the camera's rotation vector -> a right perturbation
+        m = self.terms.n_main
         rs, Js, ws = [], [], []
         for f, (p, w) in enumerate(zip(self.problems, self.weights, strict=True)):
             if p is None:
@@ -226,7 +280,11 @@ class _Window:
             ws.append(w)
             if with_jacobian:
                 out = np.zeros((len(J), self.terms.n))
-                out[:, :6] = J[:, :6] @ Dc
+                if cal.drift is None:
+                    out[:, :6] = J[:, :6] @ Dc
+                else:  # E(t) = E0 Exp(dt r): both through the per-frame camera's coordinates
+                    D0, Dr = drift_jacobians(v[:6], v[m:m + 6], cal.drift.dt(self.times[f]))
+                    out[:, :6], out[:, m:m + 6] = J[:, :6] @ D0, J[:, :6] @ Dr
                 for i, n in enumerate(p.names):
                     o = 6 + N_ARM * self.terms.names.index(n)
                     D = cal.arms[n].terms_jacobian(self.logged[f][n]) @ self.terms.to_model[n]
@@ -240,12 +298,15 @@ class _Window:
         return r, J, w
 
 
-def _prior_sigma(cfg: CalibrationConfig, n_arms: int) -> np.ndarray:
+def _prior_sigma(cfg: CalibrationConfig, n_arms: int, drift: DriftPrior | None = None, span_s: float = 0.0) -> np.ndarray:
+    """The prior standard deviations of the terms in vector order; the drift's rate: its magnitudes over the
+    window's span ``span_s``."""
     deg, mm = np.deg2rad, 1e-3
     cam = [deg(cfg.camera_rotation_deg)] * 3 + [cfg.camera_translation_mm * mm] * 3
     arm = [deg(cfg.rcm_rotation_deg)] * 2 + [cfg.insertion_mm * mm, deg(cfg.roll_deg), deg(cfg.wrist_deg),
                                              deg(cfg.wrist_deg), cfg.wrist_gain, deg(cfg.jaw_deg)] + [cfg.rcm_shift_mm * mm] * 3
-    return np.array(cam + arm * n_arms)
+    rate = [] if drift is None else ([deg(drift.rotation_deg) / span_s] * 3 + [drift.translation_mm * mm / span_s] * 3)
+    return np.array(cam + arm * n_arms + rate)
 
 
 def _soft_l1(weights: np.ndarray, scale: float, n_data: int):
@@ -357,11 +418,13 @@ def _observability(names: list[str], cov: np.ndarray, info_prior_units: np.ndarr
 def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: list, instruments: dict,
                      config: CalibrationConfig | None = None, pivots: dict[str, Pivot] | None = None,
                      procedure: str = "", pivot_kinematics: list | None = None, progress=None,
-                     init: Calibration | None = None) -> CalibrationFit:
+                     init: Calibration | None = None, drift: DriftPrior | None = None) -> CalibrationFit:
     """Estimate the constant terms from frames given as logged kinematics and part segmentations (label maps of
     ``camera``'s size, or probabilities). ``pivots``: per arm (default: from ``pivot_kinematics``, by
     default the frames' own). ``progress``: called with a short description after each step. ``init``: start
-    from this calibration (its camera and the main terms of its arms; the priors stay centred on zero)."""
+    from this calibration (its camera, drift and the main terms of its arms; the priors stay centred on zero).
+    ``drift``: also fit the hand-eye's drift over the frames' timestamps, with this prior (None: a constant
+    hand-eye; so is a window of one instant)."""
     cfg = config or CalibrationConfig()
     t0 = time.perf_counter()
     if not kinematics:
@@ -369,13 +432,15 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
     names = sorted({a for k in kinematics for a in k.arms})
     if pivots is None:
         pivots = {n: shaft_pivot(pivot_kinematics or kinematics, n) for n in names}
-    terms = _Terms(procedure, names, pivots)
-    sigma = _prior_sigma(cfg, len(names))
+    terms = _Terms(procedure, names, pivots, [k.timestamp_s for k in kinematics], drift)
+    sigma = _prior_sigma(cfg, len(names), terms.drift, terms.drift_span())
     fitter = CorrectionFitter(cfg.correction)
-    free = np.concatenate([np.ones(6, bool)] + [_MAIN] * len(names))
+    free = np.concatenate([np.ones(6, bool)] + [_MAIN] * len(names) + [np.ones(terms.n - terms.n_main, bool)])
     v = np.zeros(terms.n)
     if init is not None:
         v[:6] = Correction.camera_vector(init.camera)
+        if terms.drift is not None and init.drift is not None:
+            v[terms.n_main:] = init.drift.rate
         for i, n in enumerate(names):
             if n in init.arms:
                 v[6 + N_ARM * i: 6 + N_ARM * (i + 1)] = terms.arm_vector(n, init.arms[n]) * _MAIN
@@ -396,7 +461,8 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
         v_check, _, c_check, n = _solve(window, v, free_all, sigma, cfg)
         evals += n
         cov_check, _, _, _ = _covariance(window, v_check, free_all, sigma, cfg)
-    all_names = list(CAMERA_FREE) + [f"{a}.{t}" for a in names for t in ARM_FREE]
+    all_names = (list(CAMERA_FREE) + [f"{a}.{t}" for a in names for t in ARM_FREE]
+                 + (list(DRIFT_FREE) if terms.drift is not None else []))
     fnames = [n for n, f in zip(all_names, free, strict=True) if f]
     cal = terms.calibration(v)
     sd = np.zeros(terms.n)
@@ -411,7 +477,7 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
                                  a.jaw, a.rcm_shift, {"rcm_rotation": tuple(rot_sd), "insertion": s[2], "roll": s[3],
                                                       "wrist_pitch": s[4], "wrist_yaw": s[5], "wrist_gain": s[6],
                                                       "jaw": s[7]})
-    cal = Calibration(procedure, cal.camera, arms, tuple(sd[:6]))
+    cal = Calibration(procedure, cal.camera, arms, tuple(sd[:6]), drift=terms.camera_drift(v, sd[terms.n_main:]))
     check = _rcm_check(names, v_check, cov_check, cfg, pivots)
     fit = CalibrationFit(cal, float(cost0) / len(kinematics), float(c1) / len(kinematics), evals,
                          time.perf_counter() - t0, cov, fnames, sigma[free], check,
@@ -521,11 +587,12 @@ def _logged(proc, index: int):
 
 def calibrate_procedure(dataset, procedure: str, frames: int | None = None, window: int | None = None,
                         segment=None, config: CalibrationConfig | None = None, held_out: list[int] | None = None,
-                        source: str = "labels", progress: bool | None = None) -> CalibrationResult:
+                        source: str = "labels", progress: bool | None = None,
+                        drift: DriftPrior | None = None) -> CalibrationResult:
     """Calibrate one procedure of a read dataset from ``frames`` frames chosen among its first ``window`` (default:
     all): their LabelMe labels, or ``segment(frame)`` (a label map of the frame, e.g. a network's). Scores the
     logged and the calibrated kinematics on the ``held_out`` labelled frames (default: every labelled frame not
-    chosen). ``source`` names the segmentation in the file."""
+    chosen). ``source`` names the segmentation in the file; ``drift``: as in :func:`calibrate_frames`."""
     from tipseg.data.fingerprint import dataset_identity
     from tipseg.data.splits import check_procedures
     from tipseg.progress import track
@@ -562,7 +629,7 @@ def calibrate_procedure(dataset, procedure: str, frames: int | None = None, wind
     instruments = dataset.instrument_models()
     all_kin = [_logged(proc, i) for i in range(len(proc.frames))]
     fit = calibrate_frames(cam, [kins[p] for p in chosen_pos], [segs[p] for p in chosen_pos], instruments, cfg,
-                           procedure=procedure, pivot_kinematics=all_kin)
+                           procedure=procedure, pivot_kinematics=all_kin, drift=drift)
     chosen = [idx[p] for p in chosen_pos]
     if held_out is None:
         held_out = [i for i in range(len(proc.frames)) if i not in chosen and proc.record(i).label is not None]
@@ -589,8 +656,10 @@ def calibrate_procedure(dataset, procedure: str, frames: int | None = None, wind
             "observability": fit.observability, "rcm_check": fit.rcm_check}
     if proc.static_camera is not None:  # camera.yaml's pose, corrected
         meta["camera_yaml_pose"] = [float(f"{x:.9g}") for x in (proc.static_camera @ fit.calibration.camera).as_row()]
-    meta["provenance"] = provenance(cfg.model_dump(mode="json"), cfg.seed) | identity
-    cal = Calibration(procedure, fit.calibration.camera, fit.calibration.arms, fit.calibration.camera_sigma, meta)
+    meta["drift_prior"] = drift.as_dict() if drift is not None else None
+    meta["provenance"] = provenance(cfg.model_dump(mode="json") | {"drift": meta["drift_prior"]}, cfg.seed) | identity
+    cal = Calibration(procedure, fit.calibration.camera, fit.calibration.arms, fit.calibration.camera_sigma, meta,
+                      fit.calibration.drift)
     return CalibrationResult(cal, fit, chosen, held_out, rows)
 
 
@@ -634,7 +703,10 @@ def report_markdown(result: CalibrationResult, picture: str, picked: list[str]) 
              (f"From {len(result.chosen)} frames ({m['source']}); dataset {m['dataset']} (fingerprint "
              f"{m['dataset_fingerprint']}, generator version {m['generator_version']})."), "",
              (f"Hand-eye correction: {d['camera']['rotation_deg']:.3f} degrees, {d['camera']['translation_mm']:.2f} mm "
-             f"(sigma {d['camera'].get('sigma', {})})."), "",
+             f"(sigma {d['camera'].get('sigma', {})})" + (f" at t = {d['camera_drift']['t_ref_s']} s; its drift over "
+             f"the window {d['camera_drift']['window_s']} s: {d['camera_drift']['rotation_deg_over_window']} degrees, "
+             f"{d['camera_drift']['translation_mm_over_window']} mm ({d['camera_drift']['beyond']} beyond it)"
+             if "camera_drift" in d else " (constant: no drift term)") + "."), "",
              "| held-out frames | tip IoU | median tip offset (px) |", "|---|---|---|",
              f"| logged kinematics ({h['frames']} frames) | {h['tip_iou_before']} | {h['tip_offset_px_before_median']} |",
              f"| calibrated | {h['tip_iou_after']} | {h['tip_offset_px_after_median']} |", "",
@@ -665,10 +737,11 @@ class OnlineCalibration:
     estimated again over the last ``window`` frames, from the current estimate, and :attr:`calibration` is
     replaced. The pivots come from every frame seen so far."""
 
-    def __init__(self, instruments: dict, window: int = 20, every: int = 10, config: CalibrationConfig | None = None):
+    def __init__(self, instruments: dict, window: int = 20, every: int = 10, config: CalibrationConfig | None = None,
+                 drift: DriftPrior | None = None):
         from collections import deque
 
-        self.instruments, self.window, self.every = instruments, window, every
+        self.instruments, self.window, self.every, self.drift = instruments, window, every, drift
         self.config = config or CalibrationConfig()
         self.calibration: Calibration | None = None
         self._frames: deque = deque(maxlen=window)
@@ -688,7 +761,7 @@ class OnlineCalibration:
             return False  # an arm's pivot needs two of its frames
         ks, segs = zip(*self._frames, strict=True)
         fit = calibrate_frames(camera, list(ks), list(segs), self.instruments, self.config,
-                               pivot_kinematics=self._seen, init=self.calibration)
+                               pivot_kinematics=self._seen, init=self.calibration, drift=self.drift)
         self.calibration = fit.calibration
         self.history.append({"frames_seen": self._count, "window": len(ks), "seconds": round(fit.seconds, 2),
                              "hand_eye": Correction.camera_vector(fit.calibration.camera).tolist()})

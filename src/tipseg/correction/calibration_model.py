@@ -3,7 +3,9 @@
 For the logged camera ``C`` and an arm's logged part poses ``B`` (base), ``W`` (wrist), ``T`` (tip) in the
 world, a calibration gives, for every frame,
 
-    C' = C E                                          E: the hand-eye correction (camera frame), as in a Correction
+    C' = C E(t)                                       E: the hand-eye correction (camera frame), as in a Correction;
+                                                      constant, or with the drift term E(t) = E0 Exp((t - t_ref) r)
+                                                      (:class:`CameraDrift`)
     B' = Trans(s) Rot_c(w) B Trans_z(d_ins) Rz(d_roll)  c: the arm's pivot (remote centre of motion) in the world,
                                                       w: a world rotation about it (the outer yaw / pitch offsets),
                                                       s: a shift of the pivot (zero unless the RCM check moved it)
@@ -40,8 +42,13 @@ from tipseg.errors import TipsegError
 from tipseg.geometry import Pose
 from tipseg.parts import PARTS
 
-#: the file's format version (``tipseg_calibration`` key)
-FORMAT_VERSION = 1
+#: the file's format version (``tipseg_calibration`` key): 2 adds the hand-eye drift (``camera_drift``); a
+#: calibration without one is written as 1, as before, so that older tipseg still reads it and refuses a drift
+#: it would ignore
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)
+#: what happens to the drift beyond the window it was fitted on: held at the window's ends, or extrapolated
+DRIFT_BEYOND = ("clamp", "extrapolate")
 #: an arm's terms in vector order (``rcm_rotation`` and ``rcm_shift`` are 3-vectors in the world frame)
 ARM_TERMS = ("rcm_rotation", "insertion", "roll", "wrist_pitch", "wrist_yaw", "wrist_gain", "jaw", "rcm_shift")
 _SIZES = {"rcm_rotation": 3, "rcm_shift": 3}
@@ -162,6 +169,46 @@ class ArmCalibration:
 
 
 @dataclass(frozen=True)
+class CameraDrift:
+    """The hand-eye correction's drift, linear in time over the window it was fitted on: ``E(t) = E0 Exp(dt r)``
+    with ``dt = t - t_ref`` (``t`` held to ``[start, end]`` when ``beyond`` is ``"clamp"``), ``r`` = ``rate``: a
+    rotation rate (rad/s, 3) and a translation rate (m/s, 3) in ``E0``'s frame, ``Exp(x)`` the pose of rotation
+    vector ``x[:3]`` and translation ``x[3:]`` (:meth:`Correction.camera_from_vector`)."""
+
+    rate: tuple[float, float, float, float, float, float]
+    t_ref: float
+    start: float
+    end: float
+    beyond: str = "clamp"
+    sigma: tuple[float, ...] | None = None  #: of the rate (same units)
+
+    def dt(self, t: float) -> float:
+        if self.beyond == "clamp":
+            t = min(max(float(t), self.start), self.end)
+        return float(t) - self.t_ref
+
+    def step(self, t: float) -> Pose:
+        """``Exp(dt r)``: the pose ``E0`` is multiplied by at time ``t``."""
+        return Correction.camera_from_vector(self.dt(t) * np.asarray(self.rate, dtype=np.float64))
+
+
+def drift_jacobians(camera_vector, rate, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(6, 6) each: the derivative of ``E(t) = E0 Exp(dt r)`` (a right perturbation of its rotation, then its
+    translation: the per-frame fit's camera coordinates) with respect to ``E0``'s vector (rotation vector,
+    translation) and to the rate ``r``. With ``E0 = (R0, t0)``: ``E = (R0 Exp(dt w), t0 + R0 dt v)``."""
+    rv0 = np.asarray(camera_vector, dtype=np.float64)[:3]
+    r = np.asarray(rate, dtype=np.float64)
+    R0, Jr0, Rd = _exp(rv0), left_jacobian(-rv0), _exp(dt * r[:3])
+    D0, Dr = np.zeros((6, 6)), np.zeros((6, 6))
+    D0[0:3, 0:3] = Rd.T @ Jr0
+    D0[3:6, 0:3] = -R0 @ _skew(dt * r[3:]) @ Jr0
+    D0[3:6, 3:6] = np.eye(3)
+    Dr[0:3, 0:3] = left_jacobian(-dt * r[:3]) * dt
+    Dr[3:6, 3:6] = R0 * dt
+    return D0, Dr
+
+
+@dataclass(frozen=True)
 class Calibration:
     """The hand-eye correction ``camera`` (``E``, a pose in the logged camera frame) and the per-arm terms of
     one procedure; ``meta``: what the file records besides (frames, report, provenance)."""
@@ -171,12 +218,19 @@ class Calibration:
     arms: dict[str, ArmCalibration] = field(default_factory=dict)
     camera_sigma: tuple[float, ...] | None = None  #: rotation vector (rad, 3), translation (m, 3)
     meta: dict = field(default_factory=dict)
+    drift: CameraDrift | None = None  #: the hand-eye's drift; None: a constant hand-eye
+
+    def camera_at(self, t: float | None) -> Pose:
+        """The hand-eye correction at time ``t`` (s; the frames' timestamps): ``E0``, times the drift's step."""
+        if self.drift is None or t is None:
+            return self.camera
+        return self.camera @ self.drift.step(t)
 
     def correction(self, kinematics) -> Correction:
-        """The per-frame :class:`Correction` of one frame's logged kinematics."""
+        """The per-frame :class:`Correction` of one frame's logged kinematics (at its timestamp)."""
         arms = {n: self.arms[n].correction(kinematics.camera, a.parts) for n, a in kinematics.arms.items()
                 if n in self.arms}
-        return Correction(self.camera, arms)
+        return Correction(self.camera_at(kinematics.timestamp_s), arms)
 
     def apply(self, kinematics):
         """The calibrated :class:`tipseg.data.FrameKinematics` of one frame's logged kinematics."""
@@ -188,6 +242,9 @@ class Calibration:
         # at the file's precision, so that a calibration read back has the digest of the one written
         terms = {"procedure": self.procedure, "camera": _floats(Correction.camera_vector(self.camera)),
                  "arms": {n: _floats([*a.pivot, *a.vector]) for n, a in sorted(self.arms.items())}}
+        if self.drift is not None:  # only then: a calibration without drift keeps its digest (and cache keys)
+            d = self.drift
+            terms["drift"] = [*_floats(d.rate), *_floats([d.t_ref, d.start, d.end]), d.beyond]
         return hashlib.sha256(json.dumps(terms, sort_keys=True).encode()).hexdigest()[:16]
 
     # ------------------------------------------------------------------------------------------------
@@ -209,10 +266,23 @@ class Calibration:
                 d["sigma"] = {k: (_floats(v, 6) if isinstance(v, (list, tuple)) else round(float(v), 9))
                               for k, v in a.sigma.items()}
             arms[n] = d
-        return {"tipseg_calibration": FORMAT_VERSION, "procedure": self.procedure,
-                "model": "C' = C E; B' = Trans(rcm_shift) Rot_pivot(rcm_rotation) B Trans_z(insertion) Rz(roll); "
+        out = {"tipseg_calibration": FORMAT_VERSION if self.drift is not None else 1, "procedure": self.procedure,
+               "model": ("C' = C E0 Exp((t - t_ref) rate); " if self.drift is not None else "C' = C E; ") + "B' = Trans(rcm_shift) Rot_pivot(rcm_rotation) B Trans_z(insertion) Rz(roll); "
                          "wrist' = (1 + wrist_gain) wrist + offset; jaw' = jaw + jaw offset (docs/correction.md)",
-                "camera": cam, "arms": arms, **self.meta}
+               "camera": cam}
+        if self.drift is not None:
+            d = self.drift
+            span = d.end - d.start
+            out["camera_drift"] = {
+                "rate_rotation_rad_s": _floats(d.rate[:3]), "rate_translation_m_s": _floats(d.rate[3:]),
+                "t_ref_s": float(f"{d.t_ref:.9g}"), "window_s": _floats([d.start, d.end]), "beyond": d.beyond,
+                "rotation_deg_over_window": round(float(np.rad2deg(np.linalg.norm(d.rate[:3]) * span)), 4),
+                "translation_mm_over_window": round(float(1000 * np.linalg.norm(d.rate[3:]) * span), 4)}
+            if d.sigma is not None:
+                s = np.asarray(d.sigma)
+                out["camera_drift"]["sigma"] = {"rate_rotation_deg_s": _floats(np.rad2deg(s[:3]), 4),
+                                                "rate_translation_mm_s": _floats(1000 * s[3:], 4)}
+        return out | {"arms": arms, **self.meta}
 
 
 def _floats(v, digits: int = 9) -> list[float]:
@@ -258,8 +328,9 @@ def read_calibration(path: str | Path) -> Calibration:
     if not isinstance(data, dict) or "tipseg_calibration" not in data:
         raise TipsegError("not a tipseg calibration file (no tipseg_calibration key; make one with tipseg calibrate)",
                           path)
-    if data["tipseg_calibration"] != FORMAT_VERSION:
-        raise TipsegError(f"calibration format {data['tipseg_calibration']!r}; this tipseg reads {FORMAT_VERSION}", path)
+    if data["tipseg_calibration"] not in READ_VERSIONS:
+        raise TipsegError(f"calibration format {data['tipseg_calibration']!r}; this tipseg reads "
+                          f"{' and '.join(map(str, READ_VERSIONS))}", path)
     where = str(path)
     procedure = data.get("procedure")
     if not isinstance(procedure, str) or not procedure:
@@ -277,8 +348,26 @@ def read_calibration(path: str | Path) -> Calibration:
             raise TipsegError("expected a mapping of terms", w)
         terms = {t: (_vec(d, t, 3, w) if _SIZES.get(t, 1) == 3 else _num(d, t, w)) for t in ARM_TERMS}
         arms[str(name)] = ArmCalibration(_vec(d, "pivot_m", 3, w), **terms, sigma=d.get("sigma") or {})
-    meta = {k: v for k, v in data.items() if k not in ("tipseg_calibration", "procedure", "model", "camera", "arms")}
-    return Calibration(procedure, Correction.camera_from_vector([*rv, *t]), arms, None, meta)
+    drift = _read_drift(data.get("camera_drift"), where)
+    meta = {k: v for k, v in data.items()
+            if k not in ("tipseg_calibration", "procedure", "model", "camera", "arms", "camera_drift")}
+    return Calibration(procedure, Correction.camera_from_vector([*rv, *t]), arms, None, meta, drift)
+
+
+def _read_drift(d, where: str) -> CameraDrift | None:
+    if d is None:
+        return None
+    w = where + ": camera_drift"
+    if not isinstance(d, dict):
+        raise TipsegError("expected a mapping", w)
+    rate = _vec(d, "rate_rotation_rad_s", 3, w) + _vec(d, "rate_translation_m_s", 3, w)
+    start, end = _vec(d, "window_s", 2, w)
+    if end < start:
+        raise TipsegError(f"window_s: expected [start, end] with start <= end, got {[start, end]}", w)
+    beyond = d.get("beyond", "clamp")
+    if beyond not in DRIFT_BEYOND:
+        raise TipsegError(f"beyond: expected one of {', '.join(DRIFT_BEYOND)}, got {beyond!r}", w)
+    return CameraDrift(rate, _num(d, "t_ref_s", w), start, end, beyond)
 
 
 @dataclass(frozen=True)
