@@ -27,6 +27,8 @@ def test_bench_calibrate_on_tiny(tiny_dataset, tmp_path, tipseg_main):
         # with --drift the drift term is fitted and reported over the window
         assert two["vs_frame_truth_mm"] is not None and two["vs_frame_truth_deg"] is not None, two
         assert set(two["drift_over_window"]) == {"mm", "deg"}, two
+        # the best a constant / a linear hand-eye could do on those frames: a line through two frames is exact
+        assert two["frame_truth_floor"]["linear"]["mm"] < 1e-3 <= two["frame_truth_floor"]["constant"]["mm"], two
         h = p["held_out"]
         assert set(h["hand_eye_vs_frame_truth"]) == {"as_applied", "mid_window", "extrapolated"}, h
         assert set(h["calibration_extrapolated"]) == {"tip_iou", "tip_offset_px_median"}, h

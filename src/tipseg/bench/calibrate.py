@@ -97,6 +97,21 @@ def _vs_frames(cal, times, exact_vectors) -> tuple[float, float]:
     return float(np.median(errs[:, 0])), float(np.median(errs[:, 1]))
 
 
+def _truth_floor(times, exact_vectors) -> dict:
+    """What a constant and a linear-in-time hand-eye could reach at best on these frames: the median over them
+    (mm, degrees) of each frame's exact correction against the frames' mean and against their least-squares
+    line in time (vectors: rotation vector, translation)."""
+    t, X = np.asarray(times, dtype=np.float64), np.asarray(exact_vectors, dtype=np.float64)
+    A = np.stack([np.ones(len(t)), t - t.mean()], axis=1)
+    line = A @ np.linalg.lstsq(A, X, rcond=None)[0]
+    out = {}
+    for k, pred in (("constant", np.tile(X.mean(0), (len(X), 1))), ("linear", line)):
+        e = np.array([camera_error(Correction.camera_from_vector(p), Correction.camera_from_vector(x))
+                      for p, x in zip(pred, X, strict=True)])
+        out[k] = {"mm": _r(np.median(e[:, 0])), "deg": _r(np.median(e[:, 1]), 4)}
+    return out
+
+
 def _fit_row(fit, H, window_truth, kins, truths, dev, arm_names, read_s: float, used: int, frame_truth) -> dict:
     """One calibration against the truth: ``used`` frames calibrated from; the tip error over every frame;
     ``frame_truth``: ``(timestamps, exact correction vectors)`` of the frames used."""
@@ -110,6 +125,7 @@ def _fit_row(fit, H, window_truth, kins, truths, dev, arm_names, read_s: float, 
     return {"frames_used": used, "tip_error_frames": len(kins), "hand_eye_mm": _r(mm), "hand_eye_deg": _r(deg, 4),
             "vs_window_truth_mm": _r(wmm), "vs_window_truth_deg": _r(wdeg, 4),
             "vs_frame_truth_mm": _r(fmm), "vs_frame_truth_deg": _r(fdeg, 4),
+            "frame_truth_floor": _truth_floor(*frame_truth),
             "drift_over_window": None if drift is None else {
                 "mm": _r(1000 * np.linalg.norm(drift.rate[3:]) * (drift.end - drift.start)),
                 "deg": _r(np.rad2deg(np.linalg.norm(drift.rate[:3]) * (drift.end - drift.start)), 4)},
