@@ -35,6 +35,7 @@ from scipy.optimize import least_squares
 
 from tipseg.config import CalibrationConfig, DeviationConfig, RenderConfig
 from tipseg.correction.calibration_model import (
+    DRIFT_BEYOND,
     ArmCalibration,
     Calibration,
     CameraDrift,
@@ -75,6 +76,11 @@ class DriftPrior:
     translation_mm: float = DeviationConfig().drift_translation_mm
     beyond: str = "clamp"
     min_span_s: float = 1e-3
+
+    def __post_init__(self):
+        if self.beyond not in DRIFT_BEYOND or not (self.rotation_deg > 0 and self.translation_mm > 0):
+            raise TipsegError(f"drift prior: needs rotation_deg and translation_mm > 0 and beyond one of "
+                              f"{', '.join(DRIFT_BEYOND)}, got {self.rotation_deg}, {self.translation_mm}, {self.beyond!r}")
 
     def as_dict(self) -> dict:
         return {"rotation_deg": self.rotation_deg, "translation_mm": self.translation_mm, "beyond": self.beyond}
@@ -188,7 +194,8 @@ class CalibrationFit:
 
 
 class _Terms:
-    """The vector of every term (camera 6, then :data:`ARM_FREE` per arm) and the calibration it is."""
+    """The vector of every term (camera 6, then :data:`ARM_FREE` per arm, then with a drift :data:`DRIFT_FREE`) and
+    the calibration it is; the drift's window is the frames' ``times``."""
 
     def __init__(self, procedure: str, names: list[str], pivots: dict[str, Pivot], times: list[float] | None = None,
                  drift: DriftPrior | None = None):
