@@ -429,3 +429,30 @@ def test_predict_into_a_folder_of_another_input_is_refused_unless_overwrite(ckpt
     cv2.imwrite(str(first), 255 - cv2.imread(str(first)))  # another frame under the same name
     code, _, err = tipseg_main("predict", path, folder, "--out", tmp_path / "p1")
     assert code == 2 and "was made by another run (source folder" in err, err
+
+
+def test_an_image_only_checkpoint_predicts_a_bare_folder_of_images_and_a_kinematics_one_says_what_to_add(
+        ckpt, tiny_dataset, tmp_path, tipseg_main):
+    """A folder of images alone (no kinematics.csv, camera.yaml or timestamps): an image-only method segments
+    it; VKGL is refused with one line that names the files it needs."""
+    import shutil
+
+    from tipseg.config import train_config
+    from tipseg.engine.train import train
+
+    procs = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"]
+    proc = read_dataset(tiny_dataset).procedures[procs[0]]
+    folder = tmp_path / "bare"
+    folder.mkdir()
+    for rec in proc.frames[:3]:
+        shutil.copy(rec.left, folder / rec.left.name)
+    res = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method="unet", epochs=1), "tiny",
+                progress=False, limit_train_batches=1)
+    code, stdout, err = tipseg_main("predict", res.best, folder, "--out", tmp_path / "p")
+    assert code == 0, err
+    labels = sorted((tmp_path / "p" / "labels").glob("*.png"))
+    assert len(labels) == 3
+    assert cv2.imread(str(labels[0]), cv2.IMREAD_UNCHANGED).shape == cv2.imread(str(proc.frames[0].left)).shape[:2]
+    code, _, err = tipseg_main("predict", ckpt[0], folder, "--out", tmp_path / "q")
+    lines = [x for x in err.splitlines() if x.startswith("error:")]
+    assert code == 2 and len(lines) == 1 and "kinematics.csv and camera.yaml" in lines[0], err

@@ -184,7 +184,8 @@ def predict_source(checkpoint, src, out, fmt: str = "ours", match: str = "neares
     # full_render: the overlays draw R's outline at the frame's size
     seg = Segmenter.from_checkpoint(checkpoint, device, src.instruments, onnx, precision, compile, full_render=True)
     if seg.uses_kinematics and src.kinematics is None:
-        raise TipsegError(f"{seg.config.label} needs kinematics; the source has none")
+        raise TipsegError(f"{seg.config.label} needs kinematics; the source has none (a folder of images needs "
+                          "kinematics.csv and camera.yaml beside them; or use an image-only checkpoint)")
     if correction is not None:
         seg.correct_kinematics(correction, calibration_window)
     record = run_record(checkpoint, src, fmt, match, tolerance_s, precision, onnx, correction)

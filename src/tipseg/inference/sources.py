@@ -166,11 +166,32 @@ def procedure_source(dataset, procedure: str, tolerance_s: float) -> Source:
                   proc.arms if kin is not None else (), identity, tuple(rec.timestamp_s for rec in proc.frames))
 
 
+#: frame rate assumed for a folder of images with neither timestamps.csv nor --fps and no kinematics (an
+#: image-only method needs no clock; the rate only sets the overlay video's)
+IMAGE_ONLY_FPS = 25.0
+
+
+def _image_camera(path: Path):
+    """A nominal camera of an image's size (image-only folders: nothing is projected with it)."""
+    from tipseg.geometry import PinholeCamera
+
+    img, problem = _read(path)
+    if img is None:
+        raise TipsegError(problem)
+    h, w = img.shape[:2]
+    return PinholeCamera(float(w), float(w), w / 2.0, h / 2.0, w, h)
+
+
 def folder_source(folder: Path, fps: float | None, start: float, instruments) -> Source:
-    kin = _kinematics(folder / "kinematics.csv")
+    """A folder of images with ``kinematics.csv`` and ``camera.yaml`` beside them; without a kinematics.csv,
+    the frames alone (for image-only methods), with a nominal camera of the first image's size unless
+    camera.yaml is there."""
+    kin = _kinematics(folder / "kinematics.csv") if (folder / "kinematics.csv").is_file() else None
     images = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not images:
         raise TipsegError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the folder", folder)
+    if kin is None and fps is None and not (folder / "timestamps.csv").is_file():
+        fps = IMAGE_ONLY_FPS
     ts = _timestamps(folder / "timestamps.csv", [p.name for p in images], fps, start)
 
     def frames():
@@ -179,6 +200,9 @@ def folder_source(folder: Path, fps: float | None, start: float, instruments) ->
             yield p.stem, t, img, problem
 
     identity = {"kind": "folder", "path": str(folder.resolve()), "files_sha256": _listing_sha256(folder)}
+    if kin is None:  # image-only: predict refuses a method that needs kinematics, naming what to add
+        cam = _camera(folder / "camera.yaml") if (folder / "camera.yaml").is_file() else _image_camera(images[0])
+        return Source(folder.name, cam, None, {}, len(images), frames(), (), identity, tuple(ts))
     return Source(folder.name, _camera(folder / "camera.yaml"), kin, _builtin_instruments(kin.instrument_types, instruments),
                   len(images), frames(), kin.arm_names, identity, tuple(ts))
 
