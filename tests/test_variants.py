@@ -114,3 +114,15 @@ def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_pat
     assert model.get("kin_augment", 0.0) == (3.0 if "kinaug" in variant else 0.0)
     assert f"vkgl[{variant}]" in (out / "table3.md").read_text()
     assert bool(rerendered) == ("kinaug" in variant)  # training re-rendered R from perturbed kinematics
+
+
+def test_train_refuses_an_unknown_modifier_naming_the_variants_and_modifiers(tiny_dataset, tmp_path, tipseg_main):
+    import yaml
+
+    proc = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    code, _, err = tipseg_main("train", tiny_dataset, "-p", proc, "--out", tmp_path / "run", "--preset", "tiny",
+                               "--variant", "full+shortcut")
+    lines = [x for x in err.splitlines() if x.startswith("error:")]
+    assert code == 2 and len(lines) == 1, err
+    assert "full+shortcut" in lines[0] and "+skips" in lines[0] and "+kinaug" in lines[0], lines[0]
+    assert not (tmp_path / "run").exists()

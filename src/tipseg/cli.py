@@ -776,7 +776,16 @@ def _train_config(preset_name: str, method: str, variant: str | None, epochs: in
 
     fields: dict = {}
     if variant is not None:
+        from typing import get_args
+
+        from tipseg.config import VARIANT_MODIFIERS, ModelVariant
+        from tipseg.errors import TipsegError
+
+        given = variant
         variant, fields = split_variant(variant)
+        if variant not in get_args(ModelVariant):
+            raise TipsegError(f"unknown --variant {given!r}: a Table III variant ({', '.join(get_args(ModelVariant))}) "
+                              f"then optional modifiers (+{', +'.join(VARIANT_MODIFIERS)}), e.g. full+skips+kinaug")
     over = {"method": method, "variant": variant, "epochs": epochs, "batch_size": batch_size, "seed": seed} | fields | extra
     if config:
         return override_train_config(load_yaml_config(TrainConfig, config).model_dump(), config, **over)
