@@ -50,6 +50,12 @@ class Range(StrictModel):
             raise ValueError(f"high ({v}) is below low ({low})")
         return v
 
+    def within(self, low: float, high: float, unit: str = "") -> Range:
+        """This range, or a ValueError if it does not lie within ``[low, high]`` (for a field validator)."""
+        if self.low < low or self.high > high:
+            raise ValueError(f"must lie within [{low}, {high}]{unit}, got [{self.low}, {self.high}]")
+        return self
+
 
 class TissueProfile(StrictModel):
     """Tissue surface: colours, fat, vessels, blood, wetness and the shape of the field."""
@@ -114,16 +120,12 @@ class SceneProfile(StrictModel):
     @field_validator("shaft_grey")
     @classmethod
     def _grey(cls, v):
-        if v.low < 0.01 or v.high > 0.6:
-            raise ValueError(f"must lie within [0.01, 0.6], got [{v.low}, {v.high}]")
-        return v
+        return v.within(0.01, 0.6)
 
     @field_validator("working_distance_mm")
     @classmethod
     def _distance(cls, v):
-        if v.low < 20 or v.high > 300:
-            raise ValueError(f"must lie within [20, 300] mm, got [{v.low}, {v.high}]")
-        return v
+        return v.within(20, 300, " mm")
 
 
 class ArtefactRates(StrictModel):

@@ -42,48 +42,53 @@ _WEAR_WAVES = np.array([[0.61, 0.35, 0.71, 0.0031], [-0.42, 0.88, 0.22, 0.0019],
                         [0.90, 0.10, -0.42, 0.0013]], np.float32)
 
 
-def _metal_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray) -> np.ndarray:
-    """Albedo factor of the metal parts, in the part's own frame: fine machining grooves along the part, rings
-    round it, worn and dulled patches (real instruments are scratched grey steel, not chrome), and on the
-    jaws the serration across their grasping faces (0.7 mm pitch, strong), which reads as fine stripes."""
+def _part_frame_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray, texture) -> np.ndarray:
+    """Per hit point, ``texture(surface, local points)`` of its surface in that part's own frame (so a pattern
+    stays put on the part as it moves); 1 where a surface has no part pose."""
     out = np.ones(len(points), np.float32)
     for k in np.unique(sid):
         s = surfaces[k]
         if s.part_pose is None:
             continue
         sel = sid == k
-        local = s.part_pose.inverse().transform_points(points[sel]).astype(np.float32)
-        phase = 1.7 * (s.arm + 1) + 0.9 * s.label
-        grooves = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0006 + phase)  # ~0.6 mm pitch
-        rings = 0.5 + 0.5 * np.sin(2 * np.pi * np.hypot(local[:, 0], local[:, 1]) / 0.0011)
-        wear = sum(np.sin(2 * np.pi * (local @ w[:3]) / w[3] + phase * (j + 1)) for j, w in enumerate(_WEAR_WAVES))
-        wear = np.clip(wear / 2.0, -1.0, 1.0)  # in [-1, 1], smooth blotches of a few millimetres
-        f = 0.86 + 0.06 * grooves + 0.04 * rings + 0.12 * wear
-        if s.label == 3:  # serrated jaws
-            teeth = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0007)
-            f = f * (0.75 + 0.35 * teeth ** 2)
-        out[sel] = f
+        out[sel] = texture(s, s.part_pose.inverse().transform_points(points[sel]).astype(np.float32))
     return out
+
+
+def _metal(s: Surface, local: np.ndarray) -> np.ndarray:
+    phase = 1.7 * (s.arm + 1) + 0.9 * s.label
+    grooves = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0006 + phase)  # ~0.6 mm pitch
+    rings = 0.5 + 0.5 * np.sin(2 * np.pi * np.hypot(local[:, 0], local[:, 1]) / 0.0011)
+    wear = sum(np.sin(2 * np.pi * (local @ w[:3]) / w[3] + phase * (j + 1)) for j, w in enumerate(_WEAR_WAVES))
+    wear = np.clip(wear / 2.0, -1.0, 1.0)  # in [-1, 1], smooth blotches of a few millimetres
+    f = 0.86 + 0.06 * grooves + 0.04 * rings + 0.12 * wear
+    if s.label == 3:  # serrated jaws
+        teeth = 0.5 + 0.5 * np.sin(2 * np.pi * local[:, 2] / 0.0007)
+        f = f * (0.75 + 0.35 * teeth ** 2)
+    return f
+
+
+def _metal_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray) -> np.ndarray:
+    """Albedo factor of the metal parts, in the part's own frame: fine machining grooves along the part, rings
+    round it, worn and dulled patches (real instruments are scratched grey steel, not chrome), and on the
+    jaws the serration across their grasping faces (0.7 mm pitch, strong), which reads as fine stripes."""
+    return _part_frame_texture(points, surfaces, sid, _metal)
+
+
+def _shaft(s: Surface, local: np.ndarray) -> np.ndarray:
+    theta, z = np.arctan2(local[:, 1], local[:, 0]), local[:, 2]
+    phase = 2.3 * (s.arm + 1)
+    streaks = np.sin(97 * theta + 3.1 * np.sin(2 * np.pi * z / 0.0131 + phase)) * \
+        np.sin(2 * np.pi * z / 0.0023 + 41 * theta + phase)
+    mottle = np.sin(2 * np.pi * z / 0.0071 + 5 * theta + phase) + np.sin(13 * theta - 2 * np.pi * z / 0.0043)
+    return 0.82 + 0.16 * streaks + 0.07 * mottle
 
 
 def _shaft_texture(points: np.ndarray, surfaces: list[Surface], sid: np.ndarray) -> np.ndarray:
     """Albedo factor of the shafts, in the part's own frame: the fibre-wound or bead-blasted finish of a real
     shaft, fine streaks along it mottled every few millimetres (the reference's shafts are textured grey or
     dark, not a uniform paint)."""
-    out = np.ones(len(points), np.float32)
-    for k in np.unique(sid):
-        s = surfaces[k]
-        if s.part_pose is None:
-            continue
-        sel = sid == k
-        local = s.part_pose.inverse().transform_points(points[sel]).astype(np.float32)
-        theta, z = np.arctan2(local[:, 1], local[:, 0]), local[:, 2]
-        phase = 2.3 * (s.arm + 1)
-        streaks = np.sin(97 * theta + 3.1 * np.sin(2 * np.pi * z / 0.0131 + phase)) * \
-            np.sin(2 * np.pi * z / 0.0023 + 41 * theta + phase)
-        mottle = np.sin(2 * np.pi * z / 0.0071 + 5 * theta + phase) + np.sin(13 * theta - 2 * np.pi * z / 0.0043)
-        out[sel] = 0.82 + 0.16 * streaks + 0.07 * mottle
-    return out
+    return _part_frame_texture(points, surfaces, sid, _shaft)
 
 
 def shade(hits: Hits, surfaces: list[Surface], maps: TissueMaps, profile: ProcedureProfile,
