@@ -448,7 +448,7 @@ def test_an_image_only_checkpoint_predicts_a_bare_folder_of_images_and_a_kinemat
         shutil.copy(rec.left, folder / rec.left.name)
     res = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method="unet", epochs=1), "tiny",
                 progress=False, limit_train_batches=1)
-    code, stdout, err = tipseg_main("predict", res.best, folder, "--out", tmp_path / "p")
+    code, _, err = tipseg_main("predict", res.best, folder, "--out", tmp_path / "p")
     assert code == 0, err
     labels = sorted((tmp_path / "p" / "labels").glob("*.png"))
     assert len(labels) == 3

@@ -106,7 +106,7 @@ def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_pat
 
     fold = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
     out = tmp_path / "cv"
-    code, stdout, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", f"vkgl[{variant}]", *FAST)
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", f"vkgl[{variant}]", *FAST)
     assert code == 0, err
     metrics = json.loads(next((out / "runs").glob("vkgl-*/*/metrics.json")).read_text())
     model = metrics["provenance"]["config"]["model"]

@@ -772,15 +772,21 @@ def bench_sim_to_real_cmd(
 def _train_config(preset_name: str, method: str, variant: str | None, epochs: int | None, batch_size: int | None,
                   seed: int, config: str | None = None, **extra):
     """The TrainConfig of a preset (or of a YAML file) with the command line's overrides."""
-    from tipseg.config import TrainConfig, load_yaml_config, override_train_config, split_variant, train_config
+    from typing import get_args
+
+    from tipseg.config import (
+        VARIANT_MODIFIERS,
+        ModelVariant,
+        TrainConfig,
+        load_yaml_config,
+        override_train_config,
+        split_variant,
+        train_config,
+    )
+    from tipseg.errors import TipsegError
 
     fields: dict = {}
     if variant is not None:
-        from typing import get_args
-
-        from tipseg.config import VARIANT_MODIFIERS, ModelVariant
-        from tipseg.errors import TipsegError
-
         given = variant
         variant, fields = split_variant(variant)
         if variant not in get_args(ModelVariant):

@@ -48,7 +48,7 @@ def random_error(kinematics, scale: float, rng: np.random.Generator, model: Devi
     t = size * (axial * rng.choice([-1.0, 1.0]) * np.array([0.0, 0.0, 1.0]) + np.sqrt(1 - axial**2) * lateral)
     camera = Pose(t, Rotation.from_rotvec(angle * _unit(rng)).as_quat())
     arms = {}
-    for name, arm in kinematics.arms.items():
+    for name in kinematics.arms:
         shaft = kinematics.in_camera(name, "base").rotation.apply([0.0, 0.0, 1.0])  # the shaft in the camera frame
         omega = scale * deg(rng.normal(0.0, [m.outer_error_deg, m.outer_error_deg, m.roll_error_deg]))
         tau = scale * 1e-3 * rng.normal(0.0, m.insertion_error_mm) * shaft
