@@ -158,19 +158,11 @@ def test_the_byte_defining_libraries_are_the_pinned_versions():
                        "will differ from the committed ones (install with `make setup`, which applies constraints.txt)")
 
 
-#: The `tiny` bytes (seed 0; sha256, first 16 hex digits, of every file but dataset.yaml) by the kernels
-#: OpenBLAS picked (threadpoolctl's ``architecture``), with constraints.txt's versions. Update an entry
-#: deliberately, and say in the commit that committed benchmark runs on regenerated data start over.
-TINY_BYTES_BY_BLAS = {
-    "SkylakeX": "59f38d68c2b0ea25",  # Intel Xeon with AVX-512, generator version 4 (f3f598521102b574 at 3, 522fe7fd04ce0589 at 2, fce3b96afd7f5ebd at 1)
-}
-
-
-def _blas_architecture() -> str | None:
-    from threadpoolctl import threadpool_info
-
-    archs = {i.get("architecture") for i in threadpool_info() if i.get("internal_api") == "openblas"}
-    return archs.pop() if len(archs) == 1 else None
+#: The `tiny` bytes (seed 0; sha256, first 16 hex digits, of every file but dataset.yaml), with constraints.txt's
+#: versions, on every CPU (generator version 4.1 rounds kinematics.csv, the one file whose bytes depended on the
+#: OpenBLAS kernels). Update it deliberately, and say in the commit that committed benchmark runs on regenerated
+#: data start over. (Version 4 gave 59f38d68c2b0ea25 on SkylakeX kernels and 7a51db4320ebde09 on Haswell/Zen.)
+TINY_BYTES = "1967856e82cb5188"
 
 
 def _tree_hash(root) -> str:
@@ -184,16 +176,31 @@ def _tree_hash(root) -> str:
     return h.hexdigest()[:16]
 
 
-def test_tiny_bytes_are_the_recorded_ones_for_these_kernels(tiny):
-    """A change of the generator that alters a seed's bytes fails here, on every machine whose OpenBLAS
-    kernels have a recorded hash; elsewhere the hash is reported and the test skips (the bytes depend on
-    the CPU: docs/synthetic-data.md, "Determinism")."""
+def test_tiny_bytes_are_the_recorded_ones(tiny):
+    """A change of the generator or of a numeric library that alters a seed's bytes fails here, on any CPU
+    (docs/synthetic-data.md, "Determinism")."""
     root, _ = tiny
-    got, arch = _tree_hash(root), _blas_architecture()
-    if arch in TINY_BYTES_BY_BLAS:
-        assert got == TINY_BYTES_BY_BLAS[arch], (
-            f"the tiny bytes on OpenBLAS {arch} kernels are {got}, recorded {TINY_BYTES_BY_BLAS[arch]}: the generator "
-            "or a numeric library changed (install with `make setup`, which applies constraints.txt)")
-    else:
-        pytest.skip(f"no recorded tiny hash for OpenBLAS kernels {arch!r} (this machine gives {got}); "
-                    "record it in TINY_BYTES_BY_BLAS")
+    got = _tree_hash(root)
+    assert got == TINY_BYTES, (f"the tiny bytes are {got}, recorded {TINY_BYTES}: the generator or a numeric "
+                               "library changed (install with `make setup`, which applies constraints.txt)")
+
+
+def test_bytes_do_not_depend_on_the_blas_kernels(tmp_path):
+    """The same seed on OpenBLAS's Sandybridge kernels (forced; other last bits in every matrix product) and on
+    the machine's own gives the same files: version 4's kinematics.csv differed there."""
+    import os
+    import subprocess
+    import sys
+
+    roots = []
+    for kernels in (None, "Sandybridge"):
+        env = dict(os.environ)
+        env.pop("OPENBLAS_CORETYPE", None)
+        if kernels:
+            env["OPENBLAS_CORETYPE"] = kernels
+        root = tmp_path / (kernels or "own")
+        subprocess.run([sys.executable, "-c", "from tipseg.cli import main; main()", "synth", str(root), "--preset", "tiny", "-p",
+                        "porcine_distal_gastrectomy", "--frames", "2", "--workers", "1"], env=env, check=True,
+                       capture_output=True)
+        roots.append(root)
+    assert _tree_hash(roots[0]) == _tree_hash(roots[1])

@@ -377,8 +377,20 @@ def _build_tracks(table: KinematicsTable, sets: dict[str, list], tainted: set, l
         log.report("camera rows here and a static camera pose in camera.yaml: keep one of the two", table.path)
 
 
+#: Decimals kept in kinematics.csv's poses and jaw (metres, unit quaternions, radians): 1 nm and 1 nrad, far
+#: below any robot's resolution. Rounding there makes the file's bytes the same on every CPU: OpenBLAS picks
+#: its kernels per CPU and the generator's matrix products differ in their last bits (up to 3e-16), which a
+#: full-precision repr writes out (docs/synthetic-data.md, "Determinism").
+POSE_DECIMALS = 9
+
+
 def _fmt(v: float) -> str:
     return repr(float(v))
+
+
+def _fmt_pose(v: float) -> str:
+    """``v`` rounded to :data:`POSE_DECIMALS`, with -0.0 written as 0.0 (a last-bit -1e-17 is not a sign)."""
+    return repr(round(float(v), POSE_DECIMALS) + 0.0)
 
 
 def write_kinematics(path: str | Path, rows: Iterable[KinematicsRow]) -> int:
@@ -390,8 +402,8 @@ def write_kinematics(path: str | Path, rows: Iterable[KinematicsRow]) -> int:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(header)
         for r in rows:
-            out = [_fmt(r.timestamp_s), r.arm, r.instrument_type, r.part, *map(_fmt, r.pose.as_row())]
+            out = [_fmt(r.timestamp_s), r.arm, r.instrument_type, r.part, *map(_fmt_pose, r.pose.as_row())]
             if with_jaw:
-                out.append("" if r.jaw is None else _fmt(r.jaw))
+                out.append("" if r.jaw is None else _fmt_pose(r.jaw))
             w.writerow(out)
     return len(rows)

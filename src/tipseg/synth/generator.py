@@ -52,7 +52,13 @@ from tipseg.synth.profiles import ProcedureProfile, load_profiles
 #: of the field (shafts from the image's lower corners, as in a robotic set-up), longer working distances,
 #: wider jaws, worn dull steel with serrated jaws, hover kept off the lens, per-procedure scopes (field of view,
 #: 0 or 30 degrees) and distractors on the tissue (suture, needle, gauze, clips), softer edge enhancement.
-GENERATOR_VERSION = "4"
+#: 4: each arm's own shaft finish (grey to black, textured), satin shafts, brighter worn steel, tissue
+#: micro-relief on the wet zones only with fibrous striation. 4.1: version 4's worlds, images and labels, with
+#: kinematics.csv rounded to 1e-9 (``tipseg.data.kinematics.POSE_DECIMALS``), so that a seed gives the same
+#: bytes on every CPU (4's full-precision poses differed in their last bits between OpenBLAS kernels).
+GENERATOR_VERSION = "4.1"
+#: The versions whose worlds (motion, deviations, truth) this code rebuilds (:func:`tipseg.synth.scenarios.replay`).
+SAME_WORLD_VERSIONS = ("4", "4.1")
 #: Random streams per procedure (the third seed word).
 _TISSUE, _MOTION, _DEVIATION, _KINEMATICS, _SLOT, _DISTRACTORS, _FINISH = 0, 1, 2, 3, 4, 5, 6
 #: First frame time (s): leaves kinematics rows before the first frame.

@@ -87,7 +87,7 @@ def replay(dataset, procedure: str) -> Replay:
     """Rebuild ``procedure``'s generator world from a dataset written by ``tipseg synth`` (a clear error for
     any other dataset or an unknown procedure)."""
     from tipseg.config import SynthConfig
-    from tipseg.synth.generator import GENERATOR_VERSION, ProcedureJob, ProcedureWorld
+    from tipseg.synth.generator import GENERATOR_VERSION, SAME_WORLD_VERSIONS, ProcedureJob, ProcedureWorld
     from tipseg.synth.profiles import ProcedureProfile
 
     meta = dataset.meta or {}
@@ -95,10 +95,10 @@ def replay(dataset, procedure: str) -> Replay:
     if meta.get("generator") != "tipseg synth" or "profiles" not in meta:
         raise TipsegError("scenarios can only be replayed for a dataset written by tipseg synth "
                           "(dataset.yaml has no generator config)", where)
-    if str(meta.get("generator_version")) != GENERATOR_VERSION:  # the motion code is this version's
+    if str(meta.get("generator_version")) not in SAME_WORLD_VERSIONS:  # the motion code is these versions'
         written = meta.get("generator_version") or "a version before versions were recorded"
         raise TipsegError(f"written by generator version {written}; this tipseg replays version {GENERATOR_VERSION} "
-                          "only (its motion differs): regenerate the dataset with tipseg synth", where)
+                          f"(and {', '.join(SAME_WORLD_VERSIONS[:-1])}, the same worlds) only (its motion differs): regenerate the dataset with tipseg synth", where)
     names = list(meta["profiles"])
     if procedure not in names:
         raise TipsegError(f"unknown procedure {procedure!r}; this dataset has {names}", where)
