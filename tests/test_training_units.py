@@ -215,3 +215,27 @@ def test_fast_labels_back_equals_the_argmax_of_the_resized_logits(src_hw, dst_hw
     fast = lb.labels_back(logits)
     assert fast.shape == src_hw and fast.dtype == np.uint8
     assert (fast == reference).mean() > 0.9999  # only float rounding at exact ties may differ
+
+
+@pytest.mark.parametrize("schedule, expected", [
+    ("cosine", [1e-3, 1e-3 * (1 + np.cos(np.pi / 4)) / 2, 5e-4, 1e-3 * (1 + np.cos(3 * np.pi / 4)) / 2]),
+    ("step", [1e-3] * 4),  # the paper's StepLR: x0.8 only after 5 epochs
+])
+def test_the_learning_rate_schedules_per_epoch(schedule, expected):
+    """``cosine`` anneals lr_e = lr (1 + cos(pi e / epochs)) / 2 over the run's epochs; ``step`` is the paper's."""
+    from tipseg.engine.module import SegmentationModule
+
+    cfg = train_config("tiny", epochs=4, lr_schedule=schedule)
+    opt = SegmentationModule(cfg.model_dump(mode="json"), "tiny").configure_optimizers()
+    lrs = []
+    for _ in range(4):
+        lrs.append(opt["optimizer"].param_groups[0]["lr"])
+        opt["optimizer"].step()
+        opt["lr_scheduler"]["scheduler"].step()
+    assert lrs == pytest.approx(expected)
+
+
+def test_train_refuses_an_unknown_lr_schedule(tipseg_main, tiny_dataset, tmp_path):
+    code, _, err = tipseg_main("train", tiny_dataset, "-p", "cadaver_tme", "--preset", "tiny", "--out", tmp_path / "r",
+                               "--lr-schedule", "linear")
+    assert code != 0 and "lr_schedule" in err and "'step' or 'cosine'" in err and not (tmp_path / "r").exists()

@@ -768,6 +768,14 @@ def bench_sim_to_real_cmd(
             f"{k} {100 * v['mean']:.1f} [{100 * v['ci_low']:.1f}, {100 * v['ci_high']:.1f}]" for k, v in s["means"].items()))
 
 
+_LR_SCHEDULE_HELP = "Override the preset's learning-rate schedule: step (the paper's StepLR) or cosine (docs/training.md)."
+
+
+def _lr_schedule_option():
+    """The one ``--lr-schedule`` option of train and cv."""
+    return typer.Option(None, "--lr-schedule", help=_LR_SCHEDULE_HELP)
+
+
 # --- training, evaluation, cross-validation (issue 7) -----------------------------------------------
 def _train_config(preset_name: str, method: str, variant: str | None, epochs: int | None, batch_size: int | None,
                   seed: int, config: str | None = None, **extra):
@@ -816,6 +824,7 @@ def train_cmd(
     config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
     epochs: int = typer.Option(None, "--epochs", min=1, help="Override the preset's epochs."),
     batch_size: int = typer.Option(None, "--batch-size", min=1),
+    lr_schedule: str = _lr_schedule_option(),
     seed: int = typer.Option(0, "--seed", min=0),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.ckpt."),
     devices: str = typer.Option("1", "--devices", help="Devices per node (a number, or 'auto')."),
@@ -839,7 +848,8 @@ def train_cmd(
 
         raise TipsegError(f"--variant is for vkgl only, not {method!r}")
     _check_method(method)
-    cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers)
+    cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers,
+                        lr_schedule=lr_schedule)
     dev = devices if devices == "auto" else int(devices)
     res = train(_calibrated(dataset, calibration), procedures, out, cfg, preset_name if not config else config,
                 resume=resume, devices=dev,
@@ -927,6 +937,7 @@ def cv_cmd(
     preset_name: str = typer.Option("cpu", "--preset", help="paper, cpu, realtime or tiny."),
     config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
     epochs: int = typer.Option(None, "--epochs", min=1),
+    lr_schedule: str = _lr_schedule_option(),
     test_time: str = typer.Option("bn", "--test-time", help="Test-time adaptation for the tables: bn, none, tent."),
     cache_dir: str = typer.Option(None, "--cache-dir"),
     max_batches: int = typer.Option(None, "--max-batches", min=1, help="Limit training batches per epoch (smoke tests)."),
@@ -950,7 +961,8 @@ def cv_cmd(
 
     if test_time not in ("none", "bn", "tent"):
         raise TipsegError(f"unknown --test-time {test_time!r}; choose none, bn or tent")
-    base = _train_config(preset_name, "vkgl", None, epochs, None, 0, config, test_time=test_time)
+    base = _train_config(preset_name, "vkgl", None, epochs, None, 0, config, test_time=test_time,
+                         lr_schedule=lr_schedule)
     specs = list(methods) + [f"vkgl[{v}]" for v in (variants or [])]
     scales = _parse_scales(robustness or [])
     res = cross_validate(dataset, specs, out, base, preset_name if not config else config, seeds or [0], folds,

@@ -144,6 +144,10 @@ class ModelConfig(StrictModel):
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
     epochs: int = Field(100, ge=1, le=100000)
+    #: The learning rate over the ``epochs``: ``step`` is the paper's StepLR (TrainConfig's ``lr_step`` and
+    #: ``lr_gamma``); ``cosine`` anneals from ``lr`` to 0 along half a cosine, stepped per epoch
+    #: (docs/training.md, "Schedules").
+    lr_schedule: Literal["step", "cosine"] = "step"
 
     @model_validator(mode="after")
     def _check_widths(self) -> ModelConfig:

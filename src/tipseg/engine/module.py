@@ -1,7 +1,8 @@
 """The Lightning module: one network (VKGL or a baseline), its loss, the paper's optimiser and schedule.
 
     L = L_seg + lambda_nc L_nc + lambda_ds L_ds          (tipseg.losses.VKGLLoss)
-    Adam(lr = 1e-3), StepLR(step = 5 epochs, gamma = 0.8)
+    Adam(lr = 1e-3), StepLR(step = 5 epochs, gamma = 0.8)      (model.lr_schedule "step", the paper's)
+    lr_e = lr (1 + cos(pi e / epochs)) / 2                     (model.lr_schedule "cosine")
 
 Baselines return logits only, so for them the loss is L_seg alone; every method sees the same labels,
 input size and schedule. Validation scores the mean per-image tip Dice on the training procedures'
@@ -68,5 +69,8 @@ class SegmentationModule(L.LightningModule):
 
     def configure_optimizers(self):
         opt = torch.optim.Adam(self.net.parameters(), lr=self.cfg.lr)
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=self.cfg.lr_step, gamma=self.cfg.lr_gamma)
+        if self.cfg.model.lr_schedule == "cosine":
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=self.cfg.model.epochs)
+        else:
+            sched = torch.optim.lr_scheduler.StepLR(opt, step_size=self.cfg.lr_step, gamma=self.cfg.lr_gamma)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
