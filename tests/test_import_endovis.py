@@ -79,6 +79,21 @@ def test_endovis_release_becomes_a_valid_image_only_dataset(tmp_path, tipseg_mai
     assert {s["label"] for s in doc["shapes"]} == {"base", "wrist", "tip"}
 
 
+def test_instrument_folders_without_the_labels_suffix_are_imported(tmp_path, tipseg_main):
+    """The release's videos 6 and 7 name some mask folders without ``_labels`` (``Prograsp_Forceps/``): they are
+    instruments like the others, not silently dropped."""
+    expected = _write_release(tmp_path / "release", n_datasets=1, n_frames=1)
+    gt = tmp_path / "release" / "instrument_dataset_1" / "ground_truth"
+    (gt / "Maryland_Bipolar_Forceps_labels").rename(gt / "Maryland_Bipolar_Forceps")
+    code, _, err = tipseg_main("import", "endovis", tmp_path / "release", "--out", tmp_path / "ds")
+    assert code == 0, err
+    proc = read_dataset(tmp_path / "ds").procedures["instrument_dataset_1"]
+    exact, inst = proc.load_mask(0)
+    want, want_inst = expected[("instrument_dataset_1", "000000")]
+    np.testing.assert_array_equal(exact, want)
+    np.testing.assert_array_equal(inst, want_inst)
+
+
 def test_a_predicted_endovis_mask_reads_back_as_the_same_labels(tmp_path):
     """``predict --format endovis`` writes ENDOVIS_VALUES[labels]; the importer maps it back to our ids."""
     labels = np.array([[0, 1, 2, 3], [3, 2, 1, 0]], np.uint8)

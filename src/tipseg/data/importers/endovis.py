@@ -11,7 +11,8 @@ The challenge's release layout, one procedure per ``instrument_dataset_N``::
 Each instrument folder becomes an instance (``group_id`` = its index in name order) and its values map to
 our parts: shaft 10 -> base 1, wrist 20 -> wrist 2, claspers 30 -> tip 3 (docs/data-format.md). Where two
 instruments overlap, the higher part wins. ``Other_labels`` (non-robotic tools in the release) is not a
-robotic instrument with parts and is skipped, and said so. Frames whose size is 1920x1080 are cropped to
+robotic instrument with parts and is skipped, and said so. Every other folder of ``ground_truth/`` is an
+instrument, with or without the ``_labels`` suffix (the release has both). Frames whose size is 1920x1080 are cropped to
 the 1280x1024 centre (``crop=False`` keeps them whole).
 
 The release has no kinematics, timestamps or intrinsics: the procedures are image-only (no kinematics.csv),
@@ -35,7 +36,8 @@ from tipseg.parts import ENDOVIS_PARTS
 FULL_HD = (1920, 1080)
 #: The 1280x1024 content of a 1920x1080 EndoVis 2017 frame: x0, y0, width, height.
 CONTENT_BOX = (320, 28, 1280, 1024)
-SKIPPED_FOLDERS = ("Other_labels",)
+#: ground_truth/ folders that are not a robotic instrument with parts (by instrument name): skipped, and said so.
+SKIPPED_INSTRUMENTS = ("Other",)
 _FRAME = re.compile(r"^frame(\d+)\.png$")
 
 
@@ -45,6 +47,12 @@ class EndoVisImport:
     procedures: dict[str, int] = field(default_factory=dict)  #: frames written per procedure
     instruments: dict[str, list[str]] = field(default_factory=dict)  #: instrument folders per procedure
     notes: list[str] = field(default_factory=list)
+
+
+def instrument_name(folder: Path) -> str:
+    """The instrument a ground_truth/ folder holds: ``Left_Prograsp_Forceps_labels`` -> ``Left_Prograsp_Forceps``
+    (the release names most folders so, a few without the suffix)."""
+    return folder.name.removesuffix("_labels")
 
 
 def find_procedures(src: Path) -> list[Path]:
@@ -112,9 +120,11 @@ def import_endovis(src: str | Path, out: str | Path, *, fps: float = 1.0, crop: 
             if not frames:
                 raise TipsegError("no frameNNN.png files in left_frames/", folder / "left_frames")
             gt = folder / "ground_truth"
-            inst_dirs = sorted(p for p in gt.iterdir() if p.is_dir() and p.name.endswith("_labels")) if gt.is_dir() else []
-            skipped = [p for p in inst_dirs if p.name in SKIPPED_FOLDERS]
-            inst_dirs = [p for p in inst_dirs if p.name not in SKIPPED_FOLDERS]
+            # every folder of ground_truth/ is one instrument's masks: most end in _labels, but the release's
+            # video 6 has Prograsp_Forceps/ and video 7 Left_Bipolar_Forceps/ and Right_Vessel_Sealer/
+            inst_dirs = sorted(p for p in gt.iterdir() if p.is_dir()) if gt.is_dir() else []
+            skipped = [p for p in inst_dirs if instrument_name(p) in SKIPPED_INSTRUMENTS]
+            inst_dirs = [p for p in inst_dirs if instrument_name(p) not in SKIPPED_INSTRUMENTS]
             if skipped:
                 result.notes.append(f"{folder.name}: skipped {', '.join(p.name for p in skipped)} (no robotic parts)")
             if not inst_dirs:
@@ -153,7 +163,7 @@ def import_endovis(src: str | Path, out: str | Path, *, fps: float = 1.0, crop: 
                         instances[win] = arm
                 pw.add_frame(int(_FRAME.match(path.name).group(1)), k / fps, left, right, labels, instances)
             result.procedures[folder.name] = len(frames)
-            result.instruments[folder.name] = [d.name[: -len("_labels")] for d in inst_dirs]
+            result.instruments[folder.name] = [instrument_name(d) for d in inst_dirs]
     return result
 
 
