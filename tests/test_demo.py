@@ -11,4 +11,6 @@ def test_demo_runs_the_pipeline_end_to_end(tmp_path):
     text = res.report.read_text()
     assert DEMO_TEST_PROCEDURE in text and "| vkgl |" in text and "qualitative.png" in text
     assert (res.report.parent / "cv" / "qualitative.png").is_file()
+    tables = text.split("tables in `cv/` (")[1].split(")")[0].split(", ")
+    assert len(tables) == len(set(tables)) and "table1.md" in tables  # each table once, by its path under cv/
     assert any("5 procedures" in line for line in res.summary)

@@ -44,6 +44,12 @@ class DemoResult:
     summary: list[str]
 
 
+def _tables(files: list[str], cv: Path) -> list[str]:
+    """The Markdown tables among the cv files, as paths under ``cv`` (the test-time-BN-off tables sit in a
+    subfolder under the same names: by name alone they read as listed twice)."""
+    return [Path(f).relative_to(cv).as_posix() for f in files if f.endswith(".md")]
+
+
 def run_demo(out: str | Path, frames: int = 24, seed: int = 0, epochs: int = 15, preset: str = "cpu",
              progress: bool | None = None, max_batches: int | None = None, log=None) -> DemoResult:
     from tipseg.config import SYNTH_PRESETS, SynthConfig, load_config, train_config
@@ -91,7 +97,7 @@ def run_demo(out: str | Path, frames: int = 24, seed: int = 0, epochs: int = 15,
         "",
         "The data: ![contact sheet](sheet.png)",
         "",
-        f"Made by `tipseg demo --out {out}`; tables in `cv/` ({', '.join(Path(f).name for f in res['files'] if f.endswith('.md'))}).",
+        f"Made by `tipseg demo --out {out}`; tables in `cv/` ({', '.join(_tables(res['files'], out / 'cv'))}).",
     ]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines) + "\n")
