@@ -132,6 +132,10 @@ def test_a_known_hand_eye_and_joint_offsets_are_recovered(known_case):
     assert not fit.rcm_check["flagged"], fit.rcm_check  # the RCMs were right
     # every estimated term is reported with a standard deviation and its data share
     assert set(fit.observability["data_share"]) == set(fit.names) and np.all(np.asarray(fit.calibration.camera_sigma) > 0)
+    within = fit.observability["camera_rotation_translation_correlations"]
+    assert len(within) == 3 and all(w["rotation"] in ("camera_rx", "camera_ry", "camera_rz") and
+                                    w["translation"] in ("camera_tx", "camera_ty", "camera_tz") for w in within)
+    assert abs(within[0]["correlation"]) >= abs(within[-1]["correlation"])
 
 
 #: a hand-eye drift of 0.8 degrees and 1.6 mm over 7 s (frames 0-7; twice the generator's drift magnitudes, so that

@@ -414,12 +414,18 @@ def _observability(names: list[str], cov: np.ndarray, info_prior_units: np.ndarr
             if names[i].startswith("camera") != names[j].startswith("camera"):
                 strongest.append((abs(corr[i, j]), names[i], names[j], corr[i, j]))
     strongest.sort(reverse=True)
+    # within the camera: a tilt and a sideways shift move instruments at one depth alike (d = Z theta), so
+    # only the instruments' spread in depth tells them apart
+    rot, shift = ([names.index(n) for n in group if n in names] for group in (CAMERA_FREE[:3], CAMERA_FREE[3:]))
+    within = sorted(((abs(corr[i, j]), names[i], names[j], corr[i, j]) for i in rot for j in shift), reverse=True)
     return {"data_share": {n: round(float(s), 4) for n, s in zip(names, share, strict=True)},
             "set_by_prior": [n for n, s in zip(names, share, strict=True) if s < 0.5],
             "weakest_direction": {"information_over_prior": round(float(evals[0]), 4),
                                   "terms": {names[i]: round(float(weak[i]), 3) for i in top}},
             "camera_arm_correlations": [{"camera": a, "arm": b, "correlation": round(float(c), 3)}
-                                        for _, a, b, c in strongest[:5]]}
+                                        for _, a, b, c in strongest[:5]],
+            "camera_rotation_translation_correlations": [{"rotation": a, "translation": b, "correlation": round(float(c), 3)}
+                                                         for _, a, b, c in within[:3]]}
 
 
 def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: list, instruments: dict,
