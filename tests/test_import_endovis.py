@@ -141,3 +141,43 @@ def test_endovis_bad_input_is_one_line(case, tmp_path, tipseg_main):
     assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
     for n in needles:
         assert n in err, err
+
+
+def test_the_test_releases_combined_part_masks_are_imported(tmp_path, tipseg_main):
+    """The test release's ground_truth/PartsSegmentation/ (shaft 30, wrist 100, claspers 255, 60 a tool without
+    parts) is read instead of per-instrument folders; BinarySegmentation/ and TypeSegmentation/ are skipped."""
+    x0, y0, w, h = CONTENT_BOX
+    folder = tmp_path / "release" / "instrument_dataset_9"
+    for sub in ("left_frames", "ground_truth/PartsSegmentation", "ground_truth/TypeSegmentation",
+                "ground_truth/BinarySegmentation"):
+        (folder / sub).mkdir(parents=True)
+    img = np.zeros((1080, 1920, 3), np.uint8)
+    img[y0:y0 + h, x0:x0 + w] = 120
+    cv2.imwrite(str(folder / "left_frames" / "frame000.png"), img)
+    m = np.zeros((1080, 1920), np.uint8)
+    m[400:500, x0 + 100: x0 + 400] = 30
+    m[400:500, x0 + 400: x0 + 500] = 100
+    m[420:480, x0 + 500: x0 + 600] = 255
+    m[800:810, x0 + 10: x0 + 20] = 60
+    cv2.imwrite(str(folder / "ground_truth" / "PartsSegmentation" / "frame000.png"), m)
+    for sub, v in (("TypeSegmentation", 3), ("BinarySegmentation", 255)):
+        cv2.imwrite(str(folder / "ground_truth" / sub / "frame000.png"), (m > 0).astype(np.uint8) * v)
+    code, _, err = tipseg_main("import", "endovis", tmp_path / "release", "--out", tmp_path / "ds")
+    assert code == 0, err
+    assert "skipped BinarySegmentation, TypeSegmentation" in err
+    exact, _ = read_dataset(tmp_path / "ds").procedures["instrument_dataset_9"].load_mask(0)
+    want = np.zeros((h, w), np.uint8)
+    want[400 - y0:500 - y0, 100:400], want[400 - y0:500 - y0, 400:500], want[420 - y0:480 - y0, 500:600] = 1, 2, 3
+    np.testing.assert_array_equal(exact, want)  # 60 (no parts) is background
+
+
+def test_a_test_release_mask_with_another_value_names_the_accepted_ones(tmp_path, tipseg_main):
+    folder = tmp_path / "release" / "instrument_dataset_9"
+    (folder / "left_frames").mkdir(parents=True)
+    (folder / "ground_truth" / "PartsSegmentation").mkdir(parents=True)
+    cv2.imwrite(str(folder / "left_frames" / "frame000.png"), np.full((1080, 1920, 3), 100, np.uint8))
+    m = np.zeros((1080, 1920), np.uint8)
+    m[500:510, 600:610] = 20  # a training-release value in a test-release mask
+    cv2.imwrite(str(folder / "ground_truth" / "PartsSegmentation" / "frame000.png"), m)
+    code, _, err = tipseg_main("import", "endovis", tmp_path / "release", "--out", tmp_path / "ds")
+    assert code != 0 and "unexpected mask value(s) [20]" in err and "100 (wrist)" in err

@@ -12,7 +12,9 @@ Each instrument folder becomes an instance (``group_id`` = its index in name ord
 our parts: shaft 10 -> base 1, wrist 20 -> wrist 2, claspers 30 -> tip 3 (docs/data-format.md). Where two
 instruments overlap, the higher part wins. ``Other_labels`` (non-robotic tools in the release) is not a
 robotic instrument with parts and is skipped, and said so. Every other folder of ``ground_truth/`` is an
-instrument, with or without the ``_labels`` suffix (the release has both). Frames whose size is 1920x1080 are cropped to
+instrument, with or without the ``_labels`` suffix (the release has both). The test release's
+``ground_truth/PartsSegmentation/`` (one combined mask per frame: shaft 30, wrist 100, claspers 255) is read
+instead where it exists. Frames whose size is 1920x1080 are cropped to
 the 1280x1024 centre (``crop=False`` keeps them whole).
 
 The release has no kinematics, timestamps or intrinsics: the procedures are image-only (no kinematics.csv),
@@ -38,6 +40,12 @@ FULL_HD = (1920, 1080)
 CONTENT_BOX = (320, 28, 1280, 1024)
 #: ground_truth/ folders that are not a robotic instrument with parts (by instrument name): skipped, and said so.
 SKIPPED_INSTRUMENTS = ("Other",)
+#: The test release's ground_truth/ holds combined masks instead: PartsSegmentation/ (shaft 30, wrist 100,
+#: claspers 255, and 60 for a tool without parts, read as background like Other_labels), beside
+#: BinarySegmentation/ and TypeSegmentation/ (no parts: skipped).
+TEST_PARTS_FOLDER = "PartsSegmentation"
+_ENDOVIS_NAMES = {0: "a tool without parts", 1: "shaft", 2: "wrist", 3: "claspers"}  #: our part id -> the release's word
+ENDOVIS_TEST_PARTS = {30: ENDOVIS_PARTS[10], 100: ENDOVIS_PARTS[20], 255: ENDOVIS_PARTS[30], 60: 0}
 _FRAME = re.compile(r"^frame(\d+)\.png$")
 
 
@@ -71,8 +79,8 @@ def find_procedures(src: Path) -> list[Path]:
     return found
 
 
-def read_part_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """One instrument's EndoVis mask (values 0/10/20/30) -> our part ids 0..3 (uint8)."""
+def read_part_mask(path: Path, size: tuple[int, int], values: dict[int, int] = ENDOVIS_PARTS) -> np.ndarray:
+    """One instrument's EndoVis mask (values 0/10/20/30, or those of ``values``) -> our part ids 0..3 (uint8)."""
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if m is None:
         raise DataFormatError("cannot read this mask", path)
@@ -82,13 +90,12 @@ def read_part_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
         m = m[..., 0]
     if (m.shape[1], m.shape[0]) != size:
         raise DataFormatError(f"mask is {m.shape[1]}x{m.shape[0]} but its frame is {size[0]}x{size[1]}", path)
-    values = set(np.unique(m).tolist()) - {0}
-    bad = sorted(values - set(ENDOVIS_PARTS))
+    bad = sorted(set(np.unique(m).tolist()) - {0} - set(values))
     if bad:
-        raise DataFormatError(f"unexpected mask value(s) {bad}; accepted: 0 (background), 10 (shaft), "
-                              "20 (wrist), 30 (claspers)", path)
+        names = ", ".join(f"{v} ({_ENDOVIS_NAMES[ours]})" for v, ours in values.items())
+        raise DataFormatError(f"unexpected mask value(s) {bad}; accepted: 0 (background), {names}", path)
     lut = np.zeros(256, np.uint8)
-    for v, ours in ENDOVIS_PARTS.items():
+    for v, ours in values.items():
         lut[v] = ours
     return lut[m]
 
@@ -123,8 +130,13 @@ def import_endovis(src: str | Path, out: str | Path, *, fps: float = 1.0, crop: 
             # every folder of ground_truth/ is one instrument's masks: most end in _labels, but the release's
             # video 6 has Prograsp_Forceps/ and video 7 Left_Bipolar_Forceps/ and Right_Vessel_Sealer/
             inst_dirs = sorted(p for p in gt.iterdir() if p.is_dir()) if gt.is_dir() else []
-            skipped = [p for p in inst_dirs if instrument_name(p) in SKIPPED_INSTRUMENTS]
-            inst_dirs = [p for p in inst_dirs if instrument_name(p) not in SKIPPED_INSTRUMENTS]
+            values = ENDOVIS_PARTS
+            if (gt / TEST_PARTS_FOLDER).is_dir():  # the test release: one combined part mask per frame
+                skipped = [p for p in inst_dirs if p.name != TEST_PARTS_FOLDER]
+                inst_dirs, values = [gt / TEST_PARTS_FOLDER], ENDOVIS_TEST_PARTS
+            else:
+                skipped = [p for p in inst_dirs if instrument_name(p) in SKIPPED_INSTRUMENTS]
+                inst_dirs = [p for p in inst_dirs if instrument_name(p) not in SKIPPED_INSTRUMENTS]
             if skipped:
                 result.notes.append(f"{folder.name}: skipped {', '.join(p.name for p in skipped)} (no robotic parts)")
             if not inst_dirs:
@@ -157,7 +169,7 @@ def import_endovis(src: str | Path, out: str | Path, *, fps: float = 1.0, crop: 
                         if not mpath.is_file():
                             raise DataFormatError(f"no mask for {path.name} (every instrument folder needs one per frame)",
                                                   mpath)
-                        part = _crop(read_part_mask(mpath, size), crop)
+                        part = _crop(read_part_mask(mpath, size, values), crop)
                         win = part > labels
                         labels[win] = part[win]
                         instances[win] = arm
