@@ -239,3 +239,25 @@ def test_train_refuses_an_unknown_lr_schedule(tipseg_main, tiny_dataset, tmp_pat
     code, _, err = tipseg_main("train", tiny_dataset, "-p", "cadaver_tme", "--preset", "tiny", "--out", tmp_path / "r",
                                "--lr-schedule", "linear")
     assert code != 0 and "lr_schedule" in err and "'step' or 'cosine'" in err and not (tmp_path / "r").exists()
+
+
+def test_train_keeps_the_config_files_method_and_seed_unless_given(tipseg_main, tiny_dataset, tmp_path):
+    """`tipseg train --config FILE` without --method / --seed trains the file's method with its seed (the options'
+    defaults used to override them: a U-Net config trained VKGL)."""
+    import json
+
+    import yaml
+
+    cfg = train_config("tiny", method="unet", seed=3).model_dump(mode="json")
+    path = tmp_path / "unet.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    code, _, err = tipseg_main("train", tiny_dataset, "-p", "cadaver_tme", "--config", path, "--out", tmp_path / "r",
+                               "--max-batches", "1")
+    assert code == 0, err
+    got = json.loads((tmp_path / "r" / "train.json").read_text())["provenance"]["config"]
+    assert got["method"] == "unet" and got["seed"] == 3
+    code, _, err = tipseg_main("train", tiny_dataset, "-p", "cadaver_tme", "--config", path, "--out", tmp_path / "s",
+                               "--max-batches", "1", "--method", "colleoni", "--seed", "1")
+    assert code == 0, err
+    got = json.loads((tmp_path / "s" / "train.json").read_text())["provenance"]["config"]
+    assert got["method"] == "colleoni" and got["seed"] == 1

@@ -818,14 +818,14 @@ def train_cmd(
     dataset: str = typer.Argument(..., help="Dataset folder (holds dataset.yaml)."),
     procedures: list[str] = typer.Option(..., "--procedures", "-p", help="Training procedures (repeatable)."),
     out: str = typer.Option(..., "--out", help="Run folder (checkpoints, logs, curves)."),
-    method: str = typer.Option("vkgl", "--method", help=_METHOD_HELP),
+    method: str = typer.Option(None, "--method", help=_METHOD_HELP + " Default: vkgl, or the --config file's."),
     variant: str = typer.Option(None, "--variant", help=_VARIANT_HELP),
     preset_name: str = typer.Option("cpu", "--preset", help="paper (960x960, 100 epochs), cpu (160x128, 20), realtime (128x96, 20), tiny."),
     config: str = typer.Option(None, "--config", help="A TrainConfig YAML file instead of a preset."),
     epochs: int = typer.Option(None, "--epochs", min=1, help="Override the preset's epochs."),
     batch_size: int = typer.Option(None, "--batch-size", min=1),
     lr_schedule: str = _lr_schedule_option(),
-    seed: int = typer.Option(0, "--seed", min=0),
+    seed: int = typer.Option(None, "--seed", min=0, help="Training seed (default 0, or the --config file's)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.ckpt."),
     devices: str = typer.Option("1", "--devices", help="Devices per node (a number, or 'auto')."),
     num_nodes: int = typer.Option(1, "--num-nodes", min=1, help="Nodes (multi-node DDP; docs/training.md)."),
@@ -843,13 +843,14 @@ def train_cmd(
     """
     from tipseg.engine.train import train
 
-    if method not in ("vkgl",) and variant:
-        from tipseg.errors import TipsegError
-
-        raise TipsegError(f"--variant is for vkgl only, not {method!r}")
-    _check_method(method)
+    # an option left out keeps the --config file's value (or the preset's): only what is given overrides it
     cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers,
                         lr_schedule=lr_schedule)
+    if cfg.method != "vkgl" and variant:
+        from tipseg.errors import TipsegError
+
+        raise TipsegError(f"--variant is for vkgl only, not {cfg.method!r}")
+    _check_method(cfg.method)
     dev = devices if devices == "auto" else int(devices)
     res = train(_calibrated(dataset, calibration), procedures, out, cfg, preset_name if not config else config,
                 resume=resume, devices=dev,
