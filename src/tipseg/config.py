@@ -146,7 +146,7 @@ class ModelConfig(StrictModel):
     epochs: int = Field(100, ge=1, le=100000)
     #: The learning rate over the ``epochs``: ``step`` is the paper's StepLR (TrainConfig's ``lr_step`` and
     #: ``lr_gamma``); ``cosine`` anneals from ``lr`` to 0 along half a cosine, stepped per epoch
-    #: (docs/training.md, "Schedules").
+    #: (docs/training.md, "Schedules and the fold's cost").
     lr_schedule: Literal["step", "cosine"] = "step"
 
     @model_validator(mode="after")
