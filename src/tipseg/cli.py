@@ -843,6 +843,8 @@ def train_cmd(
     """
     from tipseg.engine.train import train
 
+    if method is not None:
+        _check_method(method)  # before the config, whose name pattern would answer with a less helpful line
     # an option left out keeps the --config file's value (or the preset's): only what is given overrides it
     cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers,
                         lr_schedule=lr_schedule)
