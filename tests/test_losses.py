@@ -127,3 +127,104 @@ def test_shape_mismatch_is_an_error():
         node_contrastive_loss(torch.zeros(1, 3, 2), torch.zeros(1, 3, 4), 0.1)
     with pytest.raises(ValueError, match="present"):
         node_contrastive_loss(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), 0.1, present=torch.ones(1, 2, dtype=bool))
+
+
+# --- nc_negatives "frames" (FrameContrast, beyond the paper) ------------------------------------------------
+def _identity_frame_contrast(memory=0, duplicate_iou=0.5, tau=1.0):
+    from tipseg.losses import FrameContrast
+
+    fc = FrameContrast(2, tau=tau, memory=memory, duplicate_iou=duplicate_iou, grid=(4, 4))
+    fc.project_img, fc.project_kin = torch.nn.Identity(), torch.nn.Identity()  # z = h / |h|, to compute by hand
+    return fc
+
+
+def _renders(shift_base: bool):
+    """Two 8x8 renders: base in the left half (frame 1: the right half when shifted), wrist and tip elsewhere."""
+    r = torch.zeros(2, 8, 8, dtype=torch.long)
+    r[:, :4, :4], r[:, 4:, :4], r[:, 4:, 4:] = 1, 2, 3
+    if shift_base:
+        r[1] = 0
+        r[1, :4, 4:], r[1, 4:, :4], r[1, 4:, 4:] = 1, 2, 3
+    return r
+
+
+def _reference_frames(h_img, h_kin, tau, cross_parts):
+    """FrameContrast written out: own frame's 3 nodes, plus node v of the other frame for v in cross_parts."""
+    terms = []
+    for a, c in ((h_img, h_kin), (h_kin, h_img)):
+        a, c = torch.nn.functional.normalize(a, dim=-1), torch.nn.functional.normalize(c, dim=-1)
+        for n in range(2):
+            for v in range(3):
+                cands = [float(a[n, v] @ c[n, u]) / tau for u in range(3)]
+                if v in cross_parts:
+                    cands.append(float(a[n, v] @ c[1 - n, v]) / tau)
+                terms.append(-math.log(math.exp(cands[v]) / sum(math.exp(x) for x in cands)))
+    return sum(terms) / len(terms)
+
+
+def test_frame_contrast_equals_the_equation_and_leaves_out_duplicate_frames():
+    g = torch.Generator().manual_seed(3)
+    h_img, h_kin = torch.randn(2, 3, 2, generator=g), torch.randn(2, 3, 2, generator=g)
+    present = torch.ones(2, 3, dtype=torch.bool)
+    fc = _identity_frame_contrast(tau=0.5)
+    # base moved between the frames: only base takes the other frame as a negative (wrist and tip overlap fully)
+    got = fc(h_img, h_kin, _renders(shift_base=True), present).item()
+    assert got == pytest.approx(_reference_frames(h_img, h_kin, 0.5, cross_parts={0}), rel=1e-5)
+    # identical renders: every other frame is a duplicate, so the loss is the paper's candidates on z
+    got_same = fc(h_img, h_kin, _renders(shift_base=False), present).item()
+    assert got_same == pytest.approx(_reference_frames(h_img, h_kin, 0.5, cross_parts=set()), rel=1e-5)
+    # an IoU threshold of 1 keeps every other frame
+    keep_all = _identity_frame_contrast(tau=0.5, duplicate_iou=1.0)
+    assert keep_all(h_img, h_kin, _renders(shift_base=False), present).item() == pytest.approx(
+        _reference_frames(h_img, h_kin, 0.5, cross_parts={0, 1, 2}), rel=1e-5)
+
+
+def test_fixed_part_slots_solve_the_papers_loss_but_not_frame_contrast():
+    """Node states that ignore the image (one fixed direction per part) drive equation 3 with the paper's
+    candidates to ~0, which is what train_nc showed; with other frames as negatives they cannot go below log 2."""
+    slots = torch.eye(3, 2 + 1)[None].repeat(2, 1, 1) * 50.0  # (2, 3, 3): the same three slots in both frames
+    present = torch.ones(2, 3, dtype=torch.bool)
+    assert node_contrastive_loss(slots, slots.clone(), tau=0.1, normalize=True).item() < 1e-3
+    from tipseg.losses import FrameContrast
+
+    fc = FrameContrast(3, tau=0.1, memory=0, grid=(4, 4))
+    fc.project_img, fc.project_kin = torch.nn.Identity(), torch.nn.Identity()
+    r = _renders(shift_base=True)
+    r[1] = torch.roll(r[1], shifts=4, dims=0)  # frame 1: every part elsewhere, so every part has a negative
+    assert fc(slots, slots.clone(), r, present).item() >= math.log(2) - 1e-6
+
+
+def test_frame_contrast_memory_fills_wraps_and_travels_with_the_training_state():
+    from tipseg.losses import FrameContrast
+
+    fc = FrameContrast(2, tau=0.1, memory=3, grid=(4, 4)).train()
+    r, present = _renders(shift_base=True), torch.ones(2, 3, dtype=torch.bool)
+    h = torch.randn(2, 3, 2)
+    fc(h, h, r, present)
+    assert int(fc.memory_filled.sum()) == 2 and int(fc.memory_next) == 2
+    fc(h, h, r, present)
+    assert int(fc.memory_filled.sum()) == 3 and int(fc.memory_next) == 1  # wrapped round
+    fc.eval()(h, h, r, present)
+    assert int(fc.memory_next) == 1  # evaluation does not write the memory
+    state = fc.state_dict()
+    assert {"memory_img", "memory_kin", "memory_grid", "memory_filled", "memory_next"} <= set(state)
+    # the module's optimiser gets the projection head; the inference checkpoint keeps only net.*
+    from tipseg.config import train_config
+    from tipseg.engine.module import SegmentationModule
+
+    module = SegmentationModule(train_config("tiny", method="vkgl", nc_negatives="frames").model_dump())
+    opt = module.configure_optimizers()["optimizer"]
+    n_opt = sum(p.numel() for g in opt.param_groups for p in g["params"])
+    assert n_opt == sum(p.numel() for p in module.net.parameters()) + sum(p.numel() for p in module.loss.parameters())
+    assert any(k.startswith("loss.frame_contrast.memory") for k in module.state_dict())
+
+
+def test_frame_contrast_in_the_total_loss():
+    cfg = TINY.model_copy(update={"nc_negatives": "frames"})
+    image, render, target = _random_batch(2)
+    torch.manual_seed(0)
+    loss = VKGLLoss(cfg)
+    assert loss.frame_contrast is not None and VKGLLoss(TINY).frame_contrast is None
+    terms = loss(build_model(cfg)(image, render), target, render)
+    assert terms.nc.item() > 0
+    assert terms.total.item() == pytest.approx((terms.seg + terms.nc + cfg.lambda_ds * terms.ds).item(), rel=1e-6)

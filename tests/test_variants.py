@@ -28,11 +28,12 @@ def test_modifiers_parse_into_config_fields_and_the_label_round_trips():
     assert split_variant("full+skips+kinaug") == ("full", {"kin_skips": True, "kin_augment": 3.0})
     base = train_config("tiny")
     for label in ("vkgl[full+skips]", "vkgl[full+skips+kinaug]", "vkgl[vis+kin+gcn+skips+kinaug]",
-                  "vkgl[full+batchneg]", "vkgl[vis+kin]"):
+                  "vkgl[full+batchneg]", "vkgl[full+skips+kinaug+ncframes]", "vkgl[full+ncframes]", "vkgl[vis+kin]"):
         cfg = parse_method(label, base)
         assert cfg.label == label
         assert TrainConfig.model_validate(cfg.model_dump()).label == label  # survives a save and load
     assert parse_method("vkgl[full+skips]", base).model.kin_skips is True
+    assert parse_method("vkgl[full+ncframes]", base).model.nc_negatives == "frames"
     with pytest.raises(TipsegError):
         parse_method("vkgl[full+shortcut]", base)
 
@@ -94,7 +95,7 @@ def test_kinematics_error_augmentation_moves_r_by_its_scale_and_is_seeded(tiny_d
     assert KinematicsErrorAugment(cache, 3.0, probability=0.0)(proc, 0, np.random.default_rng(5)) is None
 
 
-@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug"])
+@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes"])
 def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
     import yaml
 
@@ -114,6 +115,7 @@ def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_pat
     assert model.get("kin_augment", 0.0) == (3.0 if "kinaug" in variant else 0.0)
     assert f"vkgl[{variant}]" in (out / "table3.md").read_text()
     assert bool(rerendered) == ("kinaug" in variant)  # training re-rendered R from perturbed kinematics
+    assert model.get("nc_negatives", "nodes") == ("frames" if "ncframes" in variant else "nodes")
 
 
 def test_train_refuses_an_unknown_modifier_naming_the_variants_and_modifiers(tiny_dataset, tmp_path, tipseg_main):

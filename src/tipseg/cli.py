@@ -810,7 +810,7 @@ _METHOD_HELP = ("vkgl (ours) or a baseline of the method registry (tipseg.models
                 "an unknown name is answered with the list.")
 _VARIANT_HELP = ("VKGL ablation (Table III): vis, vis+gcn, vis+kin, vis+kin+gcn, full; then modifiers beyond the paper "
                  "(+skips: R at every decoder scale, gated per part; +kinaug: R re-rendered from perturbed kinematics "
-                 "in training; +batchneg), e.g. full+skips+kinaug.")
+                 "in training; +batchneg; +ncframes: contrastive negatives from other frames), e.g. full+skips+kinaug.")
 
 
 @app.command("train")

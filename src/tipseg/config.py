@@ -111,7 +111,11 @@ class ModelConfig(StrictModel):
 
     Losses: ``similarity`` is s(.,.) of equation 3, ``dot`` as the paper writes it or ``cosine``;
     ``nc_negatives`` ``nodes`` takes the negatives of an anchor from the other nodes of the same sample
-    (the paper), ``batch`` also from every node of the other samples in the batch. ``ds_kinematics``
+    (the paper), ``batch`` also from every node of the other samples in the batch, ``frames`` (beyond the
+    paper, :class:`tipseg.losses.FrameContrast`) from the same part of other frames, those of the batch and a
+    memory of the last ``nc_memory`` training frames, through a training-only projection head, by cosine
+    similarity, and without the frames whose rendered part overlaps the anchor's by an IoU above
+    ``nc_duplicate_iou`` (near-duplicates: no image can tell them apart). ``ds_kinematics``
     also puts deep supervision on the kinematics graph's partitions (the paper supervises G only).
 
     Beyond the paper (issue 20; docs/model.md, "Variants beyond the paper"): ``kin_skips`` gives the decoder
@@ -136,7 +140,9 @@ class ModelConfig(StrictModel):
     dropout: float = Field(0.0, ge=0.0, lt=1.0)
     tau: float = Field(0.1, gt=0.0, le=10.0)
     similarity: Literal["dot", "cosine"] = "dot"
-    nc_negatives: Literal["nodes", "batch"] = "nodes"
+    nc_negatives: Literal["nodes", "batch", "frames"] = "nodes"
+    nc_memory: int = Field(64, ge=0, le=65536)
+    nc_duplicate_iou: float = Field(0.5, gt=0.0, le=1.0)
     ds_kinematics: bool = False
     kin_skips: bool = False
     kin_augment: float = Field(0.0, ge=0.0, le=10.0)
@@ -184,6 +190,7 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "skips": ("kin_skips", True),
     "kinaug": ("kin_augment", 3.0),
     "batchneg": ("nc_negatives", "batch"),
+    "ncframes": ("nc_negatives", "frames"),
 }
 
 
@@ -201,11 +208,14 @@ def split_variant(text: str) -> tuple[str, dict[str, object]]:
 def variant_modifiers(model: ModelConfig) -> list[str]:
     """The modifiers of ``model`` that a run label lists (those whose field is not at its default)."""
     out = []
-    for mod, (name, _) in VARIANT_MODIFIERS.items():
-        if getattr(model, name) == ModelConfig.model_fields[name].default:
+    for mod, (name, value) in VARIANT_MODIFIERS.items():
+        current = getattr(model, name)
+        if current == ModelConfig.model_fields[name].default:
             continue
         if name == "nc_negatives" and not model.uses_contrastive:
             continue  # the negatives only matter with the contrastive loss
+        if sum(field == name for field, _ in VARIANT_MODIFIERS.values()) > 1 and current != value:
+            continue  # a field with several modifiers (batchneg, ncframes) is named by its value
         out.append(mod)
     return out
 

@@ -20,6 +20,17 @@
   A part absent from both the label and R is no anchor (so no positive pair) in that sample; it
   still serves as a negative of the other anchors. (The paper reports failures on missing parts;
   pulling two empty nodes together teaches nothing.)
+
+  Beyond the paper, ``nc_negatives = "frames"`` (:class:`FrameContrast`): the candidates of anchor v of
+  frame b are its own frame's nodes u (the paper's) and node v of other frames, those of the batch and a
+  memory of past training frames, so the loss asks each node to say *which* pose it saw, which fixed
+  per-part slots cannot do. Why not ``batch``: measured on the 20-epoch benchmark runs
+  (docs/results/cv-small), its term stays at 0.7-0.9 (twice L_seg) and L_seg ends 0.37-0.45 against
+  0.32-0.37 without it: the instance discrimination of raw dot products, on the very node states whose
+  sigmoid gates the features, competes with segmentation. So ``frames`` contrasts a projection
+  g(h) (a training-only MLP, SimCLR's head, dropped from the inference checkpoint) by cosine similarity,
+  and leaves out near-duplicate frames (R's part v overlapping the anchor's by IoU > ``nc_duplicate_iou``;
+  two frames where part v is absent from R count as duplicates), which no image could tell apart.
 """
 
 from __future__ import annotations
@@ -84,6 +95,86 @@ def part_presence(target: torch.Tensor, render: torch.Tensor) -> torch.Tensor:
     return in_label | in_render
 
 
+def part_grids(render: torch.Tensor, grid: tuple[int, int] = (16, 20)) -> torch.Tensor:
+    """(B, H, W) labels -> (B, 3, gh * gw) bool: where each part covers at least half a cell of a coarse grid."""
+    one_hot = F.one_hot(render, NUM_PARTS + 1)[..., 1:].permute(0, 3, 1, 2).float()
+    return (F.adaptive_avg_pool2d(one_hot, grid) >= 0.5).flatten(2)
+
+
+def grid_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """IoU of every pair of (N, 3, G) and (M, 3, G) bool grids, per part: (3, N, M); two empty grids give 1."""
+    a, b = a.float().transpose(0, 1), b.float().transpose(0, 1)  # (3, N, G), (3, M, G)
+    inter = a @ b.transpose(1, 2)
+    union = a.sum(-1)[:, :, None] + b.sum(-1)[:, None, :] - inter
+    return torch.where(union > 0, inter / union.clamp_min(1.0), torch.ones_like(union))
+
+
+class FrameContrast(nn.Module):
+    """Equation 3 with negatives from other frames (``nc_negatives = "frames"``; module docstring).
+
+    For anchor z_v(b) = g(h_v(b)) / |.| of G and the projections z' of G' (and symmetrically)::
+
+        l = -log( exp(z_v . z'_v / tau) / sum_{c in C_v(b)} exp(z_v . c / tau) )
+        C_v(b) = {z'_u(b) : u in V}  U  {z'_v(f) : f another frame of the batch or the memory, not a duplicate of b}
+
+    The memory holds the (detached) projections and part grids of the last ``nc_memory`` training frames as
+    buffers, so a resumed run carries it on. ``forward(h_img, h_kin, render, present)`` returns the mean
+    over the kept anchors and, in training mode, pushes the batch into the memory.
+    """
+
+    def __init__(self, node_dim: int, tau: float, memory: int = 64, duplicate_iou: float = 0.5,
+                 grid: tuple[int, int] = (16, 20)):
+        super().__init__()
+        self.tau, self.duplicate_iou, self.grid = tau, duplicate_iou, grid
+        self.project_img = nn.Sequential(nn.Linear(node_dim, node_dim), nn.ReLU(), nn.Linear(node_dim, node_dim))
+        self.project_kin = nn.Sequential(nn.Linear(node_dim, node_dim), nn.ReLU(), nn.Linear(node_dim, node_dim))
+        self.register_buffer("memory_img", torch.zeros(memory, NUM_PARTS, node_dim))
+        self.register_buffer("memory_kin", torch.zeros(memory, NUM_PARTS, node_dim))
+        self.register_buffer("memory_grid", torch.zeros(memory, NUM_PARTS, grid[0] * grid[1], dtype=torch.bool))
+        self.register_buffer("memory_filled", torch.zeros(memory, dtype=torch.bool))
+        self.register_buffer("memory_next", torch.zeros((), dtype=torch.long))
+
+    def _one_way(self, anchors, own, others, allowed):
+        """anchors, own (B, V, D); others (N, V, D) other-frame candidates; allowed (V, B, N) bool."""
+        b, v, _ = anchors.shape
+        own_sim = torch.bmm(anchors, own.transpose(1, 2))  # (B, V, V): the paper's candidates
+        cross = torch.einsum("bvd,nvd->vbn", anchors, others).masked_fill(~allowed, float("-inf"))
+        logits = torch.cat([own_sim, cross.permute(1, 0, 2)], dim=2) / self.tau  # (B, V, V + N)
+        target = torch.arange(v, device=anchors.device).repeat(b)
+        return F.cross_entropy(logits.reshape(b * v, -1), target, reduction="none").reshape(b, v)
+
+    def forward(self, h_img: torch.Tensor, h_kin: torch.Tensor, render: torch.Tensor,
+                present: torch.Tensor) -> torch.Tensor:
+        z_img = F.normalize(self.project_img(h_img), dim=-1)
+        z_kin = F.normalize(self.project_kin(h_kin), dim=-1)
+        grids = part_grids(render, self.grid)
+        b = z_img.shape[0]
+        filled = self.memory_filled
+        other_img = torch.cat([z_img, self.memory_img[filled].to(z_img.dtype)])
+        other_kin = torch.cat([z_kin, self.memory_kin[filled].to(z_kin.dtype)])
+        other_grid = torch.cat([grids, self.memory_grid[filled]])
+        allowed = grid_iou(grids, other_grid) <= self.duplicate_iou  # (V, B, N)
+        allowed[:, torch.arange(b), torch.arange(b)] = False  # a frame's own node is its positive, not a negative
+        per_anchor = torch.cat([self._one_way(z_img, z_kin, other_kin, allowed),
+                                self._one_way(z_kin, z_img, other_img, allowed)], dim=1)  # (B, 2V)
+        if self.training:
+            self._remember(z_img.detach(), z_kin.detach(), grids)
+        keep = present.to(per_anchor.dtype).repeat(1, 2)
+        return (per_anchor * keep).sum() / keep.sum().clamp_min(1.0)
+
+    @torch.no_grad()
+    def _remember(self, z_img, z_kin, grids) -> None:
+        size = self.memory_img.shape[0]
+        if size == 0:
+            return
+        slots = (self.memory_next + torch.arange(z_img.shape[0], device=z_img.device)) % size
+        self.memory_img[slots] = z_img.to(self.memory_img.dtype)
+        self.memory_kin[slots] = z_kin.to(self.memory_kin.dtype)
+        self.memory_grid[slots] = grids
+        self.memory_filled[slots] = True
+        self.memory_next.copy_((self.memory_next + z_img.shape[0]) % size)
+
+
 class LossTerms(NamedTuple):
     total: torch.Tensor
     seg: torch.Tensor
@@ -105,6 +196,9 @@ class VKGLLoss(nn.Module):
         self.ds_kinematics = cfg.ds_kinematics
         self.lambda_nc = cfg.lambda_nc if cfg.uses_contrastive else 0.0
         self.lambda_ds = cfg.lambda_ds
+        self.frame_contrast = (
+            FrameContrast(cfg.embed_dim // NUM_PARTS, cfg.tau, cfg.nc_memory, cfg.nc_duplicate_iou)
+            if cfg.nc_negatives == "frames" and self.lambda_nc > 0 else None)
         self.seg_loss = DiceCELoss(include_background=False, to_onehot_y=True, softmax=True)
         # Called on (B*3, 1, H, W): one channel makes MONAI use binary CE (BCE-with-logits) + sigmoid Dice.
         self.ds_loss = DiceCELoss(sigmoid=True)
@@ -127,7 +221,11 @@ class VKGLLoss(nn.Module):
             ds = ds + self.deep_supervision(out.ds_kin, target)
         nc = zero
         if self.lambda_nc > 0 and out.nodes_img is not None and out.nodes_kin is not None:
-            present = part_presence(target, render if render is not None else target)
-            nc = node_contrastive_loss(out.nodes_img, out.nodes_kin, self.tau, normalize=self.cosine,
-                                       present=present, batch_negatives=self.batch_negatives)
+            render = render if render is not None else target
+            present = part_presence(target, render)
+            if self.frame_contrast is not None:
+                nc = self.frame_contrast(out.nodes_img, out.nodes_kin, render, present)
+            else:
+                nc = node_contrastive_loss(out.nodes_img, out.nodes_kin, self.tau, normalize=self.cosine,
+                                           present=present, batch_negatives=self.batch_negatives)
         return LossTerms(seg + self.lambda_nc * nc + self.lambda_ds * ds, seg, nc, ds)

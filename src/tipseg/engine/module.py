@@ -68,7 +68,9 @@ class SegmentationModule(L.LightningModule):
         self.log("lr", self.trainer.optimizers[0].param_groups[0]["lr"], on_epoch=True, sync_dist=True)
 
     def configure_optimizers(self):
-        opt = torch.optim.Adam(self.net.parameters(), lr=self.cfg.lr)
+        # The loss's own parameters (the contrastive projection head of nc_negatives "frames"; none otherwise)
+        # train with the network and are left out of the inference checkpoint.
+        opt = torch.optim.Adam([*self.net.parameters(), *self.loss.parameters()], lr=self.cfg.lr)
         if self.cfg.model.lr_schedule == "cosine":
             sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=self.cfg.model.epochs)
         else:

@@ -32,7 +32,8 @@ ABLATION_LADDER: tuple[str, ...] = tuple(f"{OURS}[{v}]" if v != "full" else OURS
 """The ablation ladder of our method, from the image-only model to the full one (run labels)."""
 
 EXTRA_LABELS: tuple[str, ...] = (f"{OURS}[full+batchneg]", f"{OURS}[full+skips]", f"{OURS}[full+kinaug]",
-                                 f"{OURS}[full+skips+kinaug]", f"{OURS}[vis+kin+gcn+skips+kinaug]")
+                                 f"{OURS}[full+skips+kinaug]", f"{OURS}[vis+kin+gcn+skips+kinaug]",
+                                 f"{OURS}[full+skips+kinaug+ncframes]")
 """Other run labels of our method that the CLI takes: variants with modifiers beyond the paper
 (:data:`tipseg.config.VARIANT_MODIFIERS`; any combination parses, these have fixed colours in figures)."""
 
