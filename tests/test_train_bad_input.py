@@ -98,3 +98,30 @@ def test_every_new_verb_has_help_with_an_example(tipseg_main):
     for verb in ("train", "evaluate", "cv"):
         code, out, _ = tipseg_main(verb, "--help")
         assert code == 0 and "Example: tipseg " + verb in out
+
+
+def test_backbone_options_train_from_a_local_file_and_refuse_bad_values(tiny_dataset, tmp_path, tipseg_main):
+    """--backbone / --backbone-weights: a pretrained start that the checkpoint no longer needs; bad values one line."""
+    import timm
+
+    from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+
+    proc = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    weights = tmp_path / "lite0.pth"
+    torch.save(timm.create_model("efficientnet_lite0", pretrained=False).state_dict(), weights)
+    run = tmp_path / "run"
+    code, _, err = tipseg_main("train", tiny_dataset, "-p", proc, "--out", run, "--method", "unet",
+                                 "--backbone", "efficientnet_lite0", "--backbone-weights", weights, *FAST,
+                                 "--workers", "0")
+    assert code == 0, err
+    weights.unlink()  # the checkpoint carries every weight: building it must not read the file again
+    ckpt = load_checkpoint(run / "checkpoints" / "last.ckpt")
+    assert ckpt.config.model.backbone == "efficientnet_lite0" and ckpt.config.model.backbone_weights == str(weights)
+    assert build_from_checkpoint(ckpt).net.encoder.model.conv_stem.weight.shape == (32, 3, 3, 3)
+    _one_line_error(*tipseg_main("train", tiny_dataset, "-p", proc, "--out", tmp_path / "r2", "--backbone",
+                                 "mobilenet", *FAST)[::2], "backbone")
+    _one_line_error(*tipseg_main("train", tiny_dataset, "-p", proc, "--out", tmp_path / "r3", "--method", "unet",
+                                 "--backbone-weights", tmp_path / "none.pt", *FAST)[::2],
+                    "backbone weights file not found", "none.pt")
+    _one_line_error(*tipseg_main("cv", tiny_dataset, "--methods", "unet", "--out", tmp_path / "o", "--backbone",
+                                 "vgg16", *FAST)[::2], "backbone")

@@ -105,8 +105,10 @@ class ModelConfig(StrictModel):
     ``embed_dim`` is C: split into 3 part partitions, so it must divide by 3 and by ``num_heads``.
     ``input_size``: the network's input width, and its height unless ``input_height`` is set (both
     multiples of 32, which the smp baselines need). Frames are letterboxed into it: resized with their
-    aspect ratio kept, the rest padded (``tipseg.data.letterbox``). ``backbone_weights``: optional local
-    ResNet state dict (no downloads). ``batch_size`` / ``epochs``: the training schedule the preset was
+    aspect ratio kept, the rest padded (``tipseg.data.letterbox``). ``backbone``: the CNN of every method's
+    encoder (ResNet-18/34, or EfficientNet-Lite0 from timm); ``backbone_weights``: pretrained weights for it,
+    a local file or ``imagenet`` (EfficientNet-Lite0's packaged ImageNet weights), loaded into the image
+    encoders of every method alike (:mod:`tipseg.models.pretrained`; no downloads). ``batch_size`` / ``epochs``: the training schedule the preset was
     sized for (see docs/training.md).
 
     Losses: ``similarity`` is s(.,.) of equation 3, ``dot`` as the paper writes it or ``cosine``;
@@ -129,7 +131,7 @@ class ModelConfig(StrictModel):
     variant: ModelVariant = "full"
     input_size: int = Field(960, ge=32, le=4096, multiple_of=32)
     input_height: int | None = Field(None, ge=32, le=4096, multiple_of=32)
-    backbone: Literal["resnet18", "resnet34"] = "resnet34"
+    backbone: Literal["resnet18", "resnet34", "efficientnet_lite0"] = "resnet34"
     backbone_weights: str | None = None
     embed_dim: int = Field(768, ge=12, le=4096)
     num_heads: int = Field(12, ge=1, le=64)

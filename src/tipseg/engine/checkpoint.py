@@ -76,7 +76,8 @@ def build_from_checkpoint(ckpt: Checkpoint) -> torch.nn.Module:
     """The network of a checkpoint with its weights loaded, in eval mode."""
     from tipseg.models import build_network
 
-    net = build_network(ckpt.config.method, ckpt.config.model)
+    # the checkpoint holds every weight: the pretrained file it started from is not needed (nor read) here
+    net = build_network(ckpt.config.method, ckpt.config.model.model_copy(update={"backbone_weights": None}))
     try:
         net.load_state_dict(ckpt.state_dict)
     except RuntimeError as err:

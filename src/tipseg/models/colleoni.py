@@ -17,6 +17,7 @@ import torch
 
 from tipseg.config import ModelConfig
 from tipseg.models.base import NUM_CLASSES, SegmentationModel, VKGLOutput, render_one_hot
+from tipseg.models.pretrained import load_smp_encoder_weights, smp_encoder_name
 
 
 class Colleoni(SegmentationModel):
@@ -27,7 +28,10 @@ class Colleoni(SegmentationModel):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
-        self.net = smp.Unet(cfg.backbone, encoder_weights=None, in_channels=3 + NUM_CLASSES, classes=NUM_CLASSES)
+        self.net = smp.Unet(smp_encoder_name(cfg.backbone), encoder_weights=None, in_channels=3 + NUM_CLASSES,
+                            classes=NUM_CLASSES)
+        if cfg.backbone_weights is not None:
+            load_smp_encoder_weights(self.net, cfg.backbone, cfg.backbone_weights, 3 + NUM_CLASSES)
 
     def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         x = torch.cat([image, render_one_hot(render, image.dtype)], dim=1)

@@ -15,6 +15,7 @@ import segmentation_models_pytorch as smp
 
 from tipseg.config import ModelConfig
 from tipseg.models.base import NUM_CLASSES, ImageOnlyModel
+from tipseg.models.pretrained import load_smp_encoder_weights, smp_encoder_name
 
 
 class DeepLabV3(ImageOnlyModel):
@@ -24,4 +25,6 @@ class DeepLabV3(ImageOnlyModel):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
-        self.net = smp.DeepLabV3(cfg.backbone, encoder_weights=None, in_channels=3, classes=NUM_CLASSES)
+        self.net = smp.DeepLabV3(smp_encoder_name(cfg.backbone), encoder_weights=None, in_channels=3, classes=NUM_CLASSES)
+        if cfg.backbone_weights is not None:
+            load_smp_encoder_weights(self.net, cfg.backbone, cfg.backbone_weights, 3)

@@ -1,6 +1,7 @@
 """Hybrid CNN-transformer encoder (paper section II-A), one per branch.
 
-ResNet stages 1-3 (stride 16) give local features and the skips; a 1x1 projection to C channels and
+ResNet stages 1-3 (stride 16; with ``backbone efficientnet_lite0`` timm's EfficientNet-Lite0 up to stride 16,
+skips of 16, 24 and 40 channels) give local features and the skips; a 1x1 projection to C channels and
 L pre-norm transformer layers (scaled-dot-product attention) give every position a global context::
 
     s1 = stem(x)            (B, 64,  H/2,  W/2)
@@ -16,40 +17,19 @@ input size differs, so a model trained at one size runs at another.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 import torchvision
 from timm.layers import resample_abs_pos_embed, trunc_normal_
 from timm.models.vision_transformer import Block
 from torch import nn
 
-from tipseg.errors import TipsegError
+from tipseg.models.pretrained import load_encoder_weights
 
-SKIP_CHANNELS = (64, 64, 128)
-"""Channels of the skips (stride 2, 4, 8) of ResNet-18/34."""
+SKIP_CHANNELS = {"resnet18": (64, 64, 128), "resnet34": (64, 64, 128), "efficientnet_lite0": (16, 24, 40)}
+"""Channels of the skips (stride 2, 4, 8) of each backbone."""
 
-
-def _load_backbone_weights(resnet: nn.Module, path: str | Path, in_channels: int) -> None:
-    """Load a local torchvision ResNet state dict; the classifier (and, for a non-RGB input, conv1) is skipped."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise TipsegError("backbone weights file not found", path) from None
-    except Exception as err:  # noqa: BLE001 - any unreadable file is the user's input problem
-        raise TipsegError(f"cannot read backbone weights ({err})", path) from None
-    if not isinstance(state, dict):
-        raise TipsegError("backbone weights must be a state dict", path)
-    skip = ("fc.",) + (("conv1.",) if in_channels != 3 else ())
-    state = {k: v for k, v in state.items() if not k.startswith(skip)}
-    wanted = {k for k in resnet.state_dict() if not k.startswith(skip)}
-    missing = sorted(wanted - set(state))
-    if missing:
-        raise TipsegError(f"backbone weights lack {len(missing)} tensors, e.g. {missing[0]!r}", path)
-    try:
-        resnet.load_state_dict(state, strict=False)
-    except RuntimeError as err:
-        raise TipsegError(f"backbone weights do not fit: {str(err).splitlines()[-1].strip()}", path) from None
+TRUNK_CHANNELS = {"resnet18": 256, "resnet34": 256, "efficientnet_lite0": 112}
+"""Channels of the backbone's stride-16 output (ResNet layer3; EfficientNet-Lite0 stage 5)."""
 
 
 class HybridEncoder(nn.Module):
@@ -68,18 +48,26 @@ class HybridEncoder(nn.Module):
         mlp_ratio: float = 4.0,
         dropout: float = 0.0,
         backbone: str = "resnet34",
-        backbone_weights: str | Path | None = None,
+        backbone_weights: str | None = None,
     ):
         super().__init__()
-        resnet = getattr(torchvision.models, backbone)(weights=None)
-        if in_channels != 3:
-            resnet.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        if backbone.startswith("resnet"):  # the modules keep the names of the first checkpoints
+            trunk = getattr(torchvision.models, backbone)(weights=None)
+            if in_channels != 3:
+                trunk.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+            self.stem = nn.Sequential(trunk.conv1, trunk.bn1, trunk.relu)
+            self.pool = trunk.maxpool
+            self.layer1, self.layer2, self.layer3 = trunk.layer1, trunk.layer2, trunk.layer3
+            self.features = None
+        else:  # a timm backbone's features at strides 2, 4, 8 and 16
+            import timm
+
+            trunk = self.features = timm.create_model(backbone, pretrained=False, features_only=True,
+                                                      out_indices=(0, 1, 2, 3), in_chans=in_channels)
         if backbone_weights is not None:
-            _load_backbone_weights(resnet, backbone_weights, in_channels)
-        self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu)
-        self.pool = resnet.maxpool
-        self.layer1, self.layer2, self.layer3 = resnet.layer1, resnet.layer2, resnet.layer3
-        self.proj = nn.Conv2d(256, embed_dim, kernel_size=1)
+            # the image branch loads the whole stem; the kinematics branch (R only) keeps its own
+            load_encoder_weights(trunk, backbone, backbone_weights, in_channels, image_first=in_channels == 3)
+        self.proj = nn.Conv2d(TRUNK_CHANNELS[backbone], embed_dim, kernel_size=1)
 
         self.grid_size = (grid_size, grid_size)
         self.pos_embed = nn.Parameter(torch.zeros(1, grid_size * grid_size, embed_dim))
@@ -92,7 +80,7 @@ class HybridEncoder(nn.Module):
         )
         self.norm = nn.LayerNorm(embed_dim) if depth > 0 else nn.Identity()
         self.out_channels = embed_dim
-        self.skip_channels = SKIP_CHANNELS
+        self.skip_channels = SKIP_CHANNELS[backbone]
 
     def _position_embedding(self, h: int, w: int) -> torch.Tensor:
         """E_pos on an (h, w) token grid. Outside training the resampled table is cached per grid (keyed by
@@ -112,10 +100,14 @@ class HybridEncoder(nn.Module):
         return cache[key]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        s1 = self.stem(x)
-        s2 = self.layer1(self.pool(s1))
-        s3 = self.layer2(s2)
-        f = self.proj(self.layer3(s3))
+        if self.features is not None:
+            s1, s2, s3, f = self.features(x)
+        else:
+            s1 = self.stem(x)
+            s2 = self.layer1(self.pool(s1))
+            s3 = self.layer2(s2)
+            f = self.layer3(s3)
+        f = self.proj(f)
         b, c, h, w = f.shape
         tokens = f.flatten(2).transpose(1, 2)
         pos = self._position_embedding(h, w)

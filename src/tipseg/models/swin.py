@@ -35,6 +35,11 @@ class Swin(ImageOnlyModel):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
+        if cfg.backbone_weights is not None:
+            from tipseg.errors import TipsegError
+
+            raise TipsegError("swin has its own transformer encoder, no ResNet or EfficientNet backbone to load "
+                              "backbone_weights into: leave them out for swin")
         self.input_hw = cfg.input_hw
         self.net = smp.UPerNet(
             encoder_name=SWIN_ENCODER, encoder_weights=None, in_channels=3, classes=NUM_CLASSES,

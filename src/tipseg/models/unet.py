@@ -17,6 +17,7 @@ from torch import nn
 
 from tipseg.config import ModelConfig
 from tipseg.models.base import NUM_CLASSES, ImageOnlyModel, VKGLOutput
+from tipseg.models.pretrained import load_smp_encoder_weights, smp_encoder_name
 
 
 class UnetBaseline(nn.Module):
@@ -37,4 +38,6 @@ class UNet(ImageOnlyModel):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
-        self.net = smp.Unet(cfg.backbone, encoder_weights=None, in_channels=3, classes=NUM_CLASSES)
+        self.net = smp.Unet(smp_encoder_name(cfg.backbone), encoder_weights=None, in_channels=3, classes=NUM_CLASSES)
+        if cfg.backbone_weights is not None:
+            load_smp_encoder_weights(self.net, cfg.backbone, cfg.backbone_weights, 3)
