@@ -162,6 +162,13 @@ def test_robustness_sweep_scores_the_fold_models_on_scaled_kinematics_errors(tin
     assert next(out.glob("runs/colleoni-*/*/robustness/scale-0.csv")).is_file()
     code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--methods", "unet", *FAST, "--robustness", "two=x")
     assert code == 2 and "SCALE=DATASET" in err
+    # a draw with other images (here another seed; a subset of the procedures does the same) is refused up front
+    other = tmp_path / "seed1"
+    generate(other, load_config(SynthConfig, d | {"workers": 1, "seed": 1}), progress=False)
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", tmp_path / "cv2", "--fold", fold, "--methods", "colleoni",
+                               *FAST, "--robustness", f"1={other}")
+    assert code == 2 and "differ from the cross-validation dataset's" in err, err
+    assert not (tmp_path / "cv2" / "runs").exists()  # nothing trained
 
 
 def test_cv_closes_the_loop_for_kinematics_methods_and_pairs_each_image(tiny_dataset, tmp_path, tipseg_main):

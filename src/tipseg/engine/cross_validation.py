@@ -49,7 +49,7 @@ from tipseg.engine.cv_runs import (
     release_fold,
     run_fold,
 )
-from tipseg.engine.robustness import run_robustness
+from tipseg.engine.robustness import check_scale_datasets, run_robustness
 from tipseg.errors import TipsegError
 from tipseg.models.registry import IMAGE_ONLY_LABELS, uses_kinematics
 from tipseg.provenance import require_clean_tree
@@ -94,6 +94,7 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     for c in configs:  # before anything trains: an image-only dataset refuses kinematics methods at once
         if uses_kinematics(c.method, c.model):
             require_kinematics(ds, list(ds.procedures), c.label, IMAGE_ONLY_LABELS)
+    scale_sets = check_scale_datasets(ds, robustness, [f.test for f in all_folds]) if robustness else None
     fingerprint = dataset_fingerprint(ds)
     runs = [Run(c, preset, fingerprint, generator_version(ds)) for c in configs]
     key = comparison_key(base, preset, fingerprint)
@@ -176,7 +177,7 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     paths = write_report(out, ds, key, base, made_by, cache_dir)
     if robustness:
         rows, _, _ = collect(out, key)
-        paths += run_robustness(out, runs, all_folds, robustness, rows, made_by, cache_dir, log)
+        paths += run_robustness(out, runs, all_folds, scale_sets, rows, made_by, cache_dir, log)
     if correction is not None:
         paths += cv_closed_loop(out, ds, runs, all_folds, correction, made_by, cache_dir, log)
     if elsewhere:

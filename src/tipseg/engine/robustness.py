@@ -8,6 +8,7 @@ cross-validation score. Writes robustness.json / .md / .png.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -20,19 +21,45 @@ from tipseg.engine.cv_runs import Run
 from tipseg.engine.evaluate import evaluate_network, read_rows, write_rows
 from tipseg.engine.report import robustness_plot, robustness_table
 from tipseg.engine.statistics import paired_bootstrap
+from tipseg.errors import TipsegError
 from tipseg.models.registry import IMAGE_ONLY_LABELS, uses_kinematics
 
 
-def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], rows: list[dict], made_by: str,
+def _image_digest(proc) -> list[tuple[str, float, str]]:
+    return [(r.frame_id, round(r.timestamp_s, 6), hashlib.sha1(r.left.read_bytes()).hexdigest()) for r in proc.frames]
+
+
+def check_scale_datasets(dataset, scales: dict[float, str], procedures: list[str]) -> dict:
+    """Read each scale's dataset and check that it holds the very images of ``dataset`` for every tested
+    procedure (so only the kinematics differ); returns them by scale. A dataset drawn otherwise (another
+    seed or preset, or only some of the procedures: the generator's draws then differ) is a TipsegError
+    naming it, before anything trains."""
+    out = {}
+    for scale, path in sorted(scales.items()):
+        ds_s = read_dataset(path)
+        for p in procedures:
+            if p not in ds_s.procedures:
+                raise TipsegError(f"--robustness {scale:g}: has no procedure {p}, which the folds test on", path)
+            if _image_digest(ds_s.procedures[p]) != _image_digest(dataset.procedures[p]):
+                raise TipsegError(
+                    f"--robustness {scale:g}: its images of {p} differ from the cross-validation dataset's, so its "
+                    "scores would not be the same images under other kinematics errors; generate it as that dataset "
+                    "was (same --preset, --seed and procedures) with only --deviation-scale changed", path)
+        out[scale] = ds_s
+    return out
+
+
+def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[dict], made_by: str,
                    cache_dir=None, log=print) -> list[Path]:
     """Score each kinematics method's fold models on the same images with scaled kinematics errors.
 
     ``scales`` maps an error scale to a dataset regenerated with ``tipseg synth --deviation-scale``
-    (same seed, so the same images and labels; only kinematics.csv differs). Image-only methods do not
+    (same seed, so the same images and labels; only kinematics.csv differs): its path, or the dataset as
+    :func:`check_scale_datasets` read it. Image-only methods do not
     read the kinematics: their cross-validation score is drawn as a flat reference. Per-image rows go
     to ``runs/<run>/<fold>/robustness/scale-<s>.csv`` (small, committed; never recomputed).
     """
-    datasets = {s: read_dataset(p) for s, p in sorted(scales.items())}
+    datasets = {s: p if hasattr(p, "procedures") else read_dataset(p) for s, p in sorted(scales.items())}
     points, flat = [], set()
     for run in runs:
         if not uses_kinematics(run.cfg.method, run.cfg.model):
@@ -73,7 +100,7 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict[float, str], 
             final += [{"label": lab, "scale": s, "tip_dice": float(np.mean(vals))} for s in datasets]
     if not final:
         return []
-    write_json_atomic(out / "robustness.json", {"made_by": made_by, "scales": {str(k): v for k, v in scales.items()},
+    write_json_atomic(out / "robustness.json", {"made_by": made_by, "scales": {str(k): str(getattr(v, "root", v)) for k, v in scales.items()},
                                                 "points": final})
     write_text_atomic(out / "robustness.md", robustness_table(final, flat, made_by))
     return [out / "robustness.json", out / "robustness.md", robustness_plot(final, out / "robustness.png", flat, made_by)]
