@@ -128,8 +128,11 @@ def test_parameter_counts_at_the_cpu_preset():
     exact = {m: count_parameters(build_network(m, cfg)) for m in METHODS}
     counts = {m: n / 1e6 for m, n in exact.items()}
     print("parameters at the cpu preset (M):", {m: round(n, 2) for m, n in counts.items()})
-    assert 10 < counts["unet"] < 20  # smp Unet-resnet18: 14.3 M
-    assert 10 < counts["deeplabv3"] < 20  # smp DeepLabV3-resnet18: 15.9 M
+    assert 4 < counts["unet"] < 7  # smp Unet-tu-efficientnet_lite0: 5.2 M
     assert 25 < counts["swin"] < 50  # Swin-T 27.5 M + UPerNet decoder (256 channels)
-    assert exact["colleoni"] - exact["unet"] == 4 * 64 * 7 * 7  # R's 4 input channels of the 7x7 conv1
+    assert exact["colleoni"] - exact["unet"] == 4 * 32 * 3 * 3  # R's 4 input channels of the 3x3 stem conv
+    r18 = cfg.model_copy(update={"backbone": "resnet18", "backbone_weights": None})
+    resnet = {m: count_parameters(build_network(m, r18)) / 1e6 for m in ("unet", "deeplabv3")}
+    assert 10 < resnet["unet"] < 20  # smp Unet-resnet18: 14.3 M
+    assert 10 < resnet["deeplabv3"] < 20  # smp DeepLabV3-resnet18: 15.9 M
     assert 1 < counts["vkgl"] < 30

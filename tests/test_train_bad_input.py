@@ -125,3 +125,21 @@ def test_backbone_options_train_from_a_local_file_and_refuse_bad_values(tiny_dat
                     "backbone weights file not found", "none.pt")
     _one_line_error(*tipseg_main("cv", tiny_dataset, "--methods", "unet", "--out", tmp_path / "o", "--backbone",
                                  "vgg16", *FAST)[::2], "backbone")
+    for verb, method in (("train", ("-p", proc, "--method", "swin")),
+                         ("cv", ("--fold", proc, "--methods", "unet", "--methods", "swin"))):
+        _one_line_error(*tipseg_main(verb, tiny_dataset, *method, "--out", tmp_path / f"s-{verb}",
+                                     "--backbone-weights", "imagenet", *FAST)[::2],
+                        "swin has its own transformer encoder")
+
+
+def test_the_cpu_preset_starts_from_imagenet_and_weights_follow_their_encoder():
+    """Decision rule 4: the cpu preset's encoder is EfficientNet-Lite0 from ImageNet; another --backbone without
+    --backbone-weights trains from scratch (the weights belong to their encoder); 'none' means from scratch."""
+    from tipseg.config import train_config
+
+    assert (train_config("cpu").model.backbone, train_config("cpu").model.backbone_weights) == (
+        "efficientnet_lite0", "imagenet")
+    assert train_config("cpu", backbone="resnet18").model.backbone_weights is None
+    assert train_config("cpu", backbone="efficientnet_lite0").model.backbone_weights == "imagenet"
+    assert train_config("cpu", backbone_weights="none").model.backbone_weights is None
+    assert train_config("tiny").model.backbone_weights is None  # tests stay small and from scratch

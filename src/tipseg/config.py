@@ -225,10 +225,15 @@ def variant_modifiers(model: ModelConfig) -> list[str]:
 # Sized by measured training-step time so one LOPO fold of the `small` synthetic dataset (144 training
 # + 16 validation frames) trains 20 epochs in about 5 minutes on 2 CPU cores: 0.33 s per step of 4 at
 # 160x128 (1.1 s at 256x192), docs/training.md. 640x480 frames letterbox to 160x120 (8 rows of padding).
+# The encoder is EfficientNet-Lite0 from its ImageNet weights, for every method alike, since decision rule 4
+# (docs/results/decision-rules-2026-12-22.md): on the development fold it gave U-Net 46.8 against 32.8 from
+# scratch with ResNet-18 and early fusion 47.2 against 34.0 (docs/model.md, "Pretrained encoders").
+_RESNET18 = {"backbone": "resnet18", "backbone_weights": None}
 _CPU_MODEL = ModelConfig(
     input_size=160,
     input_height=128,
-    backbone="resnet18",
+    backbone="efficientnet_lite0",
+    backbone_weights="imagenet",
     embed_dim=192,
     num_heads=4,
     mlp_ratio=2.0,
@@ -246,12 +251,14 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     # The cpu network at 96x128 (1280x960 or 640x480 frames letterbox to exactly 128x96): 40 fps network-only
     # against the cpu preset's 28-31 on this 2-core machine, for live use with headroom over 20 fps end to
     # end (docs/performance.md). Trained and scored like cpu (docs/results/cv-small-realtime).
-    "realtime": ModelConfig.model_validate(_CPU_MODEL.model_dump() | {"input_size": 128, "input_height": 96}),
+    # It keeps ResNet-18 from scratch until its speed with EfficientNet-Lite0 is measured.
+    "realtime": ModelConfig.model_validate(_CPU_MODEL.model_dump() | {"input_size": 128, "input_height": 96}
+                                           | _RESNET18),
     # For tests: the cpu preset narrower and at 64 px; still every module.
     "tiny": ModelConfig.model_validate(
         _CPU_MODEL.model_dump()
         | {"input_size": 64, "input_height": None, "embed_dim": 48, "transformer_layers": 1,
-           "decoder_channels": (32, 16, 16, 8, 8), "batch_size": 2, "epochs": 1}
+           "decoder_channels": (32, 16, 16, 8, 8), "batch_size": 2, "epochs": 1} | _RESNET18
     ),
 }
 
@@ -513,8 +520,16 @@ def override_train_config(data: dict, where: str | Path | None = None, **overrid
     (``epochs``, ``batch_size``, ``variant``, ...) replaces the model's, any other a TrainConfig field
     (``method``, ``seed``, ``num_workers``, ...); an override of None changes nothing. A bad value raises one
     readable :class:`TipsegError` naming ``where``.
+
+    Pretrained weights belong to the encoder they were made for: a ``backbone`` other than the data's, with
+    no ``backbone_weights`` given, trains from scratch; ``backbone_weights="none"`` does so for any backbone.
     """
     model_fields = set(ModelConfig.model_fields)
     m_over = {k: v for k, v in overrides.items() if k in model_fields and v is not None}
     t_over = {k: v for k, v in overrides.items() if k not in model_fields and v is not None}
+    if "backbone" in m_over and "backbone_weights" not in m_over \
+            and m_over["backbone"] != data.get("model", {}).get("backbone", ModelConfig.model_fields["backbone"].default):
+        m_over["backbone_weights"] = None
+    if m_over.get("backbone_weights") == "none":
+        m_over["backbone_weights"] = None
     return load_config(TrainConfig, data | t_over | {"model": data.get("model", {}) | m_over}, where)

@@ -29,17 +29,16 @@ SWIN_ENCODER = "tu-swin_tiny_patch4_window7_224"
 
 
 class Swin(ImageOnlyModel):
-    """``forward(image, render=None) -> VKGLOutput``; image (B, 3, *cfg.input_hw), render ignored."""
+    """``forward(image, render=None) -> VKGLOutput``; image (B, 3, *cfg.input_hw), render ignored.
+
+    Its encoder is smp's Swin-T, from scratch: ``backbone`` and ``backbone_weights`` (the CNN encoder of
+    the other methods, pretrained in the cpu preset) do not apply to it; ``tipseg train`` / ``cv`` refuse
+    ``--backbone-weights`` given for it."""
 
     name = "swin"
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
-        if cfg.backbone_weights is not None:
-            from tipseg.errors import TipsegError
-
-            raise TipsegError("swin has its own transformer encoder, no ResNet or EfficientNet backbone to load "
-                              "backbone_weights into: leave them out for swin")
         self.input_hw = cfg.input_hw
         self.net = smp.UPerNet(
             encoder_name=SWIN_ENCODER, encoder_weights=None, in_channels=3, classes=NUM_CLASSES,
