@@ -6,7 +6,8 @@ hand-eye and joint offsets; only the switched-off term differs), then runs ``tip
 
     OMP_NUM_THREADS=1 python benchmarks/calibrate_error_terms.py /tmp/calab   # about 10 min on 2 cores
 
-Writes OUT/<variant>/ (datasets) and OUT/<variant>.json (the bench's JSON).
+Writes OUT/<variant>/ (datasets) and OUT/<variant>.json (the bench's JSON). The committed figures were made
+before the latency term existed; ``latency_ms: 0`` reproduces them (``--latency`` runs with the default search).
 """
 
 from __future__ import annotations
@@ -28,19 +29,21 @@ VARIANTS = {
 }
 
 
-def main(out: str) -> None:
+def main(out: str, latency: bool = False) -> None:
     root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "calibration.yaml").write_text("{}\n" if latency else "latency_ms: 0\n")
     for name, changes in VARIANTS.items():
         base = preset(SYNTH_PRESETS, "small", "synth preset").model_dump()
         base.update(procedures=PROCEDURES, seed=1, workers=1)
         base["deviation"] = {**base["deviation"], **changes}
         generate(root / name, load_config(SynthConfig, base, name))
         cmd = ["tipseg", "bench", "calibrate", str(root / name), "--frames", "20", "--calibrate-on", "20",
-               "--json", "--out", str(root / f"{name}.json")]
+               "--json", "--out", str(root / f"{name}.json"), "--config", str(root / "calibration.yaml")]
         for p in PROCEDURES:
             cmd += ["-p", p]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(sys.argv[1], "--latency" in sys.argv[2:])

@@ -320,3 +320,77 @@ def test_the_rcm_check_flags_only_disagreements_above_its_threshold():
         v[6 + 8] = gap_mm * 1e-3  # arm a's pivot shift along x
         out = _rcm_check(names, v, cov, CalibrationConfig(), {"a": pivot, "b": pivot})
         assert bool(out["flagged"]) == flagged, (gap_mm, out)
+
+
+def _moving_frames(n: int, latency_s: float, width: int = 320, height: int = 240):
+    """Frames 0.5 s apart of two instruments moving smoothly (about 5 cm/s at the wrist), and a kinematics log
+    that lags the video by ``latency_s``: ``logged_at(dt)`` gives each frame's logged kinematics read at
+    ``t + dt`` (the pose of ``t + dt - latency_s``); labels are the exact render at ``t``."""
+    cam = default_endoscope_camera(width, height)
+    models = {m: builtin_model(m) for _, m, _, _ in SETUP}
+    rcms = {name: rcm_towards(p, w) for name, _, p, w in SETUP}
+    times = [0.5 * f for f in range(n)]
+
+    def at(t: float) -> FrameKinematics:
+        arms = {}
+        for i, (name, model, _, w) in enumerate(SETUP):
+            ph = 1.7 * i
+            target = np.asarray(w) + 0.012 * np.array([np.sin(4 * t + ph), np.cos(3.3 * t + ph), 0.5 * np.sin(2.1 * t)])
+            rcm = rcms[name]
+            yaw, pitch = shaft_angles(rcm, target)
+            q = [yaw, pitch, float(np.linalg.norm(target - rcm.position)) + 0.0156, 1.2 * np.sin(2.5 * t + ph),
+                 0.6 * np.sin(3 * t + ph), 0.6 * np.cos(2.7 * t + ph), 0.5 + 0.3 * np.sin(3.5 * t)]
+            arms[name] = ArmKinematics(name, model, forward_kinematics(PSMJoints(*q), rcm), q[6], t)
+        return FrameKinematics(t, Pose.identity(), arms)
+
+    ren = KinematicsRenderer(RenderConfig(decimation=1, scale=1))
+    labels = [ren.render_frame(cam, at(t), models).labels for t in times]
+
+    def logged_at(dt: float) -> list:
+        return [replace(at(t + dt - latency_s), timestamp_s=t) for t in times]
+
+    return cam, models, labels, logged_at
+
+
+def test_a_known_kinematics_latency_is_found():
+    """A log 60 ms behind the video: the search finds the lag to one step, and the calibration reads the
+    kinematics there; with ``latency_ms`` 0 no search runs (the default searches +-100 ms)."""
+    from tipseg.correction.calibration import calibrate_with_latency
+
+    cam, models, labels, logged_at = _moving_frames(6, 0.06)
+    cfg = CalibrationConfig(rounds=1, latency_ms=100, latency_step_ms=10, latency_min_frames=6)
+    fit = calibrate_with_latency(cam, logged_at, labels, models, cfg)
+    assert abs(fit.latency["estimate_ms"] - 60) <= 10, fit.latency
+    assert fit.calibration.latency_s == pytest.approx(fit.latency["estimate_ms"] / 1000)
+    assert fit.latency["tip_iou_at_estimate"] > fit.latency["tip_iou_at_0"] + 0.05, fit.latency
+    assert len(fit.latency["curve"]) == 21
+    plain = calibrate_with_latency(cam, logged_at, labels, models, CalibrationConfig(rounds=1, latency_ms=0))
+    assert plain.latency is None and plain.calibration.latency_s == 0.0
+    assert CalibrationConfig().latency_ms == 100
+    few = calibrate_with_latency(cam, logged_at, labels, models, CalibrationConfig(rounds=1))  # 6 < 10 frames
+    assert few.latency is None
+
+
+def test_a_latency_round_trips_and_shifts_the_matched_rows(tiny_dataset, tmp_path):
+    """The file keeps the latency (format 3; its digest changes); attached, every verb's frame kinematics are
+    the rows read at t + latency (interpolated), the frame keeping its time."""
+    from tipseg.correction.calibration_model import attach_calibration
+    from tipseg.data import read_dataset
+
+    lat = Calibration("p", latency_s=0.05)
+    back = read_calibration(write_calibration(tmp_path / "l.yaml", lat))
+    d = yaml.safe_load((tmp_path / "l.yaml").read_text())
+    assert d["tipseg_calibration"] == 3 and d["kinematics_latency_ms"] == 50.0
+    assert back.latency_s == pytest.approx(0.05) and back.digest == lat.digest != Calibration("p").digest
+    ds = read_dataset(tiny_dataset)
+    name = next(iter(ds.procedures))
+    proc = ds.procedures[name]
+    t = proc.record(1).timestamp_s
+    logged_now = proc.frame_kinematics(t, logged=True)
+    attach_calibration(ds, Calibration(name, latency_s=0.05))
+    k = proc.frame_kinematics(t)
+    assert k.timestamp_s == t
+    want = proc.kinematics.match(t + 0.05, mode="interpolate", logged=True)
+    arm = next(iter(k.arms))
+    assert k.arms[arm].parts["tip"].distance_to(want.arms[arm].parts["tip"])[0] < 1e-9
+    assert k.arms[arm].parts["tip"].distance_to(logged_now.arms[arm].parts["tip"])[0] > 1e-6

@@ -36,13 +36,16 @@ def test_calibrate_writes_the_file_report_and_picture(tiny_dataset, tmp_path, ti
     code, stdout, err = tipseg_main("calibrate", tiny_dataset, "-p", proc, "--frames", "2", "--out", out)
     assert code == 0, err
     d = yaml.safe_load(out.read_text())
-    assert d["tipseg_calibration"] == 1 and d["procedure"] == proc and d["camera"]["sigma"]
-    assert "camera_drift" not in d and d["drift_prior"] is None  # a constant hand-eye by default: format 1
+    # a constant hand-eye by default: format 1, or 3 with a kinematics latency (searched by default)
+    assert d["tipseg_calibration"] == (3 if "kinematics_latency_ms" in d else 1) and d["procedure"] == proc
+    assert d["camera"]["sigma"] and d["latency_search"] is None  # 2 frames: fewer than latency_min_frames
+    assert "camera_drift" not in d and d["drift_prior"] is None
     assert len(d["frames"]["chosen"]) == 2 and d["report"]["held_out"]["frames"] == 1  # the third frame is held out
     assert d["provenance"]["dataset_fingerprint"] == d["dataset_fingerprint"] and "git_commit" in d["provenance"]
     assert d["generator_version"] is not None
     report = out.with_name(out.name + ".report.md").read_text()
-    assert "held-out" in report and "RCM check" in report
+    assert "held-out" in report and "RCM check" in report and "Kinematics latency" in report
+    assert "not estimated" in report
     pic = cv2.imread(str(out.with_name(out.name + ".overlay.png")))
     assert pic is not None and pic.shape[0] == 240
     assert "hand-eye correction" in stdout and "--calibration" in stdout
@@ -53,7 +56,8 @@ def test_calibrate_writes_the_file_report_and_picture(tiny_dataset, tmp_path, ti
                                     "--overwrite", "--drift")
     assert code == 0, err
     d = yaml.safe_load(out.read_text())  # with the hand-eye drift term: format 2
-    assert d["tipseg_calibration"] == 2 and d["camera_drift"]["beyond"] == "clamp" and d["drift_prior"], d
+    assert d["tipseg_calibration"] == (3 if "kinematics_latency_ms" in d else 2), d
+    assert d["camera_drift"]["beyond"] == "clamp" and d["drift_prior"], d
     assert len(d["frames"]["chosen"]) == 2 and "drifting" in stdout
 
 
@@ -118,6 +122,9 @@ def test_a_bad_calibration_is_one_line(tiny_dataset, calibrated, tmp_path, tipse
     bad.write_text("tipseg_calibration: 1\nprocedure: " + proc + "\ncamera: {rotation_vector_rad: [0, 0]}\n")
     code, _, err = tipseg_main("validate", tiny_dataset, "--calibration", bad)
     _one_line_error(code, err, "bad.yaml", "rotation_vector_rad")
+    bad.write_text("tipseg_calibration: 3\nprocedure: " + proc + "\nkinematics_latency_ms: 5000\n")
+    code, _, err = tipseg_main("validate", tiny_dataset, "--calibration", bad)
+    _one_line_error(code, err, "bad.yaml", "kinematics_latency_ms")
     other = tmp_path / "other.yaml"
     d = yaml.safe_load(calib.read_text())
     other.write_text(yaml.safe_dump(d | {"procedure": "elsewhere"}))

@@ -1129,7 +1129,9 @@ def calibrate_cmd(
     typer.echo(f"calibrated {procedure} from {len(res.chosen)} frames in {res.fit.seconds:.1f} s: hand-eye "
                f"correction {d['camera']['rotation_deg']:.2f} degrees, {d['camera']['translation_mm']:.2f} mm" +
                (f", drifting {d['camera_drift']['rotation_deg_over_window']:.2f} degrees and "
-                f"{d['camera_drift']['translation_mm_over_window']:.2f} mm over the window" if "camera_drift" in d else ""))
+                f"{d['camera_drift']['translation_mm_over_window']:.2f} mm over the window" if "camera_drift" in d else "")
+               + (f"; kinematics latency {d['kinematics_latency_ms']:g} ms" if "kinematics_latency_ms" in d else
+                  ("; kinematics latency 0 ms (searched)" if res.fit.latency else "")))
     if h["frames"]:
         typer.echo(f"held-out frames ({h['frames']}): rendered tip IoU {h['tip_iou_before']} -> {h['tip_iou_after']}, "
                    f"median tip offset {h['tip_offset_px_before_median']} -> {h['tip_offset_px_after_median']} px")

@@ -329,7 +329,12 @@ class CalibrationConfig(StrictModel):
     soft-L1 loss of scale ``loss_px`` (work pixels). ``rounds``: re-render the points under the estimate and
     refit. The RCM check then frees a shift of each arm's pivot (prior ``rcm_shift_mm``) and flags arms
     whose pivots disagree by more than ``flag_mm`` and three standard deviations. Frames need at least
-    ``min_tip_px`` segmented tip pixels (at the dataset's size) to be chosen.
+    ``min_tip_px`` segmented tip pixels (at the dataset's size) to be chosen. ``latency_ms`` > 0 also
+    estimates the kinematics clock's lag: after the fit, the calibrated tips are rendered with the kinematics
+    read at t + dt for dt in -latency_ms ... +latency_ms (steps of ``latency_step_ms``, rows interpolated), the dt
+    of the best mean tip IoU against the segmentations is kept and the terms are refitted there
+    (:func:`tipseg.correction.calibration.calibrate_with_latency`; 0: no latency term, the kinematics read at
+    each frame's time, as before 2026-12-22), when there are at least ``latency_min_frames`` frames.
     """
 
     frames: int = Field(20, ge=1, le=1000)
@@ -349,6 +354,13 @@ class CalibrationConfig(StrictModel):
     # 5 mm: on the development set (seed 1) two right pivots disagreed by 2.65 mm after a 20-frame fit
     flag_mm: float = Field(5.0, gt=0.0)
     min_tip_px: int = Field(20, ge=0)
+    # on by decision rule 5 (docs/correction.md, "The latency term"): on the development pair it found 60 and 30 ms
+    # (true 59.6 and 32.0) and lifted the held-out tip IoU of the calibration alone from 0.638 / 0.499 to 0.786 / 0.504
+    latency_ms: float = Field(100.0, ge=0.0, le=1000.0)
+    latency_step_ms: float = Field(10.0, gt=0.0, le=1000.0)
+    # from two frames (a test on `tiny`) the searched lag took up hand-eye error (2.4 mm left, against 1.6 from the
+    # plain fit); measured to help at 20 frames: below 10 frames no latency is searched
+    latency_min_frames: int = Field(10, ge=1)
     correction: CorrectionConfig = Field(default_factory=CorrectionConfig)
     seed: int = 0
 

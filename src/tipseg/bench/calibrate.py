@@ -34,10 +34,11 @@ import numpy as np
 from tipseg.config import CalibrationConfig, RenderConfig
 from tipseg.correction.calibration import (
     DriftPrior,
-    calibrate_frames,
+    calibrate_with_latency,
     camera_error,
     score_frames,
     select_frames,
+    shifted_kinematics,
     summarise_scores,
 )
 from tipseg.correction.closed_loop import ClosedLoop, summarise_steps
@@ -134,7 +135,8 @@ def _fit_row(fit, H, window_truth, kins, truths, dev, arm_names, read_s: float, 
             "arm_term_errors": _arm_errors(fit.calibration, dev, arm_names),
             "rcm_flagged": [f["arms"] for f in fit.rcm_check["flagged"]],
             "seconds_fit": _r(fit.seconds, 2), "seconds_with_reading": _r(fit.seconds + read_s, 2),
-            "evaluations": fit.evaluations}
+            "evaluations": fit.evaluations,
+            "latency_ms": None if fit.latency is None else fit.latency["estimate_ms"]}
 
 
 def _mean_correction(vectors) -> object:
@@ -185,6 +187,13 @@ def bench_calibrate(dataset: str | Path, procedures: list[str] | tuple[str, ...]
         truths = [rp.truth(f.timestamp_s) for f in frames]
         exact_E = [Correction.camera_vector(k.camera.inverse() @ t.camera) for k, t in zip(kins, truths, strict=True)]
         times = [k.timestamp_s for k in kins]
+
+        def at(chosen, times=times, table=proc.kinematics):  # the chosen frames' kinematics, clock shifted by dt
+            return lambda dt: shifted_kinematics(table, [times[i] for i in chosen], dt)
+
+        def read(fit, kins=kins, times=times, table=proc.kinematics):  # every frame, read at the fit's latency
+            lat = fit.calibration.latency_s
+            return shifted_kinematics(table, times, lat) if lat else kins
         arm_names = [a.name for a in rp.world.plan.arms]
         # the replay must be the generator that drew these frames: its true kinematics render onto the labels
         truth_iou = np.mean([s["tip_iou_before"] for s in score_frames(
@@ -200,56 +209,61 @@ def bench_calibrate(dataset: str | Path, procedures: list[str] | tuple[str, ...]
                "drift_over_procedure": {"mm": _r(1000 * np.ptp(np.asarray(exact_E)[:, 3:], axis=0).max()),
                                         "deg": _r(np.rad2deg(np.ptp(np.asarray(exact_E)[:, :3], axis=0).max()), 4)},
                "tip_error_mm_logged_median": _r(np.median(_tip_errors_mm(kins, truths))),
+               "latency_true_ms": _r(1000 * dev.latency_s), "jitter_true_ms": _r(1000 * dev.jitter_s),
                "from_labels": {}, "from_network": {}}
         fits = {}
         for n in [c for c in frame_counts if c <= len(frames)] + [1]:
             chosen, _ = select_frames(kins[:n], tip_px[:n], n, cfg.min_tip_px)
             if not chosen:
                 continue
-            fit = calibrate_frames(cam, [kins[i] for i in chosen], [frames[i].labels for i in chosen], instruments,
-                                   cfg, procedure=name, pivot_kinematics=kins, drift=drift)
+            fit = calibrate_with_latency(cam, at(chosen), [frames[i].labels for i in chosen], instruments, cfg,
+                                         procedure=name, pivot_kinematics=kins, drift=drift)
             fits[n] = fit
             if n in frame_counts:
                 row["from_labels"][str(n)] = _fit_row(fit, H, _mean_correction([exact_E[i] for i in chosen]),
-                                                      kins, truths, dev, arm_names, read_s * len(chosen), len(chosen),
+                                                      read(fit), truths, dev, arm_names, read_s * len(chosen),
+                                                      len(chosen),
                                                       ([times[i] for i in chosen], [exact_E[i] for i in chosen]))
         if segmenter is not None:
             segs = [segmenter.predict(f.left, k, cam).labels for f, k in zip(frames, kins, strict=True)]
             for n in [c for c in frame_counts if c <= len(frames)]:
                 chosen, _ = select_frames(kins[:n], [int((s == TIP_ID).sum()) for s in segs[:n]], n, cfg.min_tip_px)
                 if chosen:
-                    fit = calibrate_frames(cam, [kins[i] for i in chosen], [segs[i] for i in chosen], instruments, cfg,
-                                           procedure=name, pivot_kinematics=kins, drift=drift)
+                    fit = calibrate_with_latency(cam, at(chosen), [segs[i] for i in chosen], instruments, cfg,
+                                                 procedure=name, pivot_kinematics=kins, drift=drift)
                     row["from_network"][str(n)] = _fit_row(fit, H, _mean_correction([exact_E[i] for i in chosen]),
-                                                           kins, truths, dev, arm_names, read_s * len(chosen),
+                                                           read(fit), truths, dev, arm_names, read_s * len(chosen),
                                                            len(chosen),
                                                            ([times[i] for i in chosen], [exact_E[i] for i in chosen]))
         # held out: calibrate on the first frames, apply to the rest
         fit = fits.get(calibrate_on)
         held = [i for i in range(calibrate_on, len(frames)) if frames[i].labels is not None]
         if fit is not None and held:
-            cal = fit.calibration
+            cal, ck = fit.calibration, read(fit)
             s = summarise_scores(score_frames(cam, [kins[i] for i in held], [frames[i].labels for i in held],
-                                              [frames[i].instances for i in held], instruments, cal, exact))
+                                              [frames[i].instances for i in held], instruments, cal, exact,
+                                              calibrated_from=[ck[i] for i in held]))
             loop_frames = [(cam, kins[i], frames[i].labels, frames[i].instances) for i in held]
+            cal_frames = [(cam, ck[i], frames[i].labels, frames[i].instances) for i in held]
             row["held_out"] = {"calibrated_on": calibrate_on, "frames": len(held),
                                "logged": {"tip_iou": s["tip_iou_before"],
                                           "tip_offset_px_median": s["tip_offset_px_before_median"]},
                                "calibration": {"tip_iou": s["tip_iou_after"],
                                                "tip_offset_px_median": s["tip_offset_px_after_median"]},
                                "per_frame_correction": _closed_loop(instruments, loop_frames, cfg, fast, exact),
-                               "calibration_then_per_frame": _closed_loop(instruments, loop_frames, cfg, fast, exact,
+                               "calibration_then_per_frame": _closed_loop(instruments, cal_frames, cfg, fast, exact,
                                                                           cal),
                                "tip_error_mm_median": {"logged": _r(np.median(_tip_errors_mm(
                                    [kins[i] for i in held], [truths[i] for i in held]))),
                                    "calibration": _r(np.median(_tip_errors_mm(
-                                       [kins[i] for i in held], [truths[i] for i in held], cal)))},
+                                       [ck[i] for i in held], [truths[i] for i in held], cal)))},
                                "hand_eye_vs_frame_truth": _held_out_hand_eye(cal, [times[i] for i in held],
                                                                              [exact_E[i] for i in held])}
             if cal.drift is not None:  # the alternative beyond the window: the line extrapolated
                 ext = replace(cal, drift=replace(cal.drift, beyond="extrapolate"))
                 s = summarise_scores(score_frames(cam, [kins[i] for i in held], [frames[i].labels for i in held],
-                                                  [frames[i].instances for i in held], instruments, ext, exact))
+                                                  [frames[i].instances for i in held], instruments, ext, exact,
+                                                  calibrated_from=[ck[i] for i in held]))
                 row["held_out"]["calibration_extrapolated"] = {"tip_iou": s["tip_iou_after"],
                                                                "tip_offset_px_median": s["tip_offset_px_after_median"]}
         row["observability"] = {str(n): fits[n].observability for n in (1, calibrate_on) if n in fits}

@@ -27,7 +27,7 @@ sandwich over frames, which gives the reported standard deviations and the RCM c
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -191,6 +191,7 @@ class CalibrationFit:
     rcm_check: dict = field(default_factory=dict)
     observability: dict = field(default_factory=dict)
     pivots: dict = field(default_factory=dict)
+    latency: dict | None = None  #: the latency search (:func:`calibrate_with_latency`), None if not searched
 
 
 class _Terms:
@@ -504,6 +505,68 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
     return fit
 
 
+def shifted_kinematics(table, timestamps, shift_s: float) -> list:
+    """The logged kinematics of frames at ``timestamps``, read at ``t + shift_s`` (rows interpolated; at 0 the
+    nearest rows, as every other reader takes them)."""
+    mode = "interpolate" if shift_s else "nearest"
+    return [table.match(t, logged=True, mode=mode, shift_s=shift_s) for t in timestamps]
+
+
+def _latency_curve(camera, kinematics_at, labels, instruments, calibration, grid) -> list[tuple[float, float]]:
+    """(dt in ms, mean tip IoU against ``labels``) of the kinematics read at t + dt, through ``calibration``."""
+    renderer = KinematicsRenderer(RenderConfig(decimation=10, scale=1))
+    curve = []
+    for ms in grid:
+        ks = kinematics_at(float(ms) / 1000)
+        ious = [tip_iou(renderer.render_frame(camera, calibration.apply(k) if calibration else k, instruments).labels,
+                        lab) for k, lab in zip(ks, labels, strict=True)]
+        curve.append((float(ms), float(np.mean(ious))))
+    return curve
+
+
+def _best(curve) -> float:
+    return max(curve, key=lambda c: (round(c[1], 4), -abs(c[0])))[0]  # the smallest |dt| among equals
+
+
+def calibrate_with_latency(camera: PinholeCamera, kinematics_at, segmentations: list, instruments: dict,
+                           config: CalibrationConfig | None = None, **kwargs) -> CalibrationFit:
+    """:func:`calibrate_frames` on ``kinematics_at(dt)``, the frames' logged kinematics read at a shift dt of
+    the clock (e.g. ``lambda dt: shifted_kinematics(table, times, dt)``): at dt = 0 unless
+    ``config.latency_ms`` > 0 with at least ``config.latency_min_frames`` frames, which estimates the kinematics
+    latency too.
+
+    The latency is one number per procedure, found by a search rather than inside the least squares (the data
+    term's points come from renders of fixed kinematics, and a shift moves each arm along its own motion). A fit
+    made at dt = 0 first absorbs part of a lag into the constant terms and then pulls the search towards 0 (on a
+    test with a 60 ms lag it peaked at 30 ms), so: (1) the logged kinematics themselves are rendered at each dt
+    of the grid and scored by their mean tip IoU against the segmentations; (2) the terms are fitted at the best
+    dt; (3) the search runs again through that fit, and (4) if it moves, the terms are refitted there, from the
+    first fit. ``fit.latency`` keeps both curves; ``fit.seconds`` is the whole."""
+    cfg = config or CalibrationConfig()
+    t0 = time.perf_counter()
+    if not cfg.latency_ms or len(segmentations) < cfg.latency_min_frames:
+        return calibrate_frames(camera, kinematics_at(0.0), segmentations, instruments, cfg, **kwargs)
+    labels = [CorrectionFitter.labels_of(s) for s in segmentations]
+    grid = np.round(np.arange(-cfg.latency_ms, cfg.latency_ms + 1e-9, cfg.latency_step_ms), 6)
+    logged = _latency_curve(camera, kinematics_at, labels, instruments, None, grid)
+    first = _best(logged)
+    fit = calibrate_frames(camera, kinematics_at(first / 1000), segmentations, instruments, cfg, **kwargs)
+    through = _latency_curve(camera, kinematics_at, labels, instruments, fit.calibration, grid)
+    best = _best(through)
+    if best != first:
+        fit = calibrate_frames(camera, kinematics_at(best / 1000), segmentations, instruments, cfg,
+                               init=fit.calibration, **kwargs)
+    fit.calibration = replace(fit.calibration, latency_s=best / 1000)
+    at = dict(through)
+    fit.latency = {"searched_ms": [float(-cfg.latency_ms), float(cfg.latency_ms)], "step_ms": float(cfg.latency_step_ms),
+                   "from_logged_ms": first, "estimate_ms": best, "tip_iou_at_estimate": round(at[best], 4),
+                   "tip_iou_at_0": None if 0.0 not in at else round(at[0.0], 4),
+                   "curve_logged": [[ms, round(v, 4)] for ms, v in logged],
+                   "curve": [[ms, round(v, 4)] for ms, v in through]}
+    fit.seconds = time.perf_counter() - t0
+    return fit
+
+
 def _rcm_check(names: list[str], v: np.ndarray, cov: np.ndarray, cfg: CalibrationConfig,
                pivots: dict[str, Pivot]) -> dict:
     """Each arm's estimated pivot shift and, per pair of arms, whether their pivots disagree (a wrong RCM): a
@@ -535,14 +598,16 @@ def _rcm_check(names: list[str], v: np.ndarray, cov: np.ndarray, cfg: Calibratio
 # scoring and pictures
 # ---------------------------------------------------------------------------------------------------
 def score_frames(camera: PinholeCamera, kinematics: list, labels: list, instances: list, instruments: dict,
-                 calibration: Calibration | None, renderer: KinematicsRenderer | None = None) -> list[dict]:
+                 calibration: Calibration | None, renderer: KinematicsRenderer | None = None,
+                 calibrated_from: list | None = None) -> list[dict]:
     """Per frame: the rendered tip IoU and the median tip offset (px) of the logged and the calibrated kinematics
-    against the labels (at ``camera``'s size)."""
+    against the labels (at ``camera``'s size). ``calibrated_from``: the logged kinematics the calibration is
+    applied to, when they are read at another time than ``kinematics`` (its latency; default ``kinematics``)."""
     renderer = renderer or KinematicsRenderer(RenderConfig(decimation=10, scale=1))
     rows = []
-    for k, lab, inst in zip(kinematics, labels, instances, strict=True):
+    for k, kc, lab, inst in zip(kinematics, calibrated_from or kinematics, labels, instances, strict=True):
         row = {}
-        for tag, kk in (("before", k), ("after", calibration.apply(k) if calibration else k)):
+        for tag, kk in (("before", k), ("after", calibration.apply(kc) if calibration else k)):
             ren = renderer.render_frame(camera, kk, instruments)
             off = tip_offsets(ren.labels, ren.arm_ids, lab, inst)
             row[f"tip_iou_{tag}"] = tip_iou(ren.labels, lab)
@@ -641,19 +706,23 @@ def calibrate_procedure(dataset, procedure: str, frames: int | None = None, wind
                           "or more tip pixels); nothing to calibrate from", proc.folder)
     instruments = dataset.instrument_models()
     all_kin = [_logged(proc, i) for i in range(len(proc.frames))]
-    fit = calibrate_frames(cam, [kins[p] for p in chosen_pos], [segs[p] for p in chosen_pos], instruments, cfg,
-                           procedure=procedure, pivot_kinematics=all_kin, drift=drift)
     chosen = [idx[p] for p in chosen_pos]
+    times = [proc.record(i).timestamp_s for i in chosen]
+    fit = calibrate_with_latency(cam, lambda dt: shifted_kinematics(proc.kinematics, times, dt),
+                                 [segs[p] for p in chosen_pos], instruments, cfg, procedure=procedure,
+                                 pivot_kinematics=all_kin, drift=drift)
     if held_out is None:
         held_out = [i for i in range(len(proc.frames)) if i not in chosen and proc.record(i).label is not None]
-    rows, hk, hl, hi = [], [], [], []
+    rows, hk, hl, hi, ht = [], [], [], [], []
     for i in held_out:
         fr = proc.load_frame(i, load_left=False, load_right=False)
         if fr.labels is not None:
             hk.append(_logged(proc, i))
             hl.append(fr.labels)
             hi.append(fr.instances)
-    rows = score_frames(cam, hk, hl, hi, instruments, fit.calibration)
+            ht.append(proc.record(i).timestamp_s)
+    rows = score_frames(cam, hk, hl, hi, instruments, fit.calibration,
+                        calibrated_from=shifted_kinematics(proc.kinematics, ht, fit.calibration.latency_s))
     frames_meta = [{"frame": proc.record(idx[r["position"]]).frame_id, "index": idx[r["position"]],
                     **{k: v for k, v in r.items() if k != "position"}} for r in reasons]
     identity = dataset_identity(dataset)
@@ -666,13 +735,13 @@ def calibrate_procedure(dataset, procedure: str, frames: int | None = None, wind
                        "fit_cost_per_frame_after": round(fit.cost_after, 4), "evaluations": fit.evaluations,
                        "seconds": round(fit.seconds, 2), "held_out": summarise_scores(rows),
                        "held_out_frames": [proc.record(i).frame_id for i in held_out]},
-            "observability": fit.observability, "rcm_check": fit.rcm_check}
+            "observability": fit.observability, "rcm_check": fit.rcm_check, "latency_search": fit.latency}
     if proc.static_camera is not None:  # camera.yaml's pose, corrected
         meta["camera_yaml_pose"] = [float(f"{x:.9g}") for x in (proc.static_camera @ fit.calibration.camera).as_row()]
     meta["drift_prior"] = drift.as_dict() if drift is not None else None
     meta["provenance"] = provenance(cfg.model_dump(mode="json") | {"drift": meta["drift_prior"]}, cfg.seed) | identity
     cal = Calibration(procedure, fit.calibration.camera, fit.calibration.arms, fit.calibration.camera_sigma, meta,
-                      fit.calibration.drift)
+                      fit.calibration.drift, fit.calibration.latency_s)
     return CalibrationResult(cal, fit, chosen, held_out, rows)
 
 
@@ -695,7 +764,8 @@ def write_outputs(result: CalibrationResult, out, dataset, procedure: str, overl
     for i in picks:
         fr = proc.load_frame(i, load_right=False)
         k = _logged(proc, i)
-        tiles.append(overlay(fr.left, proc.camera_left, k, result.calibration.apply(k), instruments))
+        kc = shifted_kinematics(proc.kinematics, [proc.record(i).timestamp_s], result.calibration.latency_s)[0]
+        tiles.append(overlay(fr.left, proc.camera_left, k, result.calibration.apply(kc), instruments))
     write_png_atomic(picture, cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR))
     write_text_atomic(report, report_markdown(result, picture.name, [proc.record(i).frame_id for i in picks]))
     return [out, report, picture]
@@ -720,6 +790,11 @@ def report_markdown(result: CalibrationResult, picture: str, picked: list[str]) 
              f"the window {d['camera_drift']['window_s']} s: {d['camera_drift']['rotation_deg_over_window']} degrees, "
              f"{d['camera_drift']['translation_mm_over_window']} mm ({d['camera_drift']['beyond']} beyond it)"
              if "camera_drift" in d else " (constant: no drift term)") + "."), "",
+             (f"Kinematics latency: {m['latency_search']['estimate_ms']:g} ms (searched "
+              f"{m['latency_search']['searched_ms']} ms in steps of {m['latency_search']['step_ms']:g}; mean tip IoU "
+              f"{m['latency_search']['tip_iou_at_0']} at 0 ms, {m['latency_search']['tip_iou_at_estimate']} there)."
+              if m.get("latency_search") else "Kinematics latency: not estimated (latency_ms 0, or fewer frames than latency_min_frames): read at "
+              "each frame's time."), "",
              "| held-out frames | tip IoU | median tip offset (px) |", "|---|---|---|",
              f"| logged kinematics ({h['frames']} frames) | {h['tip_iou_before']} | {h['tip_offset_px_before_median']} |",
              f"| calibrated | {h['tip_iou_after']} | {h['tip_offset_px_after_median']} |", "",

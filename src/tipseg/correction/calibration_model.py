@@ -45,8 +45,8 @@ from tipseg.parts import PARTS
 #: the file's format version (``tipseg_calibration`` key): 2 adds the hand-eye drift (``camera_drift``); a
 #: calibration without one is written as 1, as before, so that older tipseg still reads it and refuses a drift
 #: it would ignore
-FORMAT_VERSION = 2
-READ_VERSIONS = (1, 2)
+FORMAT_VERSION = 3  # 2: a drift term; 3: a kinematics latency
+READ_VERSIONS = (1, 2, 3)
 #: what happens to the drift beyond the window it was fitted on: held at the window's ends, or extrapolated
 DRIFT_BEYOND = ("clamp", "extrapolate")
 #: an arm's terms in vector order (``rcm_rotation`` and ``rcm_shift`` are 3-vectors in the world frame)
@@ -219,6 +219,9 @@ class Calibration:
     camera_sigma: tuple[float, ...] | None = None  #: rotation vector (rad, 3), translation (m, 3)
     meta: dict = field(default_factory=dict)
     drift: CameraDrift | None = None  #: the hand-eye's drift; None: a constant hand-eye
+    #: the kinematics clock's lag (s): a row stamped t holds the pose of t - latency_s, so a frame at t is
+    #: matched to the rows at t + latency_s (:attr:`tipseg.data.KinematicsTable.time_offset_s`)
+    latency_s: float = 0.0
 
     def camera_at(self, t: float | None) -> Pose:
         """The hand-eye correction at time ``t`` (s; the frames' timestamps): ``E0``, times the drift's step."""
@@ -245,6 +248,8 @@ class Calibration:
         if self.drift is not None:  # only then: a calibration without drift keeps its digest (and cache keys)
             d = self.drift
             terms["drift"] = [*_floats(d.rate), *_floats([d.t_ref, d.start, d.end]), d.beyond]
+        if self.latency_s:  # likewise
+            terms["latency_ms"] = round(1000 * self.latency_s, 3)
         return hashlib.sha256(json.dumps(terms, sort_keys=True).encode()).hexdigest()[:16]
 
     # ------------------------------------------------------------------------------------------------
@@ -266,10 +271,14 @@ class Calibration:
                 d["sigma"] = {k: (_floats(v, 6) if isinstance(v, (list, tuple)) else round(float(v), 9))
                               for k, v in a.sigma.items()}
             arms[n] = d
-        out = {"tipseg_calibration": FORMAT_VERSION if self.drift is not None else 1, "procedure": self.procedure,
-               "model": ("C' = C E0 Exp((t - t_ref) rate); " if self.drift is not None else "C' = C E; ") + "B' = Trans(rcm_shift) Rot_pivot(rcm_rotation) B Trans_z(insertion) Rz(roll); "
+        version = 3 if self.latency_s else (2 if self.drift is not None else 1)
+        out = {"tipseg_calibration": version, "procedure": self.procedure,
+               "model": ("kinematics read at t + latency; " if self.latency_s else "")
+                        + ("C' = C E0 Exp((t - t_ref) rate); " if self.drift is not None else "C' = C E; ") + "B' = Trans(rcm_shift) Rot_pivot(rcm_rotation) B Trans_z(insertion) Rz(roll); "
                          "wrist' = (1 + wrist_gain) wrist + offset; jaw' = jaw + jaw offset (docs/correction.md)",
                "camera": cam}
+        if self.latency_s:
+            out["kinematics_latency_ms"] = round(1000 * self.latency_s, 3)
         if self.drift is not None:
             d = self.drift
             span = d.end - d.start
@@ -349,9 +358,13 @@ def read_calibration(path: str | Path) -> Calibration:
         terms = {t: (_vec(d, t, 3, w) if _SIZES.get(t, 1) == 3 else _num(d, t, w)) for t in ARM_TERMS}
         arms[str(name)] = ArmCalibration(_vec(d, "pivot_m", 3, w), **terms, sigma=d.get("sigma") or {})
     drift = _read_drift(data.get("camera_drift"), where)
+    latency_ms = _num(data, "kinematics_latency_ms", where)
+    if abs(latency_ms) > 1000:
+        raise TipsegError(f"kinematics_latency_ms: {latency_ms:g} ms is not a clock lag (|latency| <= 1000 ms)", path)
     meta = {k: v for k, v in data.items()
-            if k not in ("tipseg_calibration", "procedure", "model", "camera", "arms", "camera_drift")}
-    return Calibration(procedure, Correction.camera_from_vector([*rv, *t]), arms, None, meta, drift)
+            if k not in ("tipseg_calibration", "procedure", "model", "camera", "arms", "camera_drift",
+                         "kinematics_latency_ms")}
+    return Calibration(procedure, Correction.camera_from_vector([*rv, *t]), arms, None, meta, drift, latency_ms / 1000)
 
 
 def _read_drift(d, where: str) -> CameraDrift | None:
@@ -401,4 +414,5 @@ def attach_calibration(dataset, calibration: Calibration | str | Path, where: st
         notes.append(f"{where}: made on data of fingerprint {made_on}; {dataset.root} has {now} (its labels or "
                      "kinematics changed since?)")
     proc.kinematics.transform, proc.kinematics_digest = cal.apply, cal.digest
+    proc.kinematics.time_offset_s = cal.latency_s
     return Attached(cal, notes)

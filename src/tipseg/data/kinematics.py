@@ -133,6 +133,9 @@ class KinematicsTable:
     #: applied to every matched frame unless ``match(..., logged=True)``: a calibration (tipseg calibrate;
     #: tipseg.correction.attach_calibration), None: the kinematics as logged
     transform: Callable[[FrameKinematics], FrameKinematics] | None = None
+    #: the kinematics clock's lag behind the video (s; a calibration's ``latency_s``): unless ``logged``, a frame
+    #: at ``t`` is matched to the rows at ``t + time_offset_s``, interpolated
+    time_offset_s: float = 0.0
 
     @property
     def arm_names(self) -> tuple[str, ...]:
@@ -189,18 +192,25 @@ class KinematicsTable:
         return Pose(x, q)
 
     def match(self, timestamp_s: float, tolerance_s: float = DEFAULT_TOLERANCE_S,
-              where: str | None = None, mode: str = "nearest", logged: bool = False) -> FrameKinematics:
+              where: str | None = None, mode: str = "nearest", logged: bool = False,
+              shift_s: float | None = None) -> FrameKinematics:
         """The camera's and every arm's kinematics at ``timestamp_s``; raises :class:`DataFormatError` naming ``where``.
 
         ``mode="nearest"`` takes each track's nearest row set (the paper); ``"interpolate"`` blends the two
         row sets around the frame (position linearly, rotation by slerp, jaw linearly). Either way a frame
         whose nearest kinematics are more than ``tolerance_s`` away is an error, never silently used. Through
-        :attr:`transform` (a calibration) unless ``logged``.
+        :attr:`transform` (a calibration) unless ``logged``. ``shift_s``: read the rows at ``timestamp_s +
+        shift_s``, interpolated (a kinematics clock that lags the video); default :attr:`time_offset_s`, or 0 if
+        ``logged``. The frame keeps its own ``timestamp_s``.
         """
         if mode not in ("nearest", "interpolate"):
             raise ValueError(f"mode must be 'nearest' or 'interpolate', not {mode!r}")
         where = where or f"{self.path} (t={timestamp_s:g} s)"
-        t = float(timestamp_s)
+        shift = shift_s if shift_s is not None else (0.0 if logged else self.time_offset_s)
+        if shift:
+            mode = "interpolate"
+        frame_t = float(timestamp_s)
+        t = frame_t + float(shift)
         if self.static_camera is not None:
             camera = self.static_camera
         elif self.camera is None or not len(self.camera.timestamps):
@@ -224,7 +234,7 @@ class KinematicsTable:
                 parts={p: self._interpolated(tr, p, i, j, w) for p in PARTS},
                 jaw=None if math.isnan(jaw) else jaw,
                 timestamp_s=float(tr.timestamps[i] if w <= 0.5 else tr.timestamps[j]))
-        k = FrameKinematics(timestamp_s=t, camera=camera, arms=arms)
+        k = FrameKinematics(timestamp_s=frame_t, camera=camera, arms=arms)
         return k if logged or self.transform is None else self.transform(k)
 
 
