@@ -782,13 +782,16 @@ def _backbone_option():
                         "resnet34 or efficientnet_lite0 (docs/model.md, 'Pretrained encoders').")
 
 
-def _refuse_weights_for_swin(backbone_weights, methods) -> None:
-    """Swin's encoder is its own transformer: a --backbone-weights given for it would go unused."""
-    if backbone_weights is not None and any(str(m).split("[")[0] == "swin" for m in methods):
-        from tipseg.errors import TipsegError
+def _refuse_unused_backbone_weights(backbone_weights, methods) -> None:
+    """A method whose encoder is not the CNN backbone (Swin's transformer) would leave --backbone-weights unused."""
+    if backbone_weights is None:
+        return
+    from tipseg.errors import TipsegError
+    from tipseg.models.registry import METHODS
 
-        raise TipsegError("--backbone-weights: swin has its own transformer encoder, no ResNet or EfficientNet "
-                          "backbone to load them into (it trains from scratch); leave them out for swin")
+    for name in {str(m).split("[")[0] for m in methods} & set(METHODS):
+        if METHODS[name].no_backbone:
+            raise TipsegError(f"--backbone-weights: {name} {METHODS[name].no_backbone}; leave them out for {name}")
 
 
 def _backbone_weights_option():
@@ -873,7 +876,7 @@ def train_cmd(
     # an option left out keeps the --config file's value (or the preset's): only what is given overrides it
     cfg = _train_config(preset_name, method, variant, epochs, batch_size, seed, config, num_workers=workers,
                         lr_schedule=lr_schedule, backbone=backbone, backbone_weights=backbone_weights)
-    _refuse_weights_for_swin(backbone_weights, [cfg.method])
+    _refuse_unused_backbone_weights(backbone_weights, [cfg.method])
     if cfg.method != "vkgl" and variant:
         from tipseg.errors import TipsegError
 
@@ -995,7 +998,7 @@ def cv_cmd(
     base = _train_config(preset_name, "vkgl", None, epochs, None, 0, config, test_time=test_time,
                          lr_schedule=lr_schedule, backbone=backbone, backbone_weights=backbone_weights)
     specs = list(methods) + [f"vkgl[{v}]" for v in (variants or [])]
-    _refuse_weights_for_swin(backbone_weights, specs)
+    _refuse_unused_backbone_weights(backbone_weights, specs)
     scales = _parse_scales(robustness or [])
     res = cross_validate(dataset, specs, out, base, preset_name if not config else config, seeds or [0], folds,
                          cache_dir, limit_train_batches=max_batches, robustness=scales, report_only=report_only,

@@ -54,6 +54,8 @@ class SegmentationModel(nn.Module):
 
     name: ClassVar[str]  #: the method's name (the registry's key)
     takes_render: ClassVar[bool] = False  #: whether the method can take R
+    #: None: its encoder is the CNN of ``cfg.backbone`` (pretrained weights load into it); else why it is not
+    no_backbone: ClassVar[str | None] = None
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()

@@ -36,6 +36,7 @@ class Swin(ImageOnlyModel):
     ``--backbone-weights`` given for it."""
 
     name = "swin"
+    no_backbone = "has its own transformer encoder, no ResNet or EfficientNet backbone to load them into (it trains from scratch)"
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
