@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from tipseg.config import MODEL_PRESETS
 from tipseg.losses import VKGLLoss, node_contrastive_loss, part_presence
@@ -228,3 +229,29 @@ def test_frame_contrast_in_the_total_loss():
     terms = loss(build_model(cfg)(image, render), target, render)
     assert terms.nc.item() > 0
     assert terms.total.item() == pytest.approx((terms.seg + terms.nc + cfg.lambda_ds * terms.ds).item(), rel=1e-6)
+
+
+def test_the_trust_loss_is_bce_against_the_renders_own_dice():
+    """+trustsup: t_v is taught the Dice of R's part v against the label, only where R has part v."""
+    from tipseg.config import ModelConfig
+
+    target = torch.zeros(2, 8, 8, dtype=torch.long)
+    render = torch.zeros(2, 8, 8, dtype=torch.long)
+    target[0, :4, :4] = 3  # sample 0: the tip, R right on half of it
+    render[0, :4, :2] = 3
+    target[1, 4:, 4:] = 1  # sample 1: R's base misses the label's entirely
+    render[1, :2, :2] = 1
+    trust = torch.tensor([[0.5, 0.5, 0.7], [0.2, 0.5, 0.5]], requires_grad=True)
+    got = VKGLLoss.trust_loss(trust, render, target)
+    d_tip = 2 * 8 / (8 + 16)  # |R & Y| = 8, |R| = 8, |Y| = 16
+    want = torch.stack([F.binary_cross_entropy(torch.tensor(0.7), torch.tensor(d_tip)),
+                        F.binary_cross_entropy(torch.tensor(0.2), torch.tensor(0.0))]).mean()
+    assert torch.allclose(got, want, atol=1e-6)
+    got.backward()
+    assert trust.grad[0, 2] != 0 and trust.grad[1, 0] != 0 and trust.grad[0, 0] == 0  # parts R lacks: no gradient
+    # in the total only with the modifier
+    logits = torch.zeros(2, 4, 8, 8)
+    out = VKGLOutput(logits, trust=trust.detach())
+    plain = VKGLLoss(ModelConfig(variant="vis+kin")).forward(out, target, render).total
+    sup = VKGLLoss(ModelConfig(variant="vis+kin", trust_supervision=0.5)).forward(out, target, render).total
+    assert torch.allclose(sup - plain, 0.5 * want, atol=1e-6)

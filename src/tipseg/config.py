@@ -124,8 +124,10 @@ class ModelConfig(StrictModel):
     R at every scale, each part's channel gated by a per-frame trust in that part's render (VKGL variants
     with the kinematics branch). ``kin_augment``: during training, R is re-rendered from the logged
     kinematics perturbed along the instrument chain and the camera, at a random scale in ``[0, kin_augment]``
-    of the synthetic error model (0 = off; the cached R). Written as run-label modifiers
-    (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
+    of the synthetic error model (0 = off; the cached R). ``trust_supervision`` (with ``kin_skips``): the weight
+    of a loss that teaches the skips' per-part trust t_v how right this frame's R is: binary CE between t_v and
+    the Dice of R's part v against the label's, over the parts R has (:meth:`tipseg.losses.VKGLLoss.trust_loss`).
+    Written as run-label modifiers (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
     """
 
     variant: ModelVariant = "full"
@@ -148,6 +150,7 @@ class ModelConfig(StrictModel):
     ds_kinematics: bool = False
     kin_skips: bool = False
     kin_augment: float = Field(0.0, ge=0.0, le=10.0)
+    trust_supervision: float = Field(0.0, ge=0.0, le=10.0)
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -193,6 +196,7 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "kinaug": ("kin_augment", 3.0),
     "batchneg": ("nc_negatives", "batch"),
     "ncframes": ("nc_negatives", "frames"),
+    "trustsup": ("trust_supervision", 0.5),
 }
 
 

@@ -196,6 +196,7 @@ class VKGLLoss(nn.Module):
         self.ds_kinematics = cfg.ds_kinematics
         self.lambda_nc = cfg.lambda_nc if cfg.uses_contrastive else 0.0
         self.lambda_ds = cfg.lambda_ds
+        self.lambda_trust = cfg.trust_supervision
         self.frame_contrast = (
             FrameContrast(cfg.embed_dim // NUM_PARTS, cfg.tau, cfg.nc_memory, cfg.nc_duplicate_iou)
             if cfg.nc_negatives == "frames" and self.lambda_nc > 0 else None)
@@ -210,6 +211,23 @@ class VKGLLoss(nn.Module):
         masks = F.one_hot(target, NUM_PARTS + 1)[..., 1:].permute(0, 3, 1, 2).to(logits.dtype)
         return self.ds_loss(logits.reshape(b * NUM_PARTS, 1, *target.shape[-2:]),
                             masks.reshape(b * NUM_PARTS, 1, *target.shape[-2:]))
+
+    @staticmethod
+    def trust_loss(trust: torch.Tensor, render: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Binary CE between the trust t_v (B, 3) and how right R's part v is, d_v = 2 |R_v & Y_v| / (|R_v| + |Y_v|),
+        averaged over the (sample, part) pairs whose R has part v (elsewhere R gives the decoder nothing to trust).
+
+            L_trust = mean_{R_v != 0} -[d_v log t_v + (1 - d_v) log(1 - t_v)]
+        """
+        r = F.one_hot(render, NUM_PARTS + 1)[..., 1:].flatten(1, 2).to(trust.dtype)  # (B, HW, 3)
+        y = F.one_hot(target, NUM_PARTS + 1)[..., 1:].flatten(1, 2).to(trust.dtype)
+        r_area = r.sum(1)
+        dice = 2 * (r * y).sum(1) / (r_area + y.sum(1)).clamp_min(1.0)
+        has = r_area > 0
+        if not has.any():
+            return trust.new_zeros(())
+        bce = F.binary_cross_entropy(trust.clamp(1e-6, 1 - 1e-6), dice, reduction="none")
+        return bce[has].mean()
 
     def forward(self, out: VKGLOutput, target: torch.Tensor, render: torch.Tensor | None = None) -> LossTerms:
         zero = out.logits.new_zeros(())
@@ -228,4 +246,7 @@ class VKGLLoss(nn.Module):
             else:
                 nc = node_contrastive_loss(out.nodes_img, out.nodes_kin, self.tau, normalize=self.cosine,
                                            present=present, batch_negatives=self.batch_negatives)
-        return LossTerms(seg + self.lambda_nc * nc + self.lambda_ds * ds, seg, nc, ds)
+        total = seg + self.lambda_nc * nc + self.lambda_ds * ds
+        if self.lambda_trust > 0 and out.trust is not None and render is not None:
+            total = total + self.lambda_trust * self.trust_loss(out.trust, render, target)
+        return LossTerms(total, seg, nc, ds)

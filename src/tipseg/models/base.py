@@ -42,6 +42,7 @@ class VKGLOutput(NamedTuple):
     ds_kin: torch.Tensor | None = None  # (B, 3, H/16, W/16) the same for G'
     nodes_img: torch.Tensor | None = None  # (B, 3, C/3) node states of G (base, wrist, tip)
     nodes_kin: torch.Tensor | None = None  # (B, 3, C/3) node states of G'
+    trust: torch.Tensor | None = None  # (B, 3) the skips' per-part trust in R, in (0, 1) (kin_skips)
 
 
 def render_one_hot(render: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

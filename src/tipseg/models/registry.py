@@ -33,7 +33,7 @@ ABLATION_LADDER: tuple[str, ...] = tuple(f"{OURS}[{v}]" if v != "full" else OURS
 
 EXTRA_LABELS: tuple[str, ...] = (f"{OURS}[full+batchneg]", f"{OURS}[full+skips]", f"{OURS}[full+kinaug]",
                                  f"{OURS}[full+skips+kinaug]", f"{OURS}[vis+kin+gcn+skips+kinaug]",
-                                 f"{OURS}[full+skips+kinaug+ncframes]")
+                                 f"{OURS}[full+skips+kinaug+ncframes]", f"{OURS}[full+skips+kinaug+ncframes+trustsup]")
 """Other run labels of our method that the CLI takes: variants with modifiers beyond the paper
 (:data:`tipseg.config.VARIANT_MODIFIERS`; any combination parses, these have fixed colours in figures)."""
 

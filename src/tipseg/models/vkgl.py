@@ -78,7 +78,7 @@ class VKGL(SegmentationModel):
 
     def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         f, skips = self.image_encoder(image)
-        ds_img = ds_kin = nodes_img = nodes_kin = guide = None
+        ds_img = ds_kin = nodes_img = nodes_kin = guide = trust = None
         if self.image_graph is not None:
             f, nodes_img, ds_img = self.image_graph(f)
         if self.kin_encoder is not None:
@@ -91,7 +91,7 @@ class VKGL(SegmentationModel):
                 trust = self.trust(one_hot, ds_img, nodes_img, nodes_kin) if self.trust is not None else None
                 guide = gate_render(one_hot, trust)
         logits = self.head(self.decoder(f, skips, image.shape[-2:], guide))
-        return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin)
+        return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin, trust)
 
 
 def count_parameters(model: nn.Module) -> int:
