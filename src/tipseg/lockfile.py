@@ -17,8 +17,8 @@ its name, which fails if the name exists (also on NFS); a file system without ha
   unreadable lock is stale too: a lock appears whole, so it is never one being written;
 - ``ours`` (this process) or ``live`` (another running process of this host).
 
-:func:`acquire` takes a stale lock over race-free: the file judged stale is renamed aside and compared
-with what was judged (a fresh lock moved by mistake is put back), so of several processes one wins.
+:func:`acquire` takes a stale lock over race-free: take-overs are serialised by a guard file, whose holder
+removes the lock only if it still is the one judged stale, so of several processes one wins.
 Older locks are read too: a bare pid (``tipseg cv`` before this) and the first ``tipseg synth`` entry
 (``process_start``: ``<boot id>:<clock ticks>``).
 """
@@ -29,6 +29,7 @@ import contextlib
 import json
 import os
 import socket
+import time
 import uuid
 import warnings
 from collections.abc import Callable
@@ -202,21 +203,36 @@ def _create(path: Path, record: dict) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+#: a take-over guard older than this was left by a process that died within its few microseconds of take-over
+_GUARD_STALE_S = 10.0
+
+
 def _take_over(path: Path, stale: Holder) -> bool:
-    """Remove the lock judged ``stale``; False if it was gone or replaced meanwhile (a fresh lock is put back)."""
-    grave = path.with_name(f"{path.name}.stale-{uuid.uuid4().hex[:8]}")
+    """Remove the lock judged ``stale``; False if it was gone or replaced meanwhile, or another process is taking
+    it over right now.
+
+    Take-overs are serialised by a guard file beside the lock (created whole, as the lock is): only its holder
+    reads the lock again and removes it if it is still the stale one. A fresh lock is never moved, so no process
+    can create a lock in a moment when the name is empty by mistake (the earlier rename-aside-and-put-back left
+    such a moment: two of six racing processes won, once, under load)."""
+    guard = path.with_name(f"{path.name}.takeover")
+    if not _create(guard, {"pid": os.getpid()}):
+        with contextlib.suppress(OSError):
+            if time.time() - guard.stat().st_mtime > _GUARD_STALE_S:
+                guard.unlink()
+        time.sleep(0.01)  # let the holder finish
+        return False
     try:
-        os.rename(path, grave)
-    except FileNotFoundError:
-        return False  # another process took it over first
-    try:
-        if grave.read_text(encoding="utf-8", errors="replace") != stale.text:  # a fresh lock: put it back
-            with contextlib.suppress(FileExistsError):
-                os.link(grave, path)
-            return False
+        try:
+            text = path.read_text(encoding="utf-8", errors="replace")
+        except FileNotFoundError:
+            return False  # taken over and released already
+        if text != stale.text:
+            return False  # a fresh lock
+        path.unlink()
         return True
     finally:
-        grave.unlink(missing_ok=True)
+        guard.unlink(missing_ok=True)
 
 
 def acquire(path: str | Path, on_take_over: Callable[[Holder], None] | None = None,
@@ -226,7 +242,7 @@ def acquire(path: str | Path, on_take_over: Callable[[Holder], None] | None = No
     taking it). A stale lock is taken over, and ``on_take_over(stale holder)`` told. ``reentrant``: a lock this
     process holds already counts as taken (None)."""
     path, record = Path(path), this_process()
-    for _ in range(5):
+    for _ in range(20):
         if _create(path, record):
             return None
         holder = read_holder(path)
