@@ -334,11 +334,12 @@ class CalibrationConfig(StrictModel):
     refit. The RCM check then frees a shift of each arm's pivot (prior ``rcm_shift_mm``) and flags arms
     whose pivots disagree by more than ``flag_mm`` and three standard deviations. Frames need at least
     ``min_tip_px`` segmented tip pixels (at the dataset's size) to be chosen. ``latency_ms`` > 0 also
-    estimates the kinematics clock's lag: after the fit, the calibrated tips are rendered with the kinematics
-    read at t + dt for dt in -latency_ms ... +latency_ms (steps of ``latency_step_ms``, rows interpolated), the dt
-    of the best mean tip IoU against the segmentations is kept and the terms are refitted there
-    (:func:`tipseg.correction.calibration.calibrate_with_latency`; 0: no latency term, the kinematics read at
-    each frame's time, as before 2026-12-22), when there are at least ``latency_min_frames`` frames.
+    estimates the kinematics clock's lag, when there are at least ``latency_min_frames`` frames: the tips are
+    rendered with the kinematics read at t + dt for dt in -latency_ms ... +latency_ms (steps of
+    ``latency_step_ms``, rows interpolated) and scored by their mean tip IoU against the segmentations, first as
+    logged, then through a fit made at the best dt; the terms are refitted where the second search ends
+    (:func:`tipseg.correction.calibration.calibrate_with_latency`). 0: no latency term, the kinematics read at
+    each frame's time, as before 2026-12-22.
     """
 
     frames: int = Field(20, ge=1, le=1000)

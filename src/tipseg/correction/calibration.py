@@ -507,9 +507,8 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
 
 def shifted_kinematics(table, timestamps, shift_s: float) -> list:
     """The logged kinematics of frames at ``timestamps``, read at ``t + shift_s`` (rows interpolated; at 0 the
-    nearest rows, as every other reader takes them)."""
-    mode = "interpolate" if shift_s else "nearest"
-    return [table.match(t, logged=True, mode=mode, shift_s=shift_s) for t in timestamps]
+    nearest rows, as every other reader takes them: :meth:`~tipseg.data.KinematicsTable.match` decides)."""
+    return [table.match(t, logged=True, shift_s=shift_s) for t in timestamps]
 
 
 def _latency_curve(camera, kinematics_at, labels, instruments, calibration, grid) -> list[tuple[float, float]]:

@@ -42,10 +42,10 @@ from tipseg.errors import TipsegError
 from tipseg.geometry import Pose
 from tipseg.parts import PARTS
 
-#: the file's format version (``tipseg_calibration`` key): 2 adds the hand-eye drift (``camera_drift``); a
-#: calibration without one is written as 1, as before, so that older tipseg still reads it and refuses a drift
-#: it would ignore
-FORMAT_VERSION = 3  # 2: a drift term; 3: a kinematics latency
+#: the file's format version (``tipseg_calibration`` key): 2 adds the hand-eye drift (``camera_drift``), 3 the
+#: kinematics latency (``kinematics_latency_ms``); a calibration is written at the lowest version that holds its
+#: terms (1 without either, as before), so that older tipseg still reads it and refuses a term it would ignore
+FORMAT_VERSION = 3
 READ_VERSIONS = (1, 2, 3)
 #: what happens to the drift beyond the window it was fitted on: held at the window's ends, or extrapolated
 DRIFT_BEYOND = ("clamp", "extrapolate")
@@ -271,7 +271,7 @@ class Calibration:
                 d["sigma"] = {k: (_floats(v, 6) if isinstance(v, (list, tuple)) else round(float(v), 9))
                               for k, v in a.sigma.items()}
             arms[n] = d
-        version = 3 if self.latency_s else (2 if self.drift is not None else 1)
+        version = FORMAT_VERSION if self.latency_s else (2 if self.drift is not None else 1)
         out = {"tipseg_calibration": version, "procedure": self.procedure,
                "model": ("kinematics read at t + latency; " if self.latency_s else "")
                         + ("C' = C E0 Exp((t - t_ref) rate); " if self.drift is not None else "C' = C E; ") + "B' = Trans(rcm_shift) Rot_pivot(rcm_rotation) B Trans_z(insertion) Rz(roll); "

@@ -34,13 +34,13 @@ def check_scale_datasets(dataset, scales: dict[float, str], procedures: list[str
     procedure (so only the kinematics differ); returns them by scale. A dataset drawn otherwise (another
     seed or preset, or only some of the procedures: the generator's draws then differ) is a TipsegError
     naming it, before anything trains."""
-    out = {}
+    out, want = {}, {p: _image_digest(dataset.procedures[p]) for p in procedures}
     for scale, path in sorted(scales.items()):
         ds_s = read_dataset(path)
         for p in procedures:
             if p not in ds_s.procedures:
                 raise TipsegError(f"--robustness {scale:g}: has no procedure {p}, which the folds test on", path)
-            if _image_digest(ds_s.procedures[p]) != _image_digest(dataset.procedures[p]):
+            if _image_digest(ds_s.procedures[p]) != want[p]:
                 raise TipsegError(
                     f"--robustness {scale:g}: its images of {p} differ from the cross-validation dataset's, so its "
                     "scores would not be the same images under other kinematics errors; generate it as that dataset "
@@ -54,12 +54,12 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
     """Score each kinematics method's fold models on the same images with scaled kinematics errors.
 
     ``scales`` maps an error scale to a dataset regenerated with ``tipseg synth --deviation-scale``
-    (same seed, so the same images and labels; only kinematics.csv differs): its path, or the dataset as
-    :func:`check_scale_datasets` read it. Image-only methods do not
+    (same seed, so the same images and labels; only kinematics.csv differs), as :func:`check_scale_datasets`
+    read and checked it. Image-only methods do not
     read the kinematics: their cross-validation score is drawn as a flat reference. Per-image rows go
     to ``runs/<run>/<fold>/robustness/scale-<s>.csv`` (small, committed; never recomputed).
     """
-    datasets = {s: p if hasattr(p, "procedures") else read_dataset(p) for s, p in sorted(scales.items())}
+    datasets = dict(sorted(scales.items()))
     points, flat = [], set()
     for run in runs:
         if not uses_kinematics(run.cfg.method, run.cfg.model):
@@ -100,7 +100,7 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
             final += [{"label": lab, "scale": s, "tip_dice": float(np.mean(vals))} for s in datasets]
     if not final:
         return []
-    write_json_atomic(out / "robustness.json", {"made_by": made_by, "scales": {str(k): str(getattr(v, "root", v)) for k, v in scales.items()},
+    write_json_atomic(out / "robustness.json", {"made_by": made_by, "scales": {str(k): str(v.root) for k, v in datasets.items()},
                                                 "points": final})
     write_text_atomic(out / "robustness.md", robustness_table(final, flat, made_by))
     return [out / "robustness.json", out / "robustness.md", robustness_plot(final, out / "robustness.png", flat, made_by)]
