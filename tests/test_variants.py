@@ -28,7 +28,8 @@ def test_modifiers_parse_into_config_fields_and_the_label_round_trips():
     assert split_variant("full+skips+kinaug") == ("full", {"kin_skips": True, "kin_augment": 3.0})
     base = train_config("tiny")
     for label in ("vkgl[full+skips]", "vkgl[full+skips+kinaug]", "vkgl[vis+kin+gcn+skips+kinaug]",
-                  "vkgl[full+batchneg]", "vkgl[full+skips+kinaug+ncframes]", "vkgl[full+ncframes]", "vkgl[vis+kin]"):
+                  "vkgl[full+batchneg]", "vkgl[full+skips+kinaug+ncframes]", "vkgl[full+ncframes]", "vkgl[vis+kin]",
+                  "vkgl[full+skips+kinaug+ncframes+earlyfuse]"):
         cfg = parse_method(label, base)
         assert cfg.label == label
         assert TrainConfig.model_validate(cfg.model_dump()).label == label  # survives a save and load
@@ -95,7 +96,7 @@ def test_kinematics_error_augmentation_moves_r_by_its_scale_and_is_seeded(tiny_d
     assert KinematicsErrorAugment(cache, 3.0, probability=0.0)(proc, 0, np.random.default_rng(5)) is None
 
 
-@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes"])
+@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes", "full+earlyfuse"])
 def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
     import yaml
 
@@ -116,6 +117,40 @@ def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_pat
     assert f"vkgl[{variant}]" in (out / "table3.md").read_text()
     assert bool(rerendered) == ("kinaug" in variant)  # training re-rendered R from perturbed kinematics
     assert model.get("nc_negatives", "nodes") == ("frames" if "ncframes" in variant else "nodes")
+    assert model.get("early_fusion", False) == ("earlyfuse" in variant)
+
+
+def test_early_fusion_feeds_r_to_the_image_encoder_and_keeps_the_pretrained_image_stem(tmp_path):
+    from tipseg.models.base import render_one_hot
+    from tipseg.models.registry import build_network
+
+    cfg = MODEL_PRESETS["tiny"].model_copy(update={"early_fusion": True})
+    net = build_network("vkgl", cfg).eval()
+    assert net.image_encoder.stem[0].in_channels == 7 and net.kin_encoder.stem[0].in_channels == 4
+    image = torch.randn(1, 3, 64, 64)
+    render = torch.zeros(1, 64, 64, dtype=torch.long)
+    moved = render.clone()
+    moved[:, 20:40, 20:40] = 3
+    with torch.no_grad():
+        def first_skip(r):
+            return net.image_encoder(torch.cat([image, render_one_hot(r, image.dtype)], 1))[1][0]
+
+        skips_a, skips_b = [first_skip(render)], [first_skip(moved)]
+        assert not torch.allclose(skips_a[0], skips_b[0])  # R changes the image branch's first skip
+        out = net(image, moved)
+    assert out.logits.shape == (1, 4, 64, 64)
+    # without the kinematics branch the flag does nothing: the image encoder sees the image only
+    vis = build_network("vkgl", cfg.model_copy(update={"variant": "vis"}))
+    assert vis.image_encoder.stem[0].in_channels == 3
+    # ResNet weights from a local file fill the stem's image channels
+    import torchvision
+
+    state = torchvision.models.resnet18(weights=None).state_dict()
+    torch.save(state, tmp_path / "r18.pth")
+    loaded = build_network("vkgl", cfg.model_copy(update={"backbone": "resnet18", "backbone_weights": str(tmp_path / "r18.pth")}))
+    stem = loaded.image_encoder.stem[0].weight
+    assert stem.shape[1] == 7 and torch.equal(stem[:, :3], state["conv1.weight"])
+    assert not torch.equal(stem[:, 3:6], state["conv1.weight"])
 
 
 def test_train_refuses_an_unknown_modifier_naming_the_variants_and_modifiers(tiny_dataset, tmp_path, tipseg_main):

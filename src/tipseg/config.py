@@ -127,6 +127,8 @@ class ModelConfig(StrictModel):
     of the synthetic error model (0 = off; the cached R). ``trust_supervision`` (with ``kin_skips``): the weight
     of a loss that teaches the skips' per-part trust t_v how right this frame's R is: binary CE between t_v and
     the Dice of R's part v against the label's, over the parts R has (:meth:`tipseg.losses.VKGLLoss.trust_loss`).
+    ``early_fusion`` (VKGL variants with the kinematics branch): the image encoder takes Colleoni's input, the frame
+    and the one-hot R concatenated (7 channels), so R also reaches every stage of the encoder and its skips.
     Written as run-label modifiers (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
     """
 
@@ -151,6 +153,7 @@ class ModelConfig(StrictModel):
     kin_skips: bool = False
     kin_augment: float = Field(0.0, ge=0.0, le=10.0)
     trust_supervision: float = Field(0.0, ge=0.0, le=10.0)
+    early_fusion: bool = False
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -197,6 +200,7 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "batchneg": ("nc_negatives", "batch"),
     "ncframes": ("nc_negatives", "frames"),
     "trustsup": ("trust_supervision", 0.5),
+    "earlyfuse": ("early_fusion", True),
 }
 
 

@@ -35,7 +35,9 @@ TRUNK_CHANNELS = {"resnet18": 256, "resnet34": 256, "efficientnet_lite0": 112}
 class HybridEncoder(nn.Module):
     """ResNet stages 1-3 + transformer; returns ``F`` (B, C, H/16, W/16) and the skips [s1, s2, s3].
 
-    ``in_channels`` is 3 for the image branch and 4 (one-hot part labels) for the kinematics branch.
+    ``in_channels`` is 3 for the image branch and 4 (one-hot part labels) for the kinematics branch, 7 for an
+    image branch that also takes R (``early_fusion``). ``image_first``: whether the first 3 input channels are
+    the image, so pretrained weights fill their part of the stem (default: ``in_channels == 3``).
     """
 
     def __init__(
@@ -49,6 +51,7 @@ class HybridEncoder(nn.Module):
         dropout: float = 0.0,
         backbone: str = "resnet34",
         backbone_weights: str | None = None,
+        image_first: bool | None = None,
     ):
         super().__init__()
         if backbone.startswith("resnet"):  # the modules keep the names of the first checkpoints
@@ -65,8 +68,9 @@ class HybridEncoder(nn.Module):
             trunk = self.features = timm.create_model(backbone, pretrained=False, features_only=True,
                                                       out_indices=(0, 1, 2, 3), in_chans=in_channels)
         if backbone_weights is not None:
-            # the image branch loads the whole stem; the kinematics branch (R only) keeps its own
-            load_encoder_weights(trunk, backbone, backbone_weights, in_channels, image_first=in_channels == 3)
+            # the image branch loads the stem's image channels; the kinematics branch (R only) keeps its own
+            first = in_channels == 3 if image_first is None else image_first
+            load_encoder_weights(trunk, backbone, backbone_weights, in_channels, image_first=first)
         self.proj = nn.Conv2d(TRUNK_CHANNELS[backbone], embed_dim, kernel_size=1)
 
         self.grid_size = (grid_size, grid_size)

@@ -14,7 +14,10 @@ outline, which the kinematics errors shift by tens of pixels. With ``kin_skips``
 decoder also gets R at every scale, each part gated by a per-frame trust (:mod:`tipseg.models.render_gate`)::
 
     t         = Trust(onehot(R), ds_img, H, H')         (B, 3), without graphs t = 1
-    logits    = Head(Decoder(Z, skips, guide = R~(t))) Ablations remove modules (not just
+    logits    = Head(Decoder(Z, skips, guide = R~(t)))
+
+With ``early_fusion`` (beyond the paper) the image encoder takes Colleoni's input, ``E_img([I ; onehot(R)])``,
+so R reaches every encoder stage and skip as in early fusion, and the kinematics branch and graphs stay. Ablations remove modules (not just
 losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin`` fuses the raw
 encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
 """
@@ -34,7 +37,7 @@ from tipseg.models.part_graph import PartGraph
 from tipseg.models.render_gate import RenderTrust, gate_render
 
 
-def _encoder(cfg: ModelConfig, in_channels: int) -> HybridEncoder:
+def _encoder(cfg: ModelConfig, in_channels: int, image_first: bool | None = None) -> HybridEncoder:
     return HybridEncoder(
         in_channels,
         cfg.embed_dim,
@@ -45,6 +48,7 @@ def _encoder(cfg: ModelConfig, in_channels: int) -> HybridEncoder:
         dropout=cfg.dropout,
         backbone=cfg.backbone,
         backbone_weights=cfg.backbone_weights,
+        image_first=image_first,
     )
 
 
@@ -57,7 +61,8 @@ class VKGL(SegmentationModel):
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg)
         c = cfg.embed_dim
-        self.image_encoder = _encoder(cfg, 3)
+        self.early_fusion = cfg.early_fusion and cfg.uses_kinematics
+        self.image_encoder = _encoder(cfg, 3 + NUM_CLASSES if self.early_fusion else 3, image_first=True)
         self.image_graph = PartGraph(c, cfg.gcn_layers) if cfg.uses_graph else None
         self.kin_encoder = _encoder(cfg, NUM_CLASSES) if cfg.uses_kinematics else None
         self.kin_graph = PartGraph(c, cfg.gcn_layers) if cfg.uses_kinematics and cfg.uses_graph else None
@@ -77,12 +82,12 @@ class VKGL(SegmentationModel):
         return f"variant {self.cfg.variant!r}"
 
     def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
-        f, skips = self.image_encoder(image)
+        one_hot = render_one_hot(render, image.dtype) if self.kin_encoder is not None else None
+        f, skips = self.image_encoder(torch.cat([image, one_hot], dim=1) if self.early_fusion else image)
         ds_img = ds_kin = nodes_img = nodes_kin = guide = trust = None
         if self.image_graph is not None:
             f, nodes_img, ds_img = self.image_graph(f)
         if self.kin_encoder is not None:
-            one_hot = render_one_hot(render, image.dtype)
             f_kin, _ = self.kin_encoder(one_hot)
             if self.kin_graph is not None:
                 f_kin, nodes_kin, ds_kin = self.kin_graph(f_kin)
