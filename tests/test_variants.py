@@ -37,6 +37,17 @@ def test_modifiers_parse_into_config_fields_and_the_label_round_trips():
     assert parse_method("vkgl[full+ncframes]", base).model.nc_negatives == "frames"
     with pytest.raises(TipsegError):
         parse_method("vkgl[full+shortcut]", base)
+    # a baseline that takes R accepts the kinematics-error augmentation, and only that
+    control = parse_method("colleoni[kinaug]", base)
+    assert control.label == "colleoni[kinaug]" and control.model.kin_augment == 3.0
+    assert TrainConfig.model_validate(control.model_dump()).label == "colleoni[kinaug]"
+    assert parse_method("colleoni", base).label == "colleoni"
+    for bad in ("unet[kinaug]", "colleoni[skips]", "colleoni[full+kinaug]"):
+        with pytest.raises(TipsegError, match="a baseline that takes R"):
+            parse_method(bad, base)
+    from tipseg.models.registry import label_uses_kinematics
+
+    assert label_uses_kinematics("colleoni[kinaug]") and not label_uses_kinematics("unet")
 
 
 def test_gated_render_reaches_every_decoder_scale_and_trust_scales_each_part():
@@ -151,6 +162,26 @@ def test_early_fusion_feeds_r_to_the_image_encoder_and_keeps_the_pretrained_imag
     stem = loaded.image_encoder.stem[0].weight
     assert stem.shape[1] == 7 and torch.equal(stem[:, :3], state["conv1.weight"])
     assert not torch.equal(stem[:, 3:6], state["conv1.weight"])
+
+
+def test_colleoni_with_the_kinematics_error_augmentation_trains_one_tiny_cv_fold(tiny_dataset, tmp_path, tipseg_main,
+                                                                                 monkeypatch):
+    import yaml
+
+    from tipseg.data.render_cache import RenderCache
+
+    rerendered = []
+    original = RenderCache.render_changed
+    monkeypatch.setattr(RenderCache, "render_changed", lambda self, *a: rerendered.append(a[:2]) or original(self, *a))
+    fold = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    out = tmp_path / "cv"
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", "colleoni[kinaug]", *FAST)
+    assert code == 0, err
+    metrics = json.loads(next((out / "runs").glob("colleoni-kinaug-*/*/metrics.json")).read_text())
+    assert metrics["label"] == "colleoni[kinaug]" and metrics["provenance"]["config"]["model"]["kin_augment"] == 3.0
+    assert rerendered  # its training saw R re-rendered from perturbed kinematics
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", tmp_path / "bad", "--fold", fold, "--methods", "unet[kinaug]", *FAST)
+    assert code == 2 and "a baseline that takes R" in err and not (tmp_path / "bad" / "runs").exists()
 
 
 def test_train_refuses_an_unknown_modifier_naming_the_variants_and_modifiers(tiny_dataset, tmp_path, tipseg_main):

@@ -203,6 +203,9 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "earlyfuse": ("early_fusion", True),
 }
 
+#: The modifiers a baseline that takes R accepts (``colleoni[kinaug]``): the others change VKGL's own modules or losses.
+BASELINE_MODIFIERS: tuple[str, ...] = ("kinaug",)
+
 
 def split_variant(text: str) -> tuple[str, dict[str, object]]:
     """``"full+skips+kinaug"`` -> ``("full", {"kin_skips": True, "kin_augment": 3.0})``: the Table III variant
@@ -520,7 +523,8 @@ class TrainConfig(StrictModel):
     def label(self) -> str:
         """Display name of the run: ``vkgl`` for the full model, ``vkgl[<variant>]`` for an ablation."""
         if self.method != "vkgl":
-            return self.method
+            mods = [m for m in variant_modifiers(self.model) if m in BASELINE_MODIFIERS]
+            return f"{self.method}[{'+'.join(mods)}]" if mods else self.method
         extra = "".join(f"+{m}" for m in variant_modifiers(self.model))
         if self.model.variant == "full" and not extra:
             return "vkgl"

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tipseg.atomic import write_json_atomic
-from tipseg.config import VARIANT_MODIFIERS, TrainConfig, load_config, split_variant
+from tipseg.config import BASELINE_MODIFIERS, VARIANT_MODIFIERS, TrainConfig, load_config, split_variant
 from tipseg.data.format import Dataset
 from tipseg.data.render_cache import RenderCache
 from tipseg.engine import evaluate  # as a module: tests replace its functions (measure_fps) for one call
@@ -38,20 +38,28 @@ _MODEL_COMPARED = ("variant", *(name for name, _ in VARIANT_MODIFIERS.values()))
 
 
 def parse_method(spec: str, base: TrainConfig) -> TrainConfig:
-    """``unet`` | ``vkgl`` | ``vkgl[vis+gcn]`` | ``vkgl[full+skips+kinaug]`` -> the run's config (modifiers:
-    :data:`tipseg.config.VARIANT_MODIFIERS`)."""
+    """``unet`` | ``vkgl`` | ``vkgl[vis+gcn]`` | ``vkgl[full+skips+kinaug]`` | ``colleoni[kinaug]`` -> the run's
+    config (modifiers: :data:`tipseg.config.VARIANT_MODIFIERS`; a baseline that takes R accepts those of
+    :data:`tipseg.config.BASELINE_MODIFIERS`)."""
     m = _SPEC.match(spec.strip())
     if not m or m["method"] not in METHODS:
-        variants = ", ".join(lab for lab in (*ABLATION_LADDER, *EXTRA_LABELS) if lab != OURS)
-        raise TipsegError(f"unknown method {spec!r}; choose from {', '.join(METHODS)} ({OURS} also as {variants})")
+        variants = ", ".join(lab for lab in (*ABLATION_LADDER, *EXTRA_LABELS) if lab != OURS and lab.startswith(OURS))
+        raise TipsegError(f"unknown method {spec!r}; choose from {', '.join(METHODS)} ({OURS} also as {variants}; "
+                          f"colleoni also as colleoni[kinaug])")
     model = base.model.model_dump()
     variant = m["variant"]
     if variant is not None:
         if m["method"] != OURS:
-            raise TipsegError(f"{spec!r}: only {OURS} has variants")
-        variant, fields = split_variant(variant)
-        model |= fields
-        model["variant"] = variant
+            mods = variant.split("+")
+            if not METHODS[m["method"]].takes_render or any(t not in BASELINE_MODIFIERS for t in mods):
+                raise TipsegError(f"{spec!r}: only {OURS} has variants; a baseline that takes R accepts the modifiers "
+                                  f"{', '.join(BASELINE_MODIFIERS)} (e.g. colleoni[kinaug])")
+            model |= dict(VARIANT_MODIFIERS[t] for t in mods)
+            model["variant"] = "full"
+        else:
+            variant, fields = split_variant(variant)
+            model |= fields
+            model["variant"] = variant
     else:
         model["variant"] = "full"
     data = base.model_dump() | {"method": m["method"], "model": model}

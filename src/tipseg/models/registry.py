@@ -33,9 +33,11 @@ ABLATION_LADDER: tuple[str, ...] = tuple(f"{OURS}[{v}]" if v != "full" else OURS
 
 EXTRA_LABELS: tuple[str, ...] = (f"{OURS}[full+batchneg]", f"{OURS}[full+skips]", f"{OURS}[full+kinaug]",
                                  f"{OURS}[full+skips+kinaug]", f"{OURS}[vis+kin+gcn+skips+kinaug]",
-                                 f"{OURS}[full+skips+kinaug+ncframes]", f"{OURS}[full+skips+kinaug+ncframes+trustsup]")
-"""Other run labels of our method that the CLI takes: variants with modifiers beyond the paper
-(:data:`tipseg.config.VARIANT_MODIFIERS`; any combination parses, these have fixed colours in figures)."""
+                                 f"{OURS}[full+skips+kinaug+ncframes]", f"{OURS}[full+skips+kinaug+ncframes+trustsup]",
+                                 f"{OURS}[full+skips+kinaug+ncframes+earlyfuse]", "colleoni[kinaug]")
+"""Other run labels that the CLI takes: our method's variants with modifiers beyond the paper
+(:data:`tipseg.config.VARIANT_MODIFIERS`; any combination parses) and a baseline with one
+(:data:`tipseg.config.BASELINE_MODIFIERS`); these have fixed colours in figures."""
 
 KNOWN_LABELS: tuple[str, ...] = (*METHODS, *(lab for lab in ABLATION_LADDER if lab != OURS), *EXTRA_LABELS)
 """Every run label the CLI takes, methods first (figures give each a fixed colour in this order)."""
@@ -69,7 +71,7 @@ def label_uses_kinematics(label: str) -> bool:
     """Whether the run label (``unet``, ``vkgl``, ``vkgl[vis+gcn]``, ...) is of a network that needs R."""
     method, _, variant = label.partition("[")
     cfg = MODEL_PRESETS["tiny"]
-    if variant:
+    if variant and method == OURS:  # a baseline's modifiers (colleoni[kinaug]) do not change its input
         base, fields = split_variant(variant.rstrip("]"))
         cfg = ModelConfig.model_validate(cfg.model_dump() | fields | {"variant": base})
     return uses_kinematics(method, cfg)
