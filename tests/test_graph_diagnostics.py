@@ -91,3 +91,50 @@ def test_bench_graph_error_contract_through_the_entry_point(tipseg_main, tiny_vk
                                "--out", tmp_path / "g.json")
     assert code == 0 and json.loads(out)["procedures"][procs[1]]["graphs"].keys() == {"image", "kinematics"}
     assert json.loads((tmp_path / "g.json").read_text())["label"] == json.loads(out)["label"]
+
+
+def test_trust_diagnostics_report_the_spread_the_link_to_r_and_the_three_interventions(tiny_dataset):
+    """A +skips network reports its trust: per part mean/spread, the Spearman correlation with R's Dice against the
+    label, and the tip Dice change with the trust fixed at its mean, at 1 and at 0 (paired, per image)."""
+    import numpy as np
+    import yaml
+
+    from tipseg.config import train_config
+    from tipseg.data import read_dataset
+    from tipseg.data.render_cache import RenderCache
+    from tipseg.engine.graph_diagnostics import diagnose_network, trust_diagnostics
+    from tipseg.models.registry import build_network
+
+    cfg = train_config("tiny", kin_skips=True)
+    net = build_network("vkgl", cfg.model)
+    ds = read_dataset(tiny_dataset)
+    proc = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    res = diagnose_network(net, cfg, ds, proc, RenderCache(ds, cfg.render), test_time="none")
+    trust = res["trust"]
+    assert set(trust["parts"]) == {"base", "wrist", "tip"}
+    for p in trust["parts"].values():
+        assert 0.0 <= p["min"] <= p["mean"] <= p["max"] <= 1.0 and 0.0 <= p["render_dice_mean"] <= 1.0
+    assert set(trust["tip_dice_change_with_trust"]) == {"mean", "one", "zero"}
+    for d in trust["tip_dice_change_with_trust"].values():
+        assert d["n"] == res["images"] and d["t_low"] <= d["mean"] <= d["t_high"]
+
+    # the measures themselves: a trust that follows R's quality correlates 1, a constant one has none
+    dice = np.array([[0.1, 0.5, 0.9], [0.2, 0.6, 0.3], [0.3, 0.7, 0.6]])
+    calls = []
+
+    class Module(torch.nn.Module):
+        def forward(self, x):
+            return torch.full((x.shape[0], 3), 0.5)
+
+    module = Module()
+
+    def score():
+        calls.append(module(torch.zeros(3, 1)).clone())
+        return np.ones(3)
+
+    out = trust_diagnostics(torch.tensor(dice, dtype=torch.float32), dice, np.zeros(3), score, module)
+    assert all(p["spearman_with_render_dice"] == 1.0 for p in out["parts"].values())
+    assert out["tip_dice_change_with_trust"]["one"]["mean"] == 1.0
+    assert [round(c[0, 0].item(), 6) for c in calls] == [0.2, 1.0, 0.0]  # the module's output was replaced each time
+    flat = trust_diagnostics(torch.full((3, 3), 0.5), dice, np.zeros(3), score, module)
+    assert flat["parts"]["tip"]["spearman_with_render_dice"] is None and flat["parts"]["tip"]["std"] == 0.0

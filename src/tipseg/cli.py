@@ -702,7 +702,8 @@ def bench_graph_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
     cache_dir: str = typer.Option(None, "--cache-dir"),
 ):
-    """Does the part graph matter? Centred node statistics and tip Dice with each graph's nodes fixed to their mean.
+    """Does the part graph matter? Centred node statistics and tip Dice with each graph's nodes fixed to their mean
+    (and, for +skips, the per-part trust: its spread, its link to R's error, and tip Dice with it fixed).
 
     \b
     Example: tipseg bench graph runs/vkgl/checkpoints/best.ckpt /tmp/tiny -p cadaver_tme
@@ -730,6 +731,13 @@ def bench_graph_cmd(
             c = d["tip_dice_change_with_mean_nodes"]["all_nodes"]
             typer.echo(f"  {g} graph, all nodes at their mean: tip Dice {100 * c['mean']:+.1f} "
                        f"[{100 * c['t_low']:+.1f}, {100 * c['t_high']:+.1f}]")
+        if "trust" in r:
+            for part, s in r["trust"]["parts"].items():
+                rho = "n/a" if s["spearman_with_render_dice"] is None else f"{s['spearman_with_render_dice']:+.2f}"
+                typer.echo(f"  skips' trust, {part}: mean {s['mean']:.2f}, std {s['std']:.3f} ({s['min']:.2f}-{s['max']:.2f}); "
+                           f"Spearman with R's {part} Dice {rho} (R's Dice {100 * s['render_dice_mean']:.1f})")
+            for how, c in r["trust"]["tip_dice_change_with_trust"].items():
+                typer.echo(f"  skips' trust at {how}: tip Dice {100 * c['mean']:+.1f} [{100 * c['t_low']:+.1f}, {100 * c['t_high']:+.1f}]")
 
 
 @bench_app.command("sim-to-real")

@@ -14,6 +14,10 @@ near 1 even when they vary. These measures are centred, and one of them is causa
   again. The paired change of tip Dice (intervened - normal, over the images, with a t interval) is what
   the graph's image-to-image variation is worth to the output. Near 0: the graph acts as a fixed
   channel scale, whatever its node statistics say.
+* **the skips' trust** (``+skips``, :mod:`tipseg.models.render_gate`): per part, the trust t_v's mean and spread
+  over the images, its Spearman correlation with how right this frame's R is (the Dice of R's part v against the
+  label, R brought back to the label's size), and the same intervention with t fixed at its procedure mean, at 1
+  (R always trusted) and at 0 (R's parts left out of the skips).
 
 Written by hand: no library computes these for a PyG part graph; forward hooks on the two
 :class:`~tipseg.models.part_graph.PartGraph` modules do the capture and the intervention, so the network's
@@ -100,6 +104,60 @@ def replace_nodes(graph, mean_nodes: torch.Tensor, which: tuple[int, ...]):
         handle.remove()
 
 
+@contextmanager
+def capture_output(module, store: list):
+    """Append ``module``'s output (detached, on the CPU) to ``store`` per forward pass."""
+    handle = module.register_forward_hook(lambda m, i, o: store.append(o.detach().cpu()))
+    try:
+        yield store
+    finally:
+        handle.remove()
+
+
+@contextmanager
+def replace_output(module, value: torch.Tensor):
+    """While active, ``module`` returns ``value`` (broadcast to its batch) for every input."""
+    handle = module.register_forward_hook(lambda m, i, o: value.to(o).expand_as(o).clone())
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def render_part_dice(frames: FrameSet, labelled: list) -> np.ndarray:
+    """(N, 3): the Dice of R's base, wrist and tip against the label's, per frame (R at the label's size)."""
+    out = np.zeros((len(frames), NUM_PARTS))
+    for i in range(len(frames)):
+        render = frames[i]["render"]
+        one_hot = torch.nn.functional.one_hot(render.long(), NUM_PARTS + 1).permute(2, 0, 1).float()
+        scores = image_scores(frames.letterbox(i).labels_back(one_hot), labelled[i].labels)
+        out[i] = [scores[f"{part}_dice"] for part in PARTS]
+    return out
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float | None:
+    if np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
+    return round(float(stats.spearmanr(a, b).statistic), 4)
+
+
+def trust_diagnostics(trust: torch.Tensor, render_dice: np.ndarray, normal: np.ndarray, score, module) -> dict:
+    """The module docstring's trust measures: ``trust`` (N, 3) captured on the normal pass, ``render_dice`` (N, 3),
+    ``normal`` the tip Dice per image, ``score()`` a re-scoring pass, ``module`` the RenderTrust to override."""
+    t = trust.double().numpy()
+    parts = {part: {"mean": round(float(t[:, v].mean()), 4), "std": round(float(t[:, v].std()), 4),
+                    "min": round(float(t[:, v].min()), 4), "max": round(float(t[:, v].max()), 4),
+                    "spearman_with_render_dice": _spearman(t[:, v], render_dice[:, v]),
+                    "render_dice_mean": round(float(render_dice[:, v].mean()), 4)}
+             for v, part in enumerate(PARTS)}
+    changes = {}
+    for label, value in (("mean", trust.mean(0, keepdim=True)), ("one", torch.ones(1, NUM_PARTS)),
+                         ("zero", torch.zeros(1, NUM_PARTS))):
+        with replace_output(module, value):
+            changes[label] = _paired(normal, score())
+    return {"parts": parts, "tip_dice_change_with_trust": changes}
+
+
 def _paired(a: np.ndarray, b: np.ndarray) -> dict:
     """Mean of ``b - a`` with a 95 % t interval over the images."""
     d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
@@ -136,8 +194,14 @@ def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
                   for i, pred in predict_frames(net, inputs, batch_size, device)}
         return np.array([scores[i] for i in range(len(refs))])
 
+    trust_module = getattr(net, "trust", None)
+    trusts: list = []
     with capture_nodes(graphs) as store:
-        normal = tip_dice()
+        if trust_module is not None:
+            with capture_output(trust_module, trusts):
+                normal = tip_dice()
+        else:
+            normal = tip_dice()
     nodes = {name: torch.cat(store[name]) for name in graphs}
     result = {"procedure": procedure, "images": len(refs), "test_time": adapted,
               "tip_dice": round(float(normal.mean()), 4), "graphs": {}}
@@ -149,6 +213,9 @@ def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
                 interventions[label] = _paired(normal, tip_dice())
         result["graphs"][name] = {"nodes": node_statistics(nodes[name]),
                                   "tip_dice_change_with_mean_nodes": interventions}
+    if trust_module is not None:
+        result["trust"] = trust_diagnostics(torch.cat(trusts), render_part_dice(inputs, labelled), normal, tip_dice,
+                                            trust_module)
     return result
 
 
