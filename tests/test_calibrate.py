@@ -174,6 +174,28 @@ def test_a_known_hand_eye_drift_is_recovered():
     assert errs["constant"][:, 1].max() > 0.3 and errs["constant"][:, 1].max() > 1.5 * errs["drift"][:, 1].max(), errs
 
 
+def test_the_drift_after_the_constant_terms_holds_the_arms_and_still_recovers_the_drift(monkeypatch):
+    """``DriftPrior(stage="after")``: the rounds fit the constant terms with the drift held at 0, then one solve frees
+    only the hand-eye and its drift (the arms held). More than half of the drift is recovered: within 0.4 degrees of
+    its 0.8 and 0.8 mm of its 1.6 (measured 0.28 degrees, 0.63 mm; the joint fit 0.24 and 0.24)."""
+    from tipseg.correction import calibration as calib
+
+    cam, models, _truth, logged, labels, _ = make_frames(8, OFFSETS, HAND_EYE, seed=2, camera_drift=DRIFT_RATE)
+    masks = []
+    solve = calib._solve
+    monkeypatch.setattr(calib, "_solve", lambda window, v, free, *a: masks.append(free.copy()) or solve(window, v, free, *a))
+    fit = calibrate_frames(cam, logged, labels, models, CalibrationConfig(rounds=2), drift=DriftPrior(4.0, 8.0, stage="after"))
+    n_main = len(masks[0]) - 6
+    assert [m[n_main:].any() for m in masks[:3]] == [False, False, True]  # two rounds without the drift, then with it
+    assert masks[2][:6].all() and not masks[2][6:n_main].any()  # the last: the hand-eye and its drift only
+    got, want = np.asarray(fit.calibration.drift.rate) * 7, DRIFT_RATE * 7
+    assert np.rad2deg(np.linalg.norm(got[:3] - want[:3])) < 0.4 and 1000 * np.linalg.norm(got[3:] - want[3:]) < 0.8, got
+    from tipseg.errors import TipsegError
+
+    with pytest.raises(TipsegError, match="stage"):
+        DriftPrior(stage="later")
+
+
 def test_a_wrong_rcm_is_flagged():
     """One arm's log comes from an RCM 1 cm off (a port guessed wrong, as an importer would take it): the RCM
     check names the pair of arms whose pivots disagree, by about that much (it flags above 5 mm: right pivots

@@ -59,6 +59,14 @@ def test_calibrate_writes_the_file_report_and_picture(tiny_dataset, tmp_path, ti
     assert d["tipseg_calibration"] == (3 if "kinematics_latency_ms" in d else 2), d
     assert d["camera_drift"]["beyond"] == "clamp" and d["drift_prior"], d
     assert len(d["frames"]["chosen"]) == 2 and "drifting" in stdout
+    code, _, err = tipseg_main("calibrate", tiny_dataset, "-p", proc, "--frames", "2", "--out", out,
+                               "--overwrite", "--drift", "--drift-stage", "after")
+    assert code == 0, err
+    assert yaml.safe_load(out.read_text())["drift_prior"]["stage"] == "after"
+    code, _, err = tipseg_main("calibrate", tiny_dataset, "-p", proc, "--frames", "2", "--out", tmp_path / "x.yaml",
+                               "--drift", "--drift-stage", "later")
+    _one_line_error(code, err, "--drift-stage", "later")
+    assert not (tmp_path / "x.yaml").exists()
 
 
 def test_calibrate_errors_are_one_line(tiny_dataset, tmp_path, tipseg_main):

@@ -214,6 +214,21 @@ def import_endovis_cmd(
 _DRIFT_HELP = ("Fit the hand-eye's drift over the frames too: E(t) = E0 Exp((t - t_ref) rate), held at the "
                "window's ends beyond it (default: a constant hand-eye, better on the development set; "
                "docs/correction.md).")
+_DRIFT_STAGE_HELP = ("With --drift: joint (with every other term) or after (the constant terms first, then only the "
+                     "hand-eye and its drift, the arms held).")
+
+
+def _drift_prior(drift: bool, stage: str):
+    """The drift prior of --drift / --drift-stage (None: a constant hand-eye)."""
+    from dataclasses import replace
+
+    from tipseg.correction.calibration import DRIFT, DRIFT_STAGES
+
+    if stage not in DRIFT_STAGES:
+        raise TipsegError(f"unknown --drift-stage {stage!r}; choose {' or '.join(DRIFT_STAGES)}")
+    return replace(DRIFT, stage=stage) if drift else None
+
+
 _CALIBRATION_HELP = ("A calibration file from tipseg calibrate: its procedure's kinematics are read calibrated "
                      "(hand-eye and per-arm offsets; docs/correction.md).")
 
@@ -621,6 +636,7 @@ def bench_calibrate_cmd(
     checkpoint: str = typer.Option(None, "--checkpoint", help="Also calibrate from this network's segmentation."),
     config: str = typer.Option(None, "--config", help="A CalibrationConfig YAML file."),
     drift: bool = typer.Option(False, "--drift/--no-drift", help=_DRIFT_HELP),
+    drift_stage: str = typer.Option("joint", "--drift-stage", help=_DRIFT_STAGE_HELP),
     out: str = typer.Option(None, "--out", help="Also write the JSON to this file."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
 ):
@@ -632,12 +648,12 @@ def bench_calibrate_cmd(
     """
     from tipseg.bench.calibrate import bench_calibrate
     from tipseg.config import CalibrationConfig, load_yaml_config
-    from tipseg.correction.calibration import DRIFT
 
     _refuse_out(out, overwrite)
+    prior = _drift_prior(drift, drift_stage)
     cfg = load_yaml_config(CalibrationConfig, config) if config else None
     result = bench_calibrate(dataset, tuple(procedures or ()), tuple(frame_counts or (5, 10, 20, 40)), calibrate_on,
-                             checkpoint, cfg, drift=DRIFT if drift else None)
+                             checkpoint, cfg, drift=prior)
     _save_json(result, out)
     if as_json:
         emit_json(result)
@@ -1098,6 +1114,7 @@ def calibrate_cmd(
     device: str = typer.Option("cpu", "--device", help="With --checkpoint: cpu or cuda."),
     config: str = typer.Option(None, "--config", help="A CalibrationConfig YAML file (priors, loss, rounds)."),
     drift: bool = typer.Option(False, "--drift/--no-drift", help=_DRIFT_HELP),
+    drift_stage: str = typer.Option("joint", "--drift-stage", help=_DRIFT_STAGE_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing calibration file at --out."),
 ):
     """Estimate one procedure's constant kinematics errors (hand-eye, per-arm RCM and joint offsets) from frames.
@@ -1112,10 +1129,11 @@ def calibrate_cmd(
     from pathlib import Path
 
     from tipseg.config import CalibrationConfig, load_yaml_config
-    from tipseg.correction.calibration import DRIFT, calibrate_procedure, report_paths, write_outputs
+    from tipseg.correction.calibration import calibrate_procedure, report_paths, write_outputs
     from tipseg.data import read_dataset
 
     _refuse_out(out, overwrite)
+    prior = _drift_prior(drift, drift_stage)
     for extra in report_paths(out):
         if extra.is_dir():
             raise TipsegError("is a folder; the calibration's report goes there", extra)
@@ -1133,7 +1151,7 @@ def calibrate_cmd(
 
         source = f"segmentation of {checkpoint}"
     res = calibrate_procedure(ds, procedure, frames, window, segment, cfg, source=source, progress=None,
-                              drift=DRIFT if drift else None)
+                              drift=prior)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     paths = write_outputs(res, out, ds, procedure)
     d, h = res.calibration.to_dict(), res.calibration.meta["report"]["held_out"]

@@ -63,6 +63,10 @@ N_ARM = len(ARM_FREE)
 _MAIN = np.array([True] * 8 + [False] * 3)
 
 
+#: When the drift is fitted (:class:`DriftPrior`'s ``stage``).
+DRIFT_STAGES = ("joint", "after")
+
+
 @dataclass(frozen=True)
 class DriftPrior:
     """The hand-eye drift term and its Gaussian prior: per axis, the hand-eye may change by ``rotation_deg`` and
@@ -70,20 +74,27 @@ class DriftPrior:
     deviation of these over the window's span. The defaults are the error model's drift magnitudes
     (:class:`tipseg.config.DeviationConfig`: the drift's RMS over all three axes, periods of 1-10 minutes).
     ``beyond``: frames after (or before) the window hold the window's end value (``"clamp"``) or extrapolate
-    the line (``"extrapolate"``). ``min_span_s``: a window shorter than this (one frame) fits no drift."""
+    the line (``"extrapolate"``). ``min_span_s``: a window shorter than this (one frame) fits no drift.
+    ``stage``: ``"joint"`` fits the drift with every other term; ``"after"`` fits the constant terms first (the
+    drift held at 0) and then only the hand-eye and its drift, the arms held at their estimate, so the drift cannot
+    trade with the arms' offsets."""
 
     rotation_deg: float = DeviationConfig().drift_rotation_deg
     translation_mm: float = DeviationConfig().drift_translation_mm
     beyond: str = "clamp"
     min_span_s: float = 1e-3
+    stage: str = "joint"
 
     def __post_init__(self):
-        if self.beyond not in DRIFT_BEYOND or not (self.rotation_deg > 0 and self.translation_mm > 0):
-            raise TipsegError(f"drift prior: needs rotation_deg and translation_mm > 0 and beyond one of "
-                              f"{', '.join(DRIFT_BEYOND)}, got {self.rotation_deg}, {self.translation_mm}, {self.beyond!r}")
+        if self.beyond not in DRIFT_BEYOND or not (self.rotation_deg > 0 and self.translation_mm > 0) \
+                or self.stage not in DRIFT_STAGES:
+            raise TipsegError(f"drift prior: needs rotation_deg and translation_mm > 0, beyond one of "
+                              f"{', '.join(DRIFT_BEYOND)} and stage one of {', '.join(DRIFT_STAGES)}, got "
+                              f"{self.rotation_deg}, {self.translation_mm}, {self.beyond!r}, {self.stage!r}")
 
     def as_dict(self) -> dict:
-        return {"rotation_deg": self.rotation_deg, "translation_mm": self.translation_mm, "beyond": self.beyond}
+        return {"rotation_deg": self.rotation_deg, "translation_mm": self.translation_mm, "beyond": self.beyond,
+                "stage": self.stage}
 
 
 #: the prior of ``tipseg calibrate --drift`` (and ``bench calibrate --drift``). The API's and the verbs' default is no
@@ -462,13 +473,25 @@ def calibrate_frames(camera: PinholeCamera, kinematics: list, segmentations: lis
     evals = 0
     with _one_blas_thread():
         window = _Window(fitter, camera, kinematics, segmentations, instruments, terms, cfg)
+        after = terms.drift is not None and terms.drift.stage == "after"
+        constant = free.copy()
+        if after:
+            constant[terms.n_main:] = False  # the constant terms first, the drift held at its start
         for r in range(cfg.rounds):
             window.build(v)
-            v, c0, c1, n = _solve(window, v, free, sigma, cfg)
+            v, c0, c1, n = _solve(window, v, constant, sigma, cfg)
             cost0 = c0 if cost0 is None else cost0
             evals += n
             if progress:
                 progress(f"round {r + 1}: data cost {c0:.3g} -> {c1:.3g}")
+        if after:  # then the hand-eye and its drift alone, the arms held
+            camera_and_drift = np.zeros(terms.n, bool)
+            camera_and_drift[:6] = camera_and_drift[terms.n_main:] = True
+            window.build(v)
+            v, _, c1, n = _solve(window, v, camera_and_drift, sigma, cfg)
+            evals += n
+            if progress:
+                progress(f"drift stage: data cost -> {c1:.3g}")
         cov, cov_points, info, s2 = _covariance(window, v, free, sigma, cfg)
         # the RCM check: free each arm's pivot shift as well, from the main estimate
         free_all = np.ones(terms.n, bool)
