@@ -107,7 +107,7 @@ def test_kinematics_error_augmentation_moves_r_by_its_scale_and_is_seeded(tiny_d
     assert KinematicsErrorAugment(cache, 3.0, probability=0.0)(proc, 0, np.random.default_rng(5)) is None
 
 
-@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes", "full+earlyfuse"])
+@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes", "full+earlyfuse", "full+skips+finetrust"])
 def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
     import yaml
 
@@ -129,6 +129,47 @@ def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_pat
     assert bool(rerendered) == ("kinaug" in variant)  # training re-rendered R from perturbed kinematics
     assert model.get("nc_negatives", "nodes") == ("frames" if "ncframes" in variant else "nodes")
     assert model.get("early_fusion", False) == ("earlyfuse" in variant)
+    assert model.get("trust_stride", 16) == (4 if "finetrust" in variant else 16)
+
+
+def test_fine_trust_reads_a_stride_4_image_only_head_that_is_deep_supervised():
+    from tipseg.config import train_config
+    from tipseg.losses import VKGLLoss
+    from tipseg.models.registry import build_network
+    from tipseg.models.render_gate import RenderTrust
+
+    cfg = train_config("tiny", kin_skips=True, trust_stride=4).model
+    net = build_network("vkgl", cfg).eval()
+    image, render = torch.randn(2, 3, 64, 64), torch.randint(0, 4, (2, 64, 64))
+    with torch.no_grad():
+        out = net(image, render)
+    assert out.ds_fine.shape == (2, 3, 16, 16) and out.ds_img.shape[-1] == 4
+    one_hot = torch.nn.functional.one_hot(render, 4).permute(0, 3, 1, 2).float()
+    agree = RenderTrust.agreement(one_hot, out.ds_fine)
+    with torch.no_grad():
+        want = torch.sigmoid(net.trust.agree_weight * agree + net.trust.bias)  # node weights start at 0
+    assert torch.allclose(out.trust, want, atol=1e-6)  # the trust's agreement is the stride-4 head's
+    # the head is image-only: R does not change it
+    with torch.no_grad():
+        assert torch.allclose(net(image, torch.zeros_like(render)).ds_fine, out.ds_fine)
+    # and it is trained: its deep supervision enters the loss
+    target = torch.randint(0, 4, (2, 64, 64))
+    net.train()
+    loss = VKGLLoss(cfg)(net(image, render), target, render).total
+    loss.backward()
+    assert net.fine_head.out.weight.grad.abs().sum() > 0
+    from tipseg import losses
+
+    with torch.no_grad():
+        fixed = net(image, render)
+        with_head = VKGLLoss(cfg)(fixed, target, render).total
+        weight, losses.FINE_DS_WEIGHT = losses.FINE_DS_WEIGHT, 0.0
+        try:
+            without = VKGLLoss(cfg)(fixed, target, render).total
+        finally:
+            losses.FINE_DS_WEIGHT = weight
+    assert with_head > without  # the head's own deep-supervision term
+    assert build_network("vkgl", cfg.model_copy(update={"trust_stride": 16})).fine_head is None
 
 
 def test_early_fusion_feeds_r_to_the_image_encoder_and_keeps_the_pretrained_image_stem(tmp_path):

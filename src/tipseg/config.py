@@ -127,7 +127,10 @@ class ModelConfig(StrictModel):
     of the synthetic error model (0 = off; the cached R). ``trust_supervision`` (with ``kin_skips``): the weight
     of a loss that teaches the skips' per-part trust t_v how right this frame's R is: binary CE between t_v and
     the Dice of R's part v against the label's, over the parts R has (:meth:`tipseg.losses.VKGLLoss.trust_loss`).
-    ``early_fusion`` (VKGL variants with the kinematics branch): the image encoder takes Colleoni's input, the frame
+    ``trust_stride`` (with ``kin_skips``): where the trust's agreement is measured: 16, against the image graph's
+    deep-supervision masks, or 4, against a stride-4 image-only head on the encoder's stride-4 skip and the graph's
+    features (deep-supervised like the graph's heads, weight :data:`tipseg.losses.FINE_DS_WEIGHT`), where a tip has
+    pixels. ``early_fusion`` (VKGL variants with the kinematics branch): the image encoder takes Colleoni's input, the frame
     and the one-hot R concatenated (7 channels), so R also reaches every stage of the encoder and its skips.
     Written as run-label modifiers (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
     """
@@ -154,6 +157,7 @@ class ModelConfig(StrictModel):
     kin_augment: float = Field(0.0, ge=0.0, le=10.0)
     trust_supervision: float = Field(0.0, ge=0.0, le=10.0)
     early_fusion: bool = False
+    trust_stride: Literal[4, 16] = 16
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -201,6 +205,7 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "ncframes": ("nc_negatives", "frames"),
     "trustsup": ("trust_supervision", 0.5),
     "earlyfuse": ("early_fusion", True),
+    "finetrust": ("trust_stride", 4),
 }
 
 #: The modifiers a baseline that takes R accepts (``colleoni[kinaug]``): the others change VKGL's own modules or losses.

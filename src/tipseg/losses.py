@@ -182,6 +182,11 @@ class LossTerms(NamedTuple):
     ds: torch.Tensor
 
 
+#: The weight of the stride-4 part head's deep supervision (``trust_stride`` 4): ten times the paper's
+#: lambda_ds, since the trust reads its masks directly rather than as a regulariser.
+FINE_DS_WEIGHT = 0.5
+
+
 class VKGLLoss(nn.Module):
     """``loss(output, target, render) -> LossTerms``; target and render (B, H, W) int64 labels 0..3.
 
@@ -247,6 +252,8 @@ class VKGLLoss(nn.Module):
                 nc = node_contrastive_loss(out.nodes_img, out.nodes_kin, self.tau, normalize=self.cosine,
                                            present=present, batch_negatives=self.batch_negatives)
         total = seg + self.lambda_nc * nc + self.lambda_ds * ds
+        if out.ds_fine is not None:
+            total = total + FINE_DS_WEIGHT * self.deep_supervision(out.ds_fine, target)
         if self.lambda_trust > 0 and out.trust is not None and render is not None:
             total = total + self.lambda_trust * self.trust_loss(out.trust, render, target)
         return LossTerms(total, seg, nc, ds)

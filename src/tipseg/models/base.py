@@ -43,6 +43,7 @@ class VKGLOutput(NamedTuple):
     nodes_img: torch.Tensor | None = None  # (B, 3, C/3) node states of G (base, wrist, tip)
     nodes_kin: torch.Tensor | None = None  # (B, 3, C/3) node states of G'
     trust: torch.Tensor | None = None  # (B, 3) the skips' per-part trust in R, in (0, 1) (kin_skips)
+    ds_fine: torch.Tensor | None = None  # (B, 3, H/4, W/4) the image-only part logits the trust reads (trust_stride 4)
 
 
 def render_one_hot(render: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

@@ -13,7 +13,8 @@ does not (a kinematics error), less so. Per part v (base, wrist, tip)::
     R~      = [1[R = 0] ; t_base 1[R = base] ; t_wrist 1[R = wrist] ; t_tip 1[R = tip]]
 
 and the decoder concatenates R~, area-resampled, to its skip at every scale (and at full resolution, where it
-has none). Written by hand: no library has a per-part gate of a rendered prior; the agreement is a soft
+has none). With ``trust_stride`` 4, ``p_v`` comes from :class:`FinePartHead` at stride 4 instead, and the sums run
+over its cells. Written by hand: no library has a per-part gate of a rendered prior; the agreement is a soft
 Dice (MONAI's DiceLoss computes the same sums, but as a loss over a batch rather than a per-sample feature).
 """
 
@@ -24,6 +25,26 @@ import torch.nn.functional as F
 from torch import nn
 
 from tipseg.models.part_graph import NUM_PARTS
+
+
+class FinePartHead(nn.Module):
+    """Image-only part logits at stride 4 for the trust's agreement (``trust_stride`` 4): the encoder's stride-4
+    skip beside the image graph's features (stride 16, brought up bilinearly)::
+
+        P4 = Conv1x1(ReLU(BN(Conv3x3([s2 ; up(Conv1x1(F'))]))))        (B, 3, H/4, W/4), one logit per part
+
+    At the cpu preset a tip covers a few stride-4 cells, where it is smaller than one stride-16 cell."""
+
+    def __init__(self, skip_channels: int, feature_channels: int, width: int = 32):
+        super().__init__()
+        self.reduce = nn.Conv2d(feature_channels, width, kernel_size=1)
+        self.mix = nn.Sequential(nn.Conv2d(skip_channels + width, width, 3, padding=1, bias=False),
+                                 nn.BatchNorm2d(width), nn.ReLU(inplace=True))
+        self.out = nn.Conv2d(width, NUM_PARTS, kernel_size=1)
+
+    def forward(self, skip: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        up = F.interpolate(self.reduce(features), size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        return self.out(self.mix(torch.cat([skip, up], dim=1)))
 
 
 class RenderTrust(nn.Module):

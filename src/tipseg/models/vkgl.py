@@ -34,7 +34,7 @@ from tipseg.models.base import NUM_CLASSES, SegmentationModel, VKGLOutput, rende
 from tipseg.models.decoder import CascadedDecoder
 from tipseg.models.encoder import HybridEncoder
 from tipseg.models.part_graph import PartGraph
-from tipseg.models.render_gate import RenderTrust, gate_render
+from tipseg.models.render_gate import FinePartHead, RenderTrust, gate_render
 
 
 def _encoder(cfg: ModelConfig, in_channels: int, image_first: bool | None = None) -> HybridEncoder:
@@ -69,6 +69,8 @@ class VKGL(SegmentationModel):
         self.fusion = Conv2dReLU(2 * c, c, kernel_size=1) if cfg.uses_kinematics else None
         skips = cfg.kin_skips and cfg.uses_kinematics
         self.trust = RenderTrust(c // 3) if skips and cfg.uses_graph else None
+        self.fine_head = (FinePartHead(self.image_encoder.skip_channels[1], c)
+                          if self.trust is not None and cfg.trust_stride == 4 else None)
         self.decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels,
                                        guide_channels=NUM_CLASSES if skips else 0)
         self.head = SegmentationHead(self.decoder.out_channels, NUM_CLASSES, kernel_size=3)
@@ -84,19 +86,22 @@ class VKGL(SegmentationModel):
     def segment(self, image: torch.Tensor, render: torch.Tensor | None) -> VKGLOutput:
         one_hot = render_one_hot(render, image.dtype) if self.kin_encoder is not None else None
         f, skips = self.image_encoder(torch.cat([image, one_hot], dim=1) if self.early_fusion else image)
-        ds_img = ds_kin = nodes_img = nodes_kin = guide = trust = None
+        ds_img = ds_kin = nodes_img = nodes_kin = guide = trust = ds_fine = None
         if self.image_graph is not None:
             f, nodes_img, ds_img = self.image_graph(f)
+        if self.fine_head is not None:
+            ds_fine = self.fine_head(skips[1], f)
         if self.kin_encoder is not None:
             f_kin, _ = self.kin_encoder(one_hot)
             if self.kin_graph is not None:
                 f_kin, nodes_kin, ds_kin = self.kin_graph(f_kin)
             f = self.fusion(torch.cat([f, f_kin], dim=1))
             if self.decoder.guide_channels:
-                trust = self.trust(one_hot, ds_img, nodes_img, nodes_kin) if self.trust is not None else None
+                masks = ds_fine if ds_fine is not None else ds_img
+                trust = self.trust(one_hot, masks, nodes_img, nodes_kin) if self.trust is not None else None
                 guide = gate_render(one_hot, trust)
         logits = self.head(self.decoder(f, skips, image.shape[-2:], guide))
-        return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin, trust)
+        return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin, trust, ds_fine)
 
 
 def count_parameters(model: nn.Module) -> int:
