@@ -225,6 +225,40 @@ def test_colleoni_with_the_kinematics_error_augmentation_trains_one_tiny_cv_fold
     assert code == 2 and "a baseline that takes R" in err and not (tmp_path / "bad" / "runs").exists()
 
 
+def test_label_corrected_r_is_closer_to_the_label_and_replaces_a_share_of_the_draws(tiny_dataset):
+    """+kincorr: a frame's R re-rendered from its kinematics corrected against its own label overlaps the label's tip
+    better than the logged R; KinematicsErrorAugment hands it out for about ``corrected_share`` of the items."""
+    import cv2
+    import yaml
+
+    from tipseg.config import RenderConfig
+    from tipseg.data import read_dataset
+    from tipseg.data.render_cache import RenderCache
+    from tipseg.engine.kinematics_augment import KinematicsErrorAugment, LabelCorrected
+
+    ds = read_dataset(tiny_dataset)
+    proc = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    cache = RenderCache(ds, RenderConfig(), root=tiny_dataset.parent / "cache-kincorr")
+    corrected = LabelCorrected(cache)
+    gains = []
+    for i in range(len(ds.procedures[proc].frames)):
+        label = ds.procedures[proc].load_frame(i, load_left=False, load_right=False).labels
+        logged, fixed = cache.labels(proc, i), corrected(proc, i)
+        small = cv2.resize(label, logged.shape[::-1], interpolation=cv2.INTER_NEAREST)
+
+        def tip_iou(r, small=small):
+            a, b = r == 3, small == 3
+            return (a & b).sum() / max((a | b).sum(), 1)
+
+        gains.append(tip_iou(fixed) - tip_iou(logged))
+        assert corrected(proc, i) is fixed  # fitted once, then kept
+    assert np.mean(gains) > 0.1, gains
+    aug = KinematicsErrorAugment(cache, 0.0, corrected=corrected, corrected_share=0.5)
+    rng = np.random.default_rng(0)
+    picked = [aug(proc, 0, rng) is not None for _ in range(200)]
+    assert 0.35 < np.mean(picked) < 0.65  # the others keep the logged R (no kinaug here)
+
+
 def test_train_refuses_an_unknown_modifier_naming_the_variants_and_modifiers(tiny_dataset, tmp_path, tipseg_main):
     import yaml
 

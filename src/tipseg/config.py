@@ -127,7 +127,10 @@ class ModelConfig(StrictModel):
     of the synthetic error model (0 = off; the cached R). ``trust_supervision`` (with ``kin_skips``): the weight
     of a loss that teaches the skips' per-part trust t_v how right this frame's R is: binary CE between t_v and
     the Dice of R's part v against the label's, over the parts R has (:meth:`tipseg.losses.VKGLLoss.trust_loss`).
-    ``trust_stride`` (with ``kin_skips``): where the trust's agreement is measured: 16, against the image graph's
+    ``kin_corrected``: the share of training items whose R is rendered from their kinematics corrected against
+    their own label by the per-frame fit (:mod:`tipseg.correction`, what the closed loop does at test time with the
+    network's segmentation), so the network also learns from an R close to the truth; the rest keep ``kin_augment``'s
+    draws (:class:`tipseg.engine.kinematics_augment.LabelCorrected`). ``trust_stride`` (with ``kin_skips``): where the trust's agreement is measured: 16, against the image graph's
     deep-supervision masks, or 4, against a stride-4 image-only head on the encoder's stride-4 skip and the graph's
     features (deep-supervised like the graph's heads, weight :data:`tipseg.losses.FINE_DS_WEIGHT`), where a tip has
     pixels. ``early_fusion`` (VKGL variants with the kinematics branch): the image encoder takes Colleoni's input, the frame
@@ -158,6 +161,7 @@ class ModelConfig(StrictModel):
     trust_supervision: float = Field(0.0, ge=0.0, le=10.0)
     early_fusion: bool = False
     trust_stride: Literal[4, 16] = 16
+    kin_corrected: float = Field(0.0, ge=0.0, le=1.0)
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -206,10 +210,12 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "trustsup": ("trust_supervision", 0.5),
     "earlyfuse": ("early_fusion", True),
     "finetrust": ("trust_stride", 4),
+    "kincorr": ("kin_corrected", 0.3),
 }
 
-#: The modifiers a baseline that takes R accepts (``colleoni[kinaug]``): the others change VKGL's own modules or losses.
-BASELINE_MODIFIERS: tuple[str, ...] = ("kinaug",)
+#: The modifiers a baseline that takes R accepts (``colleoni[kinaug]``): they change its training R only; the others
+#: change VKGL's own modules or losses.
+BASELINE_MODIFIERS: tuple[str, ...] = ("kinaug", "kincorr")
 
 
 def split_variant(text: str) -> tuple[str, dict[str, object]]:

@@ -16,6 +16,11 @@ parameterisation: a valid chain whatever the draw)::
 
 Latency, jitter and cable stretch are not drawn: they need the joint trajectory, and the logged R already
 carries the training procedures' own. The draw comes from the item's seed (resumed runs draw the same).
+
+With ``kin_corrected`` = q (``+kincorr``), a share q of the items instead gets :class:`LabelCorrected`'s R: the
+frame's logged kinematics corrected against its own label by the per-frame fit of :mod:`tipseg.correction` (the
+closed loop's correction, here with the label where the loop has the network's segmentation), so that the network
+also sees an R as good as the closed loop's second pass gives it; the other items draw as above.
 """
 
 from __future__ import annotations
@@ -58,17 +63,52 @@ def random_error(kinematics, scale: float, rng: np.random.Generator, model: Devi
     return Correction(camera, arms)
 
 
+class LabelCorrected:
+    """``corrected(procedure, index) -> R``: the frame's R rendered from its logged kinematics corrected against its
+    own label by :class:`tipseg.correction.fit.CorrectionFitter` (default CorrectionConfig), fitted once per frame
+    and kept in memory (a fold's training frames: a few MB)."""
+
+    def __init__(self, renders, config=None):
+        from tipseg.config import CorrectionConfig
+        from tipseg.correction.fit import CorrectionFitter
+
+        self.renders = renders
+        self.fitter = CorrectionFitter(config or CorrectionConfig())
+        self._cache: dict[tuple[str, int], np.ndarray] = {}
+
+    def __call__(self, procedure: str, index: int) -> np.ndarray | None:
+        """The corrected R, or None for a frame without a label (it keeps its logged R)."""
+        key = (procedure, index)
+        if key not in self._cache:
+            from tipseg.instruments import load_instrument
+
+            ds = self.renders.dataset
+            proc = ds.procedures[procedure]
+            frame = proc.load_frame(index, self.renders.tolerance_s, load_left=False, load_right=False)
+            if frame.labels is None:
+                return None
+            instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
+            fit = self.fitter.fit(proc.camera_left, frame.kinematics, instruments, frame.labels)
+            self._cache[key] = self.renders.render_changed(procedure, index, fit.correction.apply)
+        return self._cache[key]
+
+
 class KinematicsErrorAugment:
     """``aug(procedure, index, rng) -> R or None``: the frame's R re-rendered from perturbed kinematics (for
-    :class:`tipseg.data.torch_dataset.FrameSet`'s ``rerender``), or None (keep the logged R)."""
+    :class:`tipseg.data.torch_dataset.FrameSet`'s ``rerender``), or None (keep the logged R). With ``corrected`` (a
+    :class:`LabelCorrected`), a share ``corrected_share`` of the items gets its R instead."""
 
     def __init__(self, renders, max_scale: float, probability: float = PROBABILITY,
-                 model: DeviationConfig | None = None):
+                 model: DeviationConfig | None = None, corrected: LabelCorrected | None = None,
+                 corrected_share: float = 0.0):
         self.renders, self.max_scale, self.probability = renders, float(max_scale), float(probability)
         self.model = model or DeviationConfig()
+        self.corrected, self.corrected_share = corrected, float(corrected_share)
 
     def __call__(self, procedure: str, index: int, rng: np.random.Generator) -> np.ndarray | None:
-        if rng.random() >= self.probability:
+        if self.corrected is not None and rng.random() < self.corrected_share:
+            return self.corrected(procedure, index)
+        if self.max_scale <= 0 or rng.random() >= self.probability:
             return None
         scale = rng.uniform(0.0, self.max_scale)
         return self.renders.render_changed(

@@ -103,10 +103,12 @@ def make_loaders(dataset, procedures, cfg: TrainConfig, cache_dir=None, progress
     hw = cfg.model.input_hw
     bs = cfg.model.batch_size
     rerender = None
-    if renders is not None and cfg.model.kin_augment > 0:
-        from tipseg.engine.kinematics_augment import KinematicsErrorAugment
+    if renders is not None and (cfg.model.kin_augment > 0 or cfg.model.kin_corrected > 0):
+        from tipseg.engine.kinematics_augment import KinematicsErrorAugment, LabelCorrected
 
-        rerender = KinematicsErrorAugment(renders, cfg.model.kin_augment)
+        corrected = LabelCorrected(renders) if cfg.model.kin_corrected > 0 else None
+        rerender = KinematicsErrorAugment(renders, cfg.model.kin_augment, corrected=corrected,
+                                          corrected_share=cfg.model.kin_corrected)
     train_set = FrameSet(dataset, train_refs, hw, renders, JointAugment(cfg.augment), rerender=rerender)
     kw = {"num_workers": cfg.num_workers}
     sampler = EpochSampler(len(train_set), cfg.seed, start_epoch)
