@@ -1,18 +1,19 @@
 #!/bin/bash
 # The closed loop at larger kinematics errors: each cv fold model scored with --correct-kinematics on robustness draws.
-#   bash benchmarks/closed_loop_robustness.sh CV_OUT OUT_DIR SCALE=DATASET [SCALE=DATASET ...]
+#   SCALES="2=DATASET_X2 3=DATASET_X3" bash benchmarks/closed_loop_robustness.sh OUT_DIR RUN_DIR [RUN_DIR ...]
+# RUN_DIR: a cv run folder (CV_OUT/runs/<run>) of a method that takes R.
 # Writes OUT_DIR/<run>/<fold>/x<SCALE>.json (tipseg evaluate --json); a unit already written is skipped (resumable).
 # Two of these may run at once on the same OUT_DIR (a unit is claimed with mkdir). Summarise with
 # benchmarks/closed_loop_robustness.py OUT_DIR.
 set -u
-cv=$1; out=$2; shift 2
+out=$1; shift
 TIPSEG=${TIPSEG:-tipseg}
-for run in "$cv"/runs/*/; do
+for run in "$@"; do
   r=$(basename "$run")
-  for fold in "$run"*/; do
+  for fold in "$run"/*/; do
     f=$(basename "$fold"); ckpt="$fold/checkpoints/best.ckpt"
     [ -f "$ckpt" ] || continue
-    for pair in "$@"; do
+    for pair in $SCALES; do
       s=${pair%%=*}; data=${pair#*=}
       dst="$out/$r/$f/x$s.json"
       [ -s "$dst" ] && continue
