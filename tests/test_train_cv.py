@@ -160,6 +160,19 @@ def test_robustness_sweep_scores_the_fold_models_on_scaled_kinematics_errors(tin
     assert by[("colleoni", 1.0)] * 100 == pytest.approx(t2["colleoni"]["tip_dice"], abs=1e-2)
     assert (out / "robustness.png").stat().st_size > 5000 and "image only" in (out / "robustness.md").read_text()
     assert next(out.glob("runs/colleoni-*/*/robustness/scale-0.csv")).is_file()
+    # with --correct-kinematics the kinematics method gets a closed-loop row at every scale (unet does not)
+    code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", "colleoni",
+                               "--methods", "unet", *FAST, "--robustness", f"0={exact}", "--robustness",
+                               f"1={tiny_dataset}", "--correct-kinematics")
+    assert code == 0, err
+    closed = {(p["label"], p["scale"]): p["tip_dice"] for p in json.loads((out / "robustness.json").read_text())["points"]}
+    assert set(closed) == set(by) | {("colleoni + closed loop", 0.0), ("colleoni + closed loop", 1.0)}
+    assert {k: v for k, v in closed.items() if "closed" not in k[0]} == by  # the open-loop rows were reused
+    assert len(list(out.glob("runs/colleoni-*/*/robustness/scale-*-closed-loop-*.csv"))) == 2
+    # at scale 1 the closed-loop row is cv's own closed loop on the same data (closed_loop.json)
+    cl = json.loads((out / "closed_loop.json").read_text())["folds"][0]
+    assert closed[("colleoni + closed loop", 1.0)] == pytest.approx(cl["closed"], abs=1e-6)
+    assert "colleoni + closed loop" in (out / "robustness.md").read_text()
     code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--methods", "unet", *FAST, "--robustness", "two=x")
     assert code == 2 and "SCALE=DATASET" in err
     # a draw with other images (here another seed; a subset of the procedures does the same) is refused up front

@@ -1003,7 +1003,8 @@ def cv_cmd(
                                          "images with kinematics errors x SCALE (repeatable)."),
     report_only: bool = typer.Option(False, "--report-only", help="Train nothing: write the tables of finished folds."),
     correct_kinematics: bool = typer.Option(False, "--correct-kinematics", help="Also score the kinematics methods' "
-                                            "fold models with the loop closed: closed_loop.md (docs/correction.md)."),
+                                            "fold models with the loop closed: closed_loop.md (docs/correction.md); "
+                                            "with --robustness, at every scale too."),
     correction_config: str = typer.Option(None, "--correction-config", help="A CorrectionConfig YAML file."),
     allow_dirty: bool = typer.Option(False, "--allow-dirty", help="Train from a git work tree with uncommitted "
                                      "changes (also TIPSEG_ALLOW_DIRTY=1); the diff is recorded beside the results."),

@@ -70,7 +70,8 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
 
     ``report_only``: train nothing; write the tables and figures of the folds already finished.
     ``correction`` (a CorrectionConfig): also score the kinematics methods' fold models with the loop
-    closed (:func:`tipseg.engine.cv_closed_loop.cv_closed_loop`: closed_loop.md / .json).
+    closed (:func:`tipseg.engine.cv_closed_loop.cv_closed_loop`: closed_loop.md / .json), and with ``robustness``
+    at every scale too (a "<label> + closed loop" row of robustness.md).
     ``allow_dirty=False`` (``tipseg cv`` without ``--allow-dirty``): refuse to train from a git work tree
     with uncommitted changes (:func:`tipseg.provenance.require_clean_tree`); either way the diff is
     recorded beside each fold's metrics.json.
@@ -177,7 +178,7 @@ def cross_validate(dataset, methods: list[str], out, base: TrainConfig, preset: 
     paths = write_report(out, ds, key, base, made_by, cache_dir)
     if robustness:
         rows, _, _ = collect(out, key)
-        paths += run_robustness(out, runs, all_folds, scale_sets, rows, made_by, cache_dir, log)
+        paths += run_robustness(out, runs, all_folds, scale_sets, rows, made_by, cache_dir, log, correction)
     if correction is not None:
         paths += cv_closed_loop(out, ds, runs, all_folds, correction, made_by, cache_dir, log)
     if elsewhere:

@@ -20,6 +20,11 @@ from tipseg.engine.statistics import paired_bootstrap
 from tipseg.models import uses_kinematics
 
 
+def correction_key(correction: CorrectionConfig) -> str:
+    """The 8-hex-digit hash of a CorrectionConfig that names its closed-loop files, so configs never mix."""
+    return hashlib.sha256(json.dumps(correction.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:8]
+
+
 def cv_closed_loop(out: Path, ds, runs: list, folds, correction: CorrectionConfig, made_by: str, cache_dir=None,
                    log=print) -> list[Path]:
     """``tipseg cv --correct-kinematics``: score each kinematics method's fold models again with the loop
@@ -31,7 +36,7 @@ def cv_closed_loop(out: Path, ds, runs: list, folds, correction: CorrectionConfi
     open- and closed-loop tip Dice, their paired bootstrap difference, and the rendered tip IoU and tip
     offset before and after.
     """
-    key = hashlib.sha256(json.dumps(correction.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:8]
+    key = correction_key(correction)
     table, pooled = [], {}
     for run in runs:
         if not uses_kinematics(run.cfg.method, run.cfg.model):

@@ -3,7 +3,9 @@
 Each scale is a dataset regenerated with ``tipseg synth --deviation-scale`` (same seed: the same images
 and labels, only kinematics.csv differs); the models of the cross-validation are scored on it again, and
 image-only methods, which do not read the kinematics, are drawn as a flat reference at their
-cross-validation score. Writes robustness.json / .md / .png.
+cross-validation score. With a CorrectionConfig (``tipseg cv --robustness ... --correct-kinematics``) each
+kinematics method is scored at every scale with the loop closed too, as a row of its own ("<label> + closed
+loop"). Writes robustness.json / .md / .png.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from tipseg.atomic import write_json_atomic, write_text_atomic
 from tipseg.data.format import read_dataset
 from tipseg.data.render_cache import RenderCache
 from tipseg.engine.checkpoint import build_from_checkpoint, load_checkpoint
+from tipseg.engine.cv_closed_loop import correction_key
 from tipseg.engine.cv_runs import Run
 from tipseg.engine.evaluate import evaluate_network, read_rows, write_rows
 from tipseg.engine.report import robustness_plot, robustness_table
@@ -49,42 +52,54 @@ def check_scale_datasets(dataset, scales: dict[float, str], procedures: list[str
     return out
 
 
+#: The suffix of a kinematics method's label for its closed-loop row.
+CLOSED_LOOP = " + closed loop"
+
+
 def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[dict], made_by: str,
-                   cache_dir=None, log=print) -> list[Path]:
+                   cache_dir=None, log=print, correction=None) -> list[Path]:
     """Score each kinematics method's fold models on the same images with scaled kinematics errors.
 
     ``scales`` maps an error scale to a dataset regenerated with ``tipseg synth --deviation-scale``
     (same seed, so the same images and labels; only kinematics.csv differs), as :func:`check_scale_datasets`
     read and checked it. Image-only methods do not
     read the kinematics: their cross-validation score is drawn as a flat reference. Per-image rows go
-    to ``runs/<run>/<fold>/robustness/scale-<s>.csv`` (small, committed; never recomputed).
+    to ``runs/<run>/<fold>/robustness/scale-<s>.csv`` (small, committed; never recomputed); with ``correction``
+    the closed loop's to ``scale-<s>-closed-loop-<hash>.csv`` beside them (hash: of the CorrectionConfig).
     """
     datasets = dict(sorted(scales.items()))
+    loops = (None,) if correction is None else (None, correction)
     points, flat = [], set()
     for run in runs:
         if not uses_kinematics(run.cfg.method, run.cfg.model):
             flat.add(run.cfg.label)
             continue
         for scale, ds_s in datasets.items():
-            scores = []
-            for fold in folds:
-                fdir = out / "runs" / run.run_id / fold.test
-                csv_path = fdir / "robustness" / f"scale-{scale:g}.csv"
-                if not csv_path.is_file():
-                    best = fdir / "checkpoints" / "best.ckpt"
-                    if not best.is_file():
-                        log(f"[robustness] {run.run_id}/{fold.test}: no checkpoint here, skipped")
-                        continue
-                    ckpt = load_checkpoint(best)
-                    r, _ = evaluate_network(build_from_checkpoint(ckpt), ckpt.config, ds_s, fold.test,
-                                            RenderCache(ds_s, run.cfg.render, cache_dir), run.cfg.test_time)
-                    write_rows(csv_path, r)
-                scores += [x["tip_dice"] for x in read_rows(csv_path)]
-            if scores:
-                ci = paired_bootstrap(scores, [0.0] * len(scores), n_boot=2000)
-                points.append({"label": run.cfg.label, "seed": run.cfg.seed, "scale": scale,
-                               "tip_dice": float(np.mean(scores)), "tip_dice_ci_low": ci["ci_low"],
-                               "tip_dice_ci_high": ci["ci_high"], "images": len(scores)})
+            for loop in loops:
+                name = f"scale-{scale:g}.csv" if loop is None else f"scale-{scale:g}-closed-loop-{correction_key(loop)}.csv"
+                scores = []
+                for fold in folds:
+                    fdir = out / "runs" / run.run_id / fold.test
+                    csv_path = fdir / "robustness" / name
+                    if not csv_path.is_file():
+                        best = fdir / "checkpoints" / "best.ckpt"
+                        if not best.is_file():
+                            log(f"[robustness] {run.run_id}/{fold.test}: no checkpoint here, skipped")
+                            continue
+                        ckpt = load_checkpoint(best)
+                        if loop is not None:
+                            log(f"[robustness] {run.cfg.label} {fold.test} x{scale:g}, loop closed")
+                        r, _ = evaluate_network(build_from_checkpoint(ckpt), ckpt.config, ds_s, fold.test,
+                                                RenderCache(ds_s, run.cfg.render, cache_dir), run.cfg.test_time,
+                                                correction=loop)
+                        write_rows(csv_path, r)
+                    scores += [x["tip_dice"] for x in read_rows(csv_path)]
+                if scores:
+                    ci = paired_bootstrap(scores, [0.0] * len(scores), n_boot=2000)
+                    label = run.cfg.label + ("" if loop is None else CLOSED_LOOP)
+                    points.append({"label": label, "seed": run.cfg.seed, "scale": scale,
+                                   "tip_dice": float(np.mean(scores)), "tip_dice_ci_low": ci["ci_low"],
+                                   "tip_dice_ci_high": ci["ci_high"], "images": len(scores)})
     # one point per label and scale: mean over seeds
     merged: dict[tuple, list] = {}
     for pt in points:
