@@ -7,7 +7,8 @@ export OMP_WAIT_POLICY=PASSIVE  # trainings share the machine: OpenMP spin-waiti
 mkdir -p "$OUT"
 LOG="$OUT/benchmark.log"
 say() { echo "$(date -u +%FT%TZ)${WHO:+ [$WHO]} $*" | tee -a "$LOG"; }
-commit() {  # message; retried because several workers commit into the same repository
+commit() {  # message; retried because several workers commit into the same repository (NO_COMMIT=1: a dry run)
+  [ -n "${NO_COMMIT:-}" ] && return 0
   for _ in 1 2 3; do
     git add "$OUT" && git commit -q -m "$1" -- "$OUT" && return 0
     sleep $((RANDOM % 7 + 3))
@@ -23,5 +24,5 @@ cv_unit() {  # method seed fold stderr-log: one resumable (method, seed, fold) u
 }
 # The five held-out procedures, walked backwards by the second of two workers (WORKER=2), so that two
 # workers sharing one --out meet in the middle (a unit is claimed by one process through its .lock).
-FOLDS="porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"
+FOLDS=${FOLDS:-"porcine_distal_gastrectomy cadaver_distal_gastrectomy cadaver_fundoplication cadaver_prostatectomy cadaver_tme"}
 [ "${WORKER:-1}" = 2 ] && FOLDS=$(echo "$FOLDS" | tr ' ' '\n' | tac | tr '\n' ' ')
