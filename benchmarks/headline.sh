@@ -15,7 +15,7 @@ WHO="headline $WORKER"
 source benchmarks/lib.sh
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 TABLE1=${TABLE1:-"unet deeplabv3 swin colleoni vkgl"}
-IMPROVED=${IMPROVED:-"colleoni[kinaug+kincorr] vkgl[full+skips+kinaug+ncframes]"}
+IMPROVED=${IMPROVED:-"colleoni[kinaug+kincorr] vkgl[full+skips+kinaug+ncframes+kincorr]"}  # decision rules 16-18
 LADDER=${LADDER:-"vkgl[vis] vkgl[vis+gcn] vkgl[vis+kin] vkgl[vis+kin+gcn]"}
 SYNTH_PRESET=${SYNTH_PRESET:-small}  # a dry run: SYNTH_PRESET=tiny DATA=/tmp/tiny FOLDS=... PRESET=tiny NO_COMMIT=1
 [ -f "$DATA/dataset.yaml" ] || "$TIPSEG" synth "$DATA" --preset "$SYNTH_PRESET" --seed 0
