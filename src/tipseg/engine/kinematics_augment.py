@@ -75,6 +75,7 @@ class LabelCorrected:
         self.renders = renders
         self.fitter = CorrectionFitter(config or CorrectionConfig())
         self._cache: dict[tuple[str, int], np.ndarray] = {}
+        self._instruments: dict | None = None
 
     def __call__(self, procedure: str, index: int) -> np.ndarray | None:
         """The corrected R, or None for a frame without a label (it keeps its logged R)."""
@@ -87,8 +88,9 @@ class LabelCorrected:
             frame = proc.load_frame(index, self.renders.tolerance_s, load_left=False, load_right=False)
             if frame.labels is None:
                 return None
-            instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
-            fit = self.fitter.fit(proc.camera_left, frame.kinematics, instruments, frame.labels)
+            if self._instruments is None:
+                self._instruments = {t: load_instrument(s, ds.root) for t, s in ds.instruments.items()}
+            fit = self.fitter.fit(proc.camera_left, frame.kinematics, self._instruments, frame.labels)
             self._cache[key] = self.renders.render_changed(procedure, index, fit.correction.apply)
         return self._cache[key]
 

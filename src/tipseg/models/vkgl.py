@@ -16,10 +16,12 @@ decoder also gets R at every scale, each part gated by a per-frame trust (:mod:`
     t         = Trust(onehot(R), ds_img, H, H')         (B, 3), without graphs t = 1
     logits    = Head(Decoder(Z, skips, guide = R~(t)))
 
-With ``early_fusion`` (beyond the paper) the image encoder takes Colleoni's input, ``E_img([I ; onehot(R)])``,
-so R reaches every encoder stage and skip as in early fusion, and the kinematics branch and graphs stay. Ablations remove modules (not just
-losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin`` fuses the raw
-encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
+(with ``trust_stride`` 4 the trust reads ``P4 = FinePartHead(s2, F')`` instead of ``ds_img``). With
+``early_fusion`` (beyond the paper) the image encoder takes Colleoni's input, ``E_img([I ; onehot(R)])``, so R
+reaches every encoder stage and skip as in early fusion, and the kinematics branch and graphs stay.
+
+Ablations remove modules (not just losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin``
+fuses the raw encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
 """
 
 from __future__ import annotations
