@@ -6,7 +6,7 @@
 # Order: every method of Table I and the two improved systems at seed 0, then the Table III ladder, then seed 1 of
 # the Table I rows; then the report with the robustness sweep x0-x4 (draws made here if missing) and the closed loop
 # (`--correct-kinematics`, at every scale). The cpu preset's own schedule (20 epochs). About 95 fold-runs: sized for
-# about 12 hours of the two cores (docs/training.md).
+# about 12 hours of the two cores (docs/model.md, "The headline run").
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-docs/results/cv-headline}

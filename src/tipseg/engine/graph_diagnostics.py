@@ -27,7 +27,7 @@ code is not touched.
 from __future__ import annotations
 
 import copy
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 
 import numpy as np
 import torch
@@ -39,6 +39,7 @@ from tipseg.engine.evaluate import adaptation_batches, labelled_frames, predict_
 from tipseg.engine.metrics import image_scores
 from tipseg.engine.test_time import adapt
 from tipseg.errors import TipsegError
+from tipseg.models.base import render_one_hot
 from tipseg.models.part_graph import NUM_PARTS, PartGraphOutput
 from tipseg.parts import PARTS
 
@@ -128,8 +129,7 @@ def render_part_dice(frames: FrameSet, labelled: list) -> np.ndarray:
     """(N, 3): the Dice of R's base, wrist and tip against the label's, per frame (R at the label's size)."""
     out = np.zeros((len(frames), NUM_PARTS))
     for i in range(len(frames)):
-        render = frames[i]["render"]
-        one_hot = torch.nn.functional.one_hot(render.long(), NUM_PARTS + 1).permute(2, 0, 1).float()
+        one_hot = render_one_hot(frames[i]["render"][None].long(), torch.float32)
         scores = image_scores(frames.letterbox(i).labels_back(one_hot), labelled[i].labels)
         out[i] = [scores[f"{part}_dice"] for part in PARTS]
     return out
@@ -196,12 +196,9 @@ def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
 
     trust_module = getattr(net, "trust", None)
     trusts: list = []
-    with capture_nodes(graphs) as store:
-        if trust_module is not None:
-            with capture_output(trust_module, trusts):
-                normal = tip_dice()
-        else:
-            normal = tip_dice()
+    with capture_nodes(graphs) as store, \
+            (capture_output(trust_module, trusts) if trust_module is not None else nullcontext()):
+        normal = tip_dice()
     nodes = {name: torch.cat(store[name]) for name in graphs}
     result = {"procedure": procedure, "images": len(refs), "test_time": adapted,
               "tip_dice": round(float(normal.mean()), 4), "graphs": {}}
