@@ -138,3 +138,42 @@ def test_trust_diagnostics_report_the_spread_the_link_to_r_and_the_three_interve
     assert [round(c[0, 0].item(), 6) for c in calls] == [0.2, 1.0, 0.0]  # the module's output was replaced each time
     flat = trust_diagnostics(torch.full((3, 3), 0.5), dice, np.zeros(3), score, module)
     assert flat["parts"]["tip"]["spearman_with_render_dice"] is None and flat["parts"]["tip"]["std"] == 0.0
+
+
+def test_selection_diagnostics_report_the_fallback_weight_and_what_fixing_it_costs(tiny_dataset):
+    """A +fallback network reports its R-guided weight s (all pixels, on R's parts, spread over images, Spearman
+    with R's Dice) and the tip Dice with s fixed at its mean, at 1 (R-guided alone) and at 0 (image alone)."""
+    import yaml
+
+    from tipseg.config import train_config
+    from tipseg.data import read_dataset
+    from tipseg.data.render_cache import RenderCache
+    from tipseg.engine.graph_diagnostics import capture_output, diagnose_network
+    from tipseg.models.registry import build_network
+
+    cfg = train_config("tiny", kin_skips=True, image_fallback=True)
+    net = build_network("vkgl", cfg.model)
+    torch.nn.init.normal_(net.select.net[-1].weight, std=1.0)  # a selector that varies over pixels and images
+    ds = read_dataset(tiny_dataset)
+    proc = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"][0]
+    res = diagnose_network(net, cfg, ds, proc, RenderCache(ds, cfg.render), test_time="none")
+    sel = res["selection"]
+    assert 0.0 < sel["min_on_render"] <= sel["mean_on_render"] <= sel["max_on_render"] < 1.0
+    assert sel["std_on_render_over_images"] > 0.0
+    changes = sel["tip_dice_change_with_selection"]
+    assert set(changes) == {"mean", "one", "zero"} and all(c["n"] == res["images"] for c in changes.values())
+    # s fixed at 1 and 0 are the two branches alone: the replaced output reaches the logits
+    image, render = torch.randn(1, 3, 64, 64), torch.randint(0, 4, (1, 64, 64))
+    from tipseg.engine.graph_diagnostics import replace_output
+
+    with torch.no_grad():
+        net.eval()
+        with replace_output(net.select, torch.ones(())):
+            out = net(image, render)
+        assert torch.allclose(out.logits.softmax(1), out.logits_kin.softmax(1), atol=1e-4)
+        store: list = []
+        with replace_output(net.select, torch.zeros(())), capture_output(net.select, store):
+            out = net(image, render)
+        assert torch.allclose(out.logits.softmax(1), out.logits_img.softmax(1), atol=1e-4)
+    assert "selection" not in diagnose_network(build_network("vkgl", train_config("tiny", kin_skips=True).model),
+                                               cfg, ds, proc, RenderCache(ds, cfg.render), test_time="none")

@@ -107,7 +107,8 @@ def test_kinematics_error_augmentation_moves_r_by_its_scale_and_is_seeded(tiny_d
     assert KinematicsErrorAugment(cache, 3.0, probability=0.0)(proc, 0, np.random.default_rng(5)) is None
 
 
-@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes", "full+earlyfuse", "full+skips+finetrust"])
+@pytest.mark.parametrize("variant", ["full+skips", "full+kinaug", "full+ncframes", "full+earlyfuse", "full+skips+finetrust",
+                                     "full+skips+fallback"])
 def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_path, tipseg_main, monkeypatch):
     import yaml
 
@@ -130,6 +131,7 @@ def test_each_new_variant_trains_one_tiny_cv_fold(variant, tiny_dataset, tmp_pat
     assert model.get("nc_negatives", "nodes") == ("frames" if "ncframes" in variant else "nodes")
     assert model.get("early_fusion", False) == ("earlyfuse" in variant)
     assert model.get("trust_stride", 16) == (4 if "finetrust" in variant else 16)
+    assert model.get("image_fallback", False) == ("fallback" in variant)
 
 
 def test_fine_trust_reads_a_stride_4_image_only_head_that_is_deep_supervised():
@@ -269,3 +271,45 @@ def test_train_refuses_an_unknown_modifier_naming_the_variants_and_modifiers(tin
     assert code == 2 and len(lines) == 1, err
     assert "full+shortcut" in lines[0] and "+skips" in lines[0] and "+kinaug" in lines[0], lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_fallback_mixes_an_image_only_answer_with_the_r_guided_one_as_the_selector_says():
+    from tipseg.config import ModelConfig
+    from tipseg.losses import FALLBACK_BRANCH_WEIGHT, VKGLLoss
+    from tipseg.models.fallback import mix_logits
+    from tipseg.models.registry import build_network
+
+    cfg = MODEL_PRESETS["tiny"].model_copy(update={"kin_skips": True, "image_fallback": True})
+    net = build_network("vkgl", cfg).eval()
+    image, render = torch.randn(2, 3, 64, 64), torch.randint(0, 4, (2, 64, 64))
+    with torch.no_grad():
+        out = net(image, render)
+        other_r = net(image, torch.zeros_like(render))
+    assert out.select.shape == (2, 1, 64, 64) and torch.allclose(out.select, torch.full_like(out.select, 0.5))
+    p = 0.5 * out.logits_kin.softmax(1) + 0.5 * out.logits_img.softmax(1)
+    assert torch.allclose(out.logits.softmax(1), p, atol=1e-5)  # logits = log of the mixture
+    assert torch.allclose(other_r.logits_img, out.logits_img)  # the image branch never sees R
+    assert not torch.allclose(other_r.logits_kin, out.logits_kin)
+    # s = 1 gives the R-guided answer, s = 0 the image-only one, even where a branch is certain
+    big = torch.zeros(1, 4, 1, 1)
+    big[0, 1] = 80.0
+    assert torch.allclose(mix_logits(big, -big, torch.ones(1, 1, 1, 1)).softmax(1), big.softmax(1), atol=1e-5)
+    assert torch.isfinite(mix_logits(big, -big, torch.zeros(1, 1, 1, 1))).all()
+    # both branches are trained on their own beside the mixture
+    loss = VKGLLoss(cfg)
+    plain = loss(out._replace(logits_img=None), render, render).total
+    with_branches = loss(out, render, render).total
+    expected = FALLBACK_BRANCH_WEIGHT * (loss.seg_loss(out.logits_kin, render[:, None])
+                                         + loss.seg_loss(out.logits_img, render[:, None]))
+    assert torch.allclose(with_branches - plain, expected, atol=1e-5)
+    # the selector learns: one step of its loss moves s
+    net.train()
+    opt = torch.optim.SGD(net.select.parameters(), lr=1.0)
+    loss(net(image, render), render, render).total.backward()
+    opt.step()
+    with torch.no_grad():
+        assert not torch.allclose(net.eval()(image, render).select, out.select)
+    for bad in ({"variant": "vis+gcn"}, {"early_fusion": True}):
+        with pytest.raises(ValueError, match="image_fallback"):
+            ModelConfig.model_validate(cfg.model_dump() | bad)
+    assert build_network("vkgl", MODEL_PRESETS["tiny"]).select is None

@@ -754,6 +754,13 @@ def bench_graph_cmd(
                            f"Spearman with R's {part} Dice {rho} (R's Dice {100 * s['render_dice_mean']:.1f})")
             for how, c in r["trust"]["tip_dice_change_with_trust"].items():
                 typer.echo(f"  skips' trust at {how}: tip Dice {100 * c['mean']:+.1f} [{100 * c['t_low']:+.1f}, {100 * c['t_high']:+.1f}]")
+        if "selection" in r:
+            s = r["selection"]
+            rho = "n/a" if s["spearman_with_render_dice"] is None else f"{s['spearman_with_render_dice']:+.2f}"
+            typer.echo(f"  fallback: R-guided weight s {s['mean']:.2f} over all pixels, {s['mean_on_render']:.2f} on R's "
+                       f"parts (std over images {s['std_on_render_over_images']:.3f}); Spearman with R's Dice {rho}")
+            for how, c in s["tip_dice_change_with_selection"].items():
+                typer.echo(f"  fallback's s at {how}: tip Dice {100 * c['mean']:+.1f} [{100 * c['t_low']:+.1f}, {100 * c['t_high']:+.1f}]")
 
 
 @bench_app.command("sim-to-real")

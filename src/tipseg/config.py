@@ -135,6 +135,8 @@ class ModelConfig(StrictModel):
     features (deep-supervised like the graph's heads, weight :data:`tipseg.losses.FINE_DS_WEIGHT`), where a tip has
     pixels. ``early_fusion`` (VKGL variants with the kinematics branch): the image encoder takes Colleoni's input, the frame
     and the one-hot R concatenated (7 channels), so R also reaches every stage of the encoder and its skips.
+    ``image_fallback`` (VKGL variants with the kinematics branch, not with ``early_fusion``): a second decoder on the
+    image branch alone and a per-pixel selector that mixes its answer with the R-guided one (:mod:`tipseg.models.fallback`).
     Written as run-label modifiers (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
     """
 
@@ -162,6 +164,7 @@ class ModelConfig(StrictModel):
     early_fusion: bool = False
     trust_stride: Literal[4, 16] = 16
     kin_corrected: float = Field(0.0, ge=0.0, le=1.0)
+    image_fallback: bool = False
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -179,6 +182,10 @@ class ModelConfig(StrictModel):
             raise ValueError(f"embed_dim {self.embed_dim} must divide by num_heads {self.num_heads}")
         if min(self.decoder_channels) < 1:
             raise ValueError("decoder_channels must all be >= 1")
+        if self.image_fallback and not self.uses_kinematics:
+            raise ValueError(f"image_fallback needs the kinematics branch; variant {self.variant!r} has none")
+        if self.image_fallback and self.early_fusion:
+            raise ValueError("image_fallback needs an image branch that R does not reach; early_fusion feeds R to it")
         return self
 
     @property
@@ -211,6 +218,7 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "earlyfuse": ("early_fusion", True),
     "finetrust": ("trust_stride", 4),
     "kincorr": ("kin_corrected", 0.3),
+    "fallback": ("image_fallback", True),
 }
 
 #: The modifiers a baseline that takes R accepts (``colleoni[kinaug]``): they change its training R only; the others

@@ -6,6 +6,8 @@
 * ``L_ds``: per partition head of the image graph G (and of G' too with ``ds_kinematics``; the
   paper writes ``L_ds(F_I, y)``), binary CE + Dice between the head's logits (bilinearly
   upsampled to the label size) and the binary mask of its own part.
+* Beyond the paper, with ``image_fallback`` the mixture's L_seg is joined by each branch's own, weighted
+  :data:`FALLBACK_BRANCH_WEIGHT` (:mod:`tipseg.models.fallback`).
 * ``L_nc``: the node-wise contrastive loss (InfoNCE) between image graph G and kinematics graph G'.
   For anchor node v of G its positive is node v of G', its negatives the other parts' nodes of G'
   (and symmetrically with G' as the anchor graph)::
@@ -186,6 +188,10 @@ class LossTerms(NamedTuple):
 #: lambda_ds, since the trust reads its masks directly rather than as a regulariser.
 FINE_DS_WEIGHT = 0.5
 
+#: The weight of each branch's own segmentation loss (``image_fallback``), beside the mixture's L_seg: enough that
+#: both stay complete answers for the selector to choose between (:mod:`tipseg.models.fallback`).
+FALLBACK_BRANCH_WEIGHT = 0.5
+
 
 class VKGLLoss(nn.Module):
     """``loss(output, target, render) -> LossTerms``; target and render (B, H, W) int64 labels 0..3.
@@ -254,6 +260,9 @@ class VKGLLoss(nn.Module):
         total = seg + self.lambda_nc * nc + self.lambda_ds * ds
         if out.ds_fine is not None:
             total = total + FINE_DS_WEIGHT * self.deep_supervision(out.ds_fine, target)
+        if out.logits_img is not None:
+            total = total + FALLBACK_BRANCH_WEIGHT * (self.seg_loss(out.logits_kin, target[:, None])
+                                                      + self.seg_loss(out.logits_img, target[:, None]))
         if self.lambda_trust > 0 and out.trust is not None and render is not None:
             total = total + self.lambda_trust * self.trust_loss(out.trust, render, target)
         return LossTerms(total, seg, nc, ds)

@@ -18,6 +18,10 @@ near 1 even when they vary. These measures are centred, and one of them is causa
   over the images, its Spearman correlation with how right this frame's R is (the Dice of R's part v against the
   label, R brought back to the label's size), and the same intervention with t fixed at its procedure mean, at 1
   (R always trusted) and at 0 (R's parts left out of the skips).
+* **the fallback's selection** (``+fallback``, :mod:`tipseg.models.fallback`): the R-guided branch's weight s, its
+  mean over all pixels and over the pixels where R has a part, the spread of that per-image mean, its Spearman
+  correlation with how right this frame's R is (the mean Dice of R's parts present), and the tip Dice change
+  with s fixed at its mean, at 1 (the R-guided branch alone) and at 0 (the image branch alone).
 
 Written by hand: no library computes these for a PyG part graph; forward hooks on the two
 :class:`~tipseg.models.part_graph.PartGraph` modules do the capture and the intervention, so the network's
@@ -158,6 +162,25 @@ def trust_diagnostics(trust: torch.Tensor, render_dice: np.ndarray, normal: np.n
     return {"parts": parts, "tip_dice_change_with_trust": changes}
 
 
+def selection_diagnostics(selects: torch.Tensor, frames: FrameSet, render_dice: np.ndarray, normal: np.ndarray,
+                          score, module) -> dict:
+    """The module docstring's selection measures: ``selects`` (N, 1, H, W) captured on the normal pass."""
+    s = selects[:, 0].double()
+    on_r = torch.stack([frames[i]["render"] > 0 for i in range(len(frames))]).to(s.device)
+    per_image = torch.where(on_r.any((1, 2)), (s * on_r).sum((1, 2)) / on_r.sum((1, 2)).clamp_min(1), s.mean((1, 2)))
+    dice = np.nanmean(np.where(render_dice > 0, render_dice, np.nan), axis=1)
+    dice = np.where(np.isnan(dice), 0.0, dice)
+    changes = {}
+    for label, value in (("mean", s.mean().float()), ("one", torch.ones(())), ("zero", torch.zeros(()))):
+        with replace_output(module, value):
+            changes[label] = _paired(normal, score())
+    m = per_image.numpy()
+    return {"mean": round(float(s.mean()), 4), "mean_on_render": round(float(m.mean()), 4),
+            "std_on_render_over_images": round(float(m.std()), 4), "min_on_render": round(float(m.min()), 4),
+            "max_on_render": round(float(m.max()), 4), "spearman_with_render_dice": _spearman(m, dice),
+            "tip_dice_change_with_selection": changes}
+
+
 def _paired(a: np.ndarray, b: np.ndarray) -> dict:
     """Mean of ``b - a`` with a 95 % t interval over the images."""
     d = np.asarray(b, np.float64) - np.asarray(a, np.float64)
@@ -194,10 +217,12 @@ def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
                   for i, pred in predict_frames(net, inputs, batch_size, device)}
         return np.array([scores[i] for i in range(len(refs))])
 
-    trust_module = getattr(net, "trust", None)
+    trust_module, select_module = getattr(net, "trust", None), getattr(net, "select", None)
     trusts: list = []
+    selects: list = []
     with capture_nodes(graphs) as store, \
-            (capture_output(trust_module, trusts) if trust_module is not None else nullcontext()):
+            (capture_output(trust_module, trusts) if trust_module is not None else nullcontext()), \
+            (capture_output(select_module, selects) if select_module is not None else nullcontext()):
         normal = tip_dice()
     nodes = {name: torch.cat(store[name]) for name in graphs}
     result = {"procedure": procedure, "images": len(refs), "test_time": adapted,
@@ -210,9 +235,12 @@ def diagnose_network(net, cfg: TrainConfig, dataset, procedure: str, renders, te
                 interventions[label] = _paired(normal, tip_dice())
         result["graphs"][name] = {"nodes": node_statistics(nodes[name]),
                                   "tip_dice_change_with_mean_nodes": interventions}
+    render_dice = render_part_dice(inputs, labelled) if trust_module is not None or select_module is not None else None
     if trust_module is not None:
-        result["trust"] = trust_diagnostics(torch.cat(trusts), render_part_dice(inputs, labelled), normal, tip_dice,
-                                            trust_module)
+        result["trust"] = trust_diagnostics(torch.cat(trusts), render_dice, normal, tip_dice, trust_module)
+    if select_module is not None:
+        result["selection"] = selection_diagnostics(torch.cat(selects), inputs, render_dice, normal, tip_dice,
+                                                    select_module)
     return result
 
 

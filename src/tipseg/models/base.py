@@ -44,6 +44,9 @@ class VKGLOutput(NamedTuple):
     nodes_kin: torch.Tensor | None = None  # (B, 3, C/3) node states of G'
     trust: torch.Tensor | None = None  # (B, 3) the skips' per-part trust in R, in (0, 1) (kin_skips)
     ds_fine: torch.Tensor | None = None  # (B, 3, H/4, W/4) the image-only part logits the trust reads (trust_stride 4)
+    logits_kin: torch.Tensor | None = None  # (B, 4, H, W) the R-guided branch's logits (image_fallback)
+    logits_img: torch.Tensor | None = None  # (B, 4, H, W) the image branch's own logits (image_fallback)
+    select: torch.Tensor | None = None  # (B, 1, H, W) the R-guided branch's weight s in the mixture (image_fallback)
 
 
 def render_one_hot(render: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

@@ -18,7 +18,11 @@ decoder also gets R at every scale, each part gated by a per-frame trust (:mod:`
 
 (with ``trust_stride`` 4 the trust reads ``P4 = FinePartHead(s2, F')`` instead of ``ds_img``). With
 ``early_fusion`` (beyond the paper) the image encoder takes Colleoni's input, ``E_img([I ; onehot(R)])``, so R
-reaches every encoder stage and skip as in early fusion, and the kinematics branch and graphs stay.
+reaches every encoder stage and skip as in early fusion, and the kinematics branch and graphs stay. With
+``image_fallback`` (beyond the paper, :mod:`tipseg.models.fallback`) a second decoder on the image branch alone gives
+``L_img``, and a per-pixel selector mixes the two answers::
+
+    logits    = log( s softmax(L_kin) + (1 - s) softmax(L_img) ),   s = Select(L_kin, L_img, onehot(R))
 
 Ablations remove modules (not just losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin``
 fuses the raw encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
@@ -35,6 +39,7 @@ from tipseg.config import ModelConfig
 from tipseg.models.base import NUM_CLASSES, SegmentationModel, VKGLOutput, render_one_hot
 from tipseg.models.decoder import CascadedDecoder
 from tipseg.models.encoder import HybridEncoder
+from tipseg.models.fallback import OutputSelect, mix_logits
 from tipseg.models.part_graph import PartGraph
 from tipseg.models.render_gate import FinePartHead, RenderTrust, gate_render
 
@@ -76,6 +81,12 @@ class VKGL(SegmentationModel):
         self.decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels,
                                        guide_channels=NUM_CLASSES if skips else 0)
         self.head = SegmentationHead(self.decoder.out_channels, NUM_CLASSES, kernel_size=3)
+        fallback = cfg.image_fallback and cfg.uses_kinematics
+        self.image_decoder = (CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels)
+                              if fallback else None)
+        self.image_head = (SegmentationHead(self.image_decoder.out_channels, NUM_CLASSES, kernel_size=3)
+                           if fallback else None)
+        self.select = OutputSelect(NUM_CLASSES) if fallback else None
 
     @classmethod
     def uses_kinematics(cls, cfg: ModelConfig) -> bool:
@@ -93,6 +104,7 @@ class VKGL(SegmentationModel):
             f, nodes_img, ds_img = self.image_graph(f)
         if self.fine_head is not None:
             ds_fine = self.fine_head(skips[1], f)
+        f_img = f
         if self.kin_encoder is not None:
             f_kin, _ = self.kin_encoder(one_hot)
             if self.kin_graph is not None:
@@ -103,7 +115,12 @@ class VKGL(SegmentationModel):
                 trust = self.trust(one_hot, masks, nodes_img, nodes_kin) if self.trust is not None else None
                 guide = gate_render(one_hot, trust)
         logits = self.head(self.decoder(f, skips, image.shape[-2:], guide))
-        return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin, trust, ds_fine)
+        if self.select is None:
+            return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin, trust, ds_fine)
+        logits_img = self.image_head(self.image_decoder(f_img, skips, image.shape[-2:]))
+        s = self.select(logits, logits_img, one_hot)
+        return VKGLOutput(mix_logits(logits, logits_img, s), ds_img, ds_kin, nodes_img, nodes_kin, trust, ds_fine,
+                          logits, logits_img, s)
 
 
 def count_parameters(model: nn.Module) -> int:
