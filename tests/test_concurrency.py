@@ -348,12 +348,24 @@ def test_provenance_of_a_dirty_tree_records_the_diff_and_a_benchmark_refuses_unl
     clean = prov.git_state()
     assert clean["dirty"] is False and len(clean["commit"]) == 40
     assert prov.require_clean_tree("tipseg cv") == clean
+    # results are not code: a committed result file that changes, or a new one, leaves the tree clean
+    results = repo / "docs" / "results"
+    results.mkdir(parents=True)
+    (results / "benchmark.log").write_text("unit 1\n")
+    subprocess.run(["git", "add", "."], cwd=repo, check=True, capture_output=True)
+    subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "r"], cwd=repo, check=True,
+                   capture_output=True)
+    (results / "benchmark.log").write_text("unit 1\nunit 2\n")
+    (results / "config.yaml").write_text("a: 1\n")
+    prov._git_state_cached.cache_clear()
+    assert prov.git_state()["dirty"] is False
 
     (repo / "pkg" / "provenance.py").write_text("# changed\n")
     (repo / "pkg" / "new_module.py").write_text("X = 1\n")
     prov._git_state_cached.cache_clear()
     state = prov.git_state()
     assert state["dirty"] and state["changed"] == ["M\tpkg/provenance.py"] and state["untracked"] == ["pkg/new_module.py"]
+    assert b"unit 2" not in prov.git_diff()
     rec = prov.provenance({}, 0, diff_dir=tmp_path / "result")
     assert rec["git_commit"].endswith("-dirty") and rec["git"]["diff_sha256"] == state["diff_sha256"]
     patch = (tmp_path / "result" / rec["git"]["diff_file"]).read_bytes()

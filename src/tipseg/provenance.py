@@ -5,7 +5,9 @@ When the git work tree has changes, the record says which files changed and the 
 itself beside the result (``git-diff-<sha12>.patch``), so a result from a dirty tree can be reproduced.
 :func:`require_clean_tree` lets a benchmark refuse a dirty tree unless told (``--allow-dirty`` or
 ``TIPSEG_ALLOW_DIRTY=1``). Outside a git work tree that tracks this package (a tarball or wheel
-install) there is no git record and nothing is refused.
+install) there is no git record and nothing is refused. Files under :data:`RESULTS_DIR` are results, not inputs
+to the code, and never make the tree dirty: a benchmark that commits each finished unit's result files (its log
+among them) while the next unit runs stays clean.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from tipseg.errors import TipsegError
 
 #: untracked files with these suffixes count as changed source (they may be imported or read as configs)
 SOURCE_SUFFIXES = (".py", ".yaml", ".yml", ".toml")
+#: the repository's folder of committed results (benchmark tables, logs, per-image CSVs); left out of the git state
+RESULTS_DIR = "docs/results"
 #: an untracked source file larger than this is named in the record but left out of the diff
 UNTRACKED_MAX_BYTES = 1_000_000
 
@@ -49,9 +53,10 @@ def _git_state_cached(path: str) -> tuple | None:
         # only a work tree that tracks this package: a venv inside a user's own repository is not ours
         _git(cwd, "ls-files", "--error-unmatch", str(Path(__file__).resolve()))
         commit = _git(cwd, "rev-parse", "HEAD").strip()
-        changed = [ln for ln in _git(top, "diff", "HEAD", "--name-status").splitlines() if ln.strip()]
-        diff = _git(top, "diff", "HEAD", text=False)
-        untracked = [ln for ln in _git(top, "ls-files", "--others", "--exclude-standard").splitlines()
+        code = ["--", ".", f":(exclude){RESULTS_DIR}"]  # pathspecs: everything but the results
+        changed = [ln for ln in _git(top, "diff", "HEAD", "--name-status", *code).splitlines() if ln.strip()]
+        diff = _git(top, "diff", "HEAD", *code, text=False)
+        untracked = [ln for ln in _git(top, "ls-files", "--others", "--exclude-standard", *code).splitlines()
                      if ln.endswith(SOURCE_SUFFIXES)]
     except (OSError, subprocess.SubprocessError):
         return None
