@@ -20,7 +20,11 @@ cv_unit() {  # method seed fold stderr-log: one resumable (method, seed, fold) u
   say "start $1 seed $2 fold $3"
   "$TIPSEG" cv "$DATA" --methods "$1" --seeds "$2" --fold "$3" --out "$OUT" --preset "${PRESET:-cpu}" ${CV_ARGS:-} 2>>"$4" \
     | tail -1 | tee -a "$LOG"
-  commit "cv-small: $1 seed $2, fold $3${WHO:+ ($WHO)}"
+  local rc=${PIPESTATUS[0]}
+  # a failed unit stops this worker (its error is in the stderr log; every finished unit is kept and resumed):
+  # going on would only fail the next units the same way and then report on too few of them
+  [ "$rc" = 0 ] || { say "FAILED (exit $rc): $1 seed $2 fold $3; see $4"; commit "$OUT: $1 seed $2, fold $3 failed${WHO:+ ($WHO)}"; exit "$rc"; }
+  commit "$OUT: $1 seed $2, fold $3${WHO:+ ($WHO)}"
 }
 # The five held-out procedures, walked backwards by the second of two workers (WORKER=2), so that two
 # workers sharing one --out meet in the middle (a unit is claimed by one process through its .lock).
