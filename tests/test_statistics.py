@@ -12,7 +12,8 @@ from tipseg.engine.statistics import compare, ordered_labels, pair_rows, paired_
 
 def _row(label, seed, fold, frame, tip, method=None, **extra):
     return {"method": method or label.split("[")[0], "label": label, "seed": seed, "fold": fold,
-            "frame_id": frame, "tip_dice": tip, "tip_iou": tip / 2, "tip_empty": False, **extra}
+            "frame_id": frame, "tip_dice": tip, "tip_iou": tip / 2, "tip_empty": False, "wrist_dice": tip,
+            "base_dice": tip, "instrument_dice": tip, **extra}
 
 
 def test_a_known_large_difference_gives_a_ci_containing_it_and_excluding_zero():
@@ -166,3 +167,51 @@ def test_labels_are_ordered_ours_then_baselines_then_the_ablation_ladder():
                                     "vkgl[full+batchneg]"]
     with pytest.raises(ValueError, match="several methods"):
         ordered_labels([*rows, _row("unet", 1, "p", "a", 0.5, method="swin")])
+
+
+def test_over_procedures_the_t_interval_and_the_procedure_bootstrap_treat_each_fold_as_one_observation():
+    """Five folds with known mean differences: the pooled row's fold-level figures by hand (scipy's t quantile),
+    independent of how many images each fold has."""
+    from scipy import stats as st
+
+    from tipseg.engine.statistics import fold_level
+
+    diffs = {"p1": 0.10, "p2": 0.02, "p3": -0.04, "p4": 0.06, "p5": 0.12}
+    rows = []
+    for k, (fold, d) in enumerate(diffs.items()):
+        n = 5 + 20 * k  # unequal image counts: the image mean would weigh p5 most, the fold mean does not
+        rows += [_row("vkgl", 0, fold, f"{i}", 0.5 + d) for i in range(n)]
+        rows += [_row("unet", 0, fold, f"{i}", 0.5) for i in range(n)]
+    (*_, pooled) = compare(rows, n_boot=2000)
+    d = np.array(list(diffs.values()))
+    half = st.t.ppf(0.975, 4) * d.std(ddof=1) / np.sqrt(5)
+    assert pooled["folds"] == 5 and pooled["fold_df"] == 4 and pooled["folds_ahead"] == 4
+    assert pooled["fold_mean_diff"] == pytest.approx(d.mean())
+    assert pooled["fold_t_low"] == pytest.approx(d.mean() - half) and pooled["fold_t_high"] == pytest.approx(d.mean() + half)
+    assert pooled["fold_diffs"] == pytest.approx(diffs)
+    assert pooled["mean_diff"] != pytest.approx(d.mean())  # the image mean differs: it weighs the folds by images
+    # the procedure bootstrap stays within the folds' range and is narrower than the t interval with five folds
+    assert d.min() <= pooled["proc_boot_low"] < d.mean() < pooled["proc_boot_high"] <= d.max()
+    assert pooled["fold_t_low"] < pooled["proc_boot_low"]
+    one = fold_level(pair_rows([r for r in rows if r["fold"] == "p1"], "vkgl", "unet"))
+    assert one["folds"] == 1 and one["fold_t_low"] is None and one["proc_boot_low"] is None
+
+
+def test_the_statistics_page_compares_every_label_beyond_the_paper_and_leads_with_the_procedure_interval(tmp_path):
+    from tipseg.engine.report import write_tables
+    from tipseg.engine.report_tables import has_modifiers, statistics_anchors
+
+    assert has_modifiers("vkgl[full+skips]") and has_modifiers("colleoni[kinaug]")
+    assert not has_modifiers("vkgl[vis+kin]") and not has_modifiers("unet") and not has_modifiers("vkgl")
+    rows = _cv_rows() + [dict(r, label="colleoni[kinaug]", method="colleoni") for r in _cv_rows(3) if r["label"] == "unet"]
+    assert statistics_anchors(rows) == ["vkgl", "colleoni[kinaug]"]
+    write_tables(rows, None, tmp_path, "test", n_boot=200)
+    md = (tmp_path / "statistics.md").read_text()
+    assert "vkgl, colleoni[kinaug] against every other label" in md
+    header = next(line for line in md.splitlines() if line.startswith("| Ours | Other | Procedures"))
+    assert header.index("t CI") < header.index("CI (images)")  # the headline interval comes first
+    assert "| colleoni[kinaug] | vkgl | 2 |" in md
+    import csv
+
+    with (tmp_path / "statistics.csv").open() as fh:
+        assert "fold_diffs" not in next(csv.reader(fh))

@@ -11,9 +11,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
 
-from tipseg.engine.statistics import paired_bootstrap
+from tipseg.engine.statistics import paired_bootstrap, t_interval_over
 
 #: bootstrap resamples and seed of every benchmark interval
 N_BOOT = 10000
@@ -39,12 +38,8 @@ def bootstrap_mean(scores: Sequence[float], n_boot: int = N_BOOT) -> dict:
 def t_interval(values: Sequence[float]) -> dict:
     """Mean of per-procedure ``values`` with its t interval (df = k - 1; None bounds for one procedure):
     ``mean``, ``t_low``, ``t_high``, ``n``, ``df``."""
-    v = np.asarray(values, dtype=np.float64)
-    k = len(v)
-    if k == 0:
+    if len(values) == 0:
         raise ValueError("t_interval needs at least one value")
-    low = high = None
-    if k > 1:
-        half = stats.t.ppf((1 + LEVEL) / 2, k - 1) * v.std(ddof=1) / np.sqrt(k)
-        low, high = v.mean() - half, v.mean() + half
-    return {"mean": _rounded(v.mean()), "t_low": _rounded(low), "t_high": _rounded(high), "n": k, "df": k - 1}
+    mean, low, high = t_interval_over(values, LEVEL)
+    return {"mean": _rounded(mean), "t_low": _rounded(low), "t_high": _rounded(high), "n": len(values),
+            "df": len(values) - 1}

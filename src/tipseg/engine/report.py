@@ -79,7 +79,9 @@ def write_tables(rows: Sequence[Row], info: Info | None, out_dir: str | Path, ma
         written.append(write_text_atomic(out / f"{name}.json", json_text(made_by, name, {"rows": table})))
     written.append(write_text_atomic(out / "statistics.md",
                                      statistics_md(stats, spreads, empty, made_by, metric, n_boot, seed)))
-    written.append(write_text_atomic(out / "statistics.csv", csv_text(stats)))
+    # the csv has a row per procedure already: the pooled rows' per-procedure dict stays in the json
+    written.append(write_text_atomic(out / "statistics.csv",
+                                     csv_text([{k: v for k, v in r.items() if k != "fold_diffs"} for r in stats])))
     body = {"metric": metric, "n_boot": n_boot, "seed": seed, "comparisons": stats,
             "seed_spread": seed_spread_pct(spreads), "empty_share": empty}
     written.append(write_text_atomic(out / "statistics.json", json_text(made_by, "statistics", body)))

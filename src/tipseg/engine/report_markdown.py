@@ -121,16 +121,23 @@ def table3_md(t3: Sequence[Mapping[str, Any]], made_by: str) -> str:
 def statistics_md(stats: Sequence[Mapping[str, Any]], spreads: Sequence[Mapping[str, Any]],
                   empty: Sequence[Mapping[str, Any]], made_by: str, metric: str = "tip_dice",
                   n_boot: int = 10000, seed: int = 0) -> str:
-    """The statistics page: paired bootstrap pooled and per procedure, seed spread, empty tip masks."""
-    lines = _md_head(made_by, f"Statistics: {OURS} against every other label ({metric})")
+    """The statistics page: over procedures (the headline) and the paired image bootstrap, pooled and per
+    procedure; seed spread; empty tip masks."""
+    anchors = list(dict.fromkeys(s["ours"] for s in stats)) or [OURS]
+    lines = _md_head(made_by, f"Statistics: {', '.join(anchors)} against every other label ({metric})")
     lines += [
-        (f"Paired percentile bootstrap over images: B = {n_boot} resamples (numpy seed {seed}) of the "
-        f"paired test images, Δ = mean({OURS} - other) x100, CI = the percentiles of the resampled means, "
-        "P(Δ*>0) = the share of resampled means above 0. Pairing: by (seed, procedure, frame) when both "
-        "labels have the same seeds, else by (procedure, frame) after averaging each label over its seeds. "
-        "**Caveat**: frames of one procedure are correlated, so the pooled CI is optimistic for new "
-        "procedures; the per-procedure table shows whether the margin holds in every held-out procedure. "
-        "Set the margins against the seed spread (max - min of the per-seed means)."),
+        ("**Over procedures** (the headline interval): Δ = the mean over the held-out procedures of each "
+        "procedure's mean paired difference (ours - other) x100; t CI = its t interval with df = procedures - 1; "
+        f"procedure bootstrap = the percentiles of B = {n_boot} resampled means of the procedures' differences "
+        "(procedures drawn with replacement); Ahead = procedures where ours scores higher. With five procedures both "
+        "are wide, and the bootstrap, which cannot see beyond the five differences, is the narrower."),
+        "",
+        (f"**Over images** (secondary): paired percentile bootstrap, B = {n_boot} resamples (numpy seed {seed}) of the "
+        "paired test images, CI = the percentiles of the resampled means, P(Δ*>0) = the share of resampled means above "
+        "0. Pairing: by (seed, procedure, frame) when both labels have the same seeds, else by (procedure, frame) after "
+        "averaging each label over its seeds. **Caveat**: frames of one procedure are correlated, so this CI is "
+        "optimistic for new procedures, and the per-procedure CIs ignore training variance (set them beside the seed "
+        "spread, max - min of the per-seed means)."),
         "",
         "## Pooled over procedures",
         "",
@@ -139,17 +146,22 @@ def statistics_md(stats: Sequence[Mapping[str, Any]], spreads: Sequence[Mapping[
     if not pooled:
         lines += [NO_RUNS, ""]
     else:
-        body = [[s["theirs"], s["n"], _f(s["mean_ours"]), _f(s["mean_theirs"]), _f(s["mean_diff"], True),
-                 _ci(s), _num(s["share_positive"], 3), _f(s["seed_spread_ours"]), _f(s["seed_spread_theirs"]),
+        level = _level(pooled)
+        body = [[s["ours"], s["theirs"], s.get("folds", "-"), _f(s.get("fold_mean_diff"), True), _tci(s, "fold_t"),
+                 _tci(s, "proc_boot"), f"{s['folds_ahead']} / {s['folds']}" if "folds" in s else "-",
+                 s["n"], _f(s["mean_ours"]), _f(s["mean_theirs"]), _f(s["mean_diff"], True), _ci(s),
+                 _num(s["share_positive"], 3), _f(s["seed_spread_ours"]), _f(s["seed_spread_theirs"]),
                  s["pairing"], f"{s['unpaired_ours']} / {s['unpaired_theirs']}"] for s in pooled]
-        lines += _md_table(["Other", "Pairs", OURS, "Other", "Δ", f"{_level(pooled)} CI", "P(Δ*>0)",
-                            f"Seed spread {OURS}", "Seed spread other", "Pairing", "Unpaired (ours / other)"],
+        lines += _md_table(["Ours", "Other", "Procedures", "Δ (procedures)", f"{level} t CI", "Procedure bootstrap",
+                            "Ahead", "Pairs", "Ours (images)", "Other (images)", "Δ (images)", f"{level} CI (images)",
+                            "P(Δ*>0)", "Seed spread ours", "Seed spread other", "Pairing", "Unpaired (ours / other)"],
                            body)
-        lines += ["## Per held-out procedure", ""]
-        body = [[s["theirs"], s["fold"], s["n"], _f(s["mean_ours"]), _f(s["mean_theirs"]),
+        lines += ["## Per held-out procedure", "",
+                  "Paired image bootstrap within each procedure: it ignores training variance.", ""]
+        body = [[s["ours"], s["theirs"], s["fold"], s["n"], _f(s["mean_ours"]), _f(s["mean_theirs"]),
                  _f(s["mean_diff"], True), _ci(s), _num(s["share_positive"], 3)]
                 for s in stats if s["fold"] != "all"]
-        lines += _md_table(["Other", "Procedure", "Pairs", OURS, "Other", "Δ", f"{_level(pooled)} CI",
+        lines += _md_table(["Ours", "Other", "Procedure", "Pairs", "Ours", "Other", "Δ", f"{level} CI",
                             "P(Δ*>0)"], body)
     lines += ["## Seed spread", ""]
     if not spreads:
@@ -174,6 +186,11 @@ def _ci(s: Mapping[str, Any]) -> str:
     if s["ci_low"] is None:
         return "-"
     return f"[{s['ci_low']:+.1f}, {s['ci_high']:+.1f}]"
+
+
+def _tci(s: Mapping[str, Any], key: str) -> str:
+    low, high = s.get(f"{key}_low"), s.get(f"{key}_high")
+    return "-" if low is None else f"[{low:+.1f}, {high:+.1f}]"
 
 
 def _level(stats: Sequence[Mapping[str, Any]]) -> str:

@@ -201,9 +201,27 @@ def empty_share(rows: Sequence[Row]) -> list[dict[str, Any]]:
     return out
 
 
+def has_modifiers(label: str) -> bool:
+    """Whether a run label names a change beyond the paper (``vkgl[full+skips]``, ``colleoni[kinaug]``)."""
+    from tipseg.config import VARIANT_MODIFIERS
+
+    inner = label.partition("[")[2].rstrip("]")
+    return any(t in VARIANT_MODIFIERS for t in inner.split("+"))
+
+
+def statistics_anchors(rows: Iterable[Row]) -> list[str]:
+    """The labels compared against every other: ours as the paper writes it, then each label beyond the paper."""
+    labels = ordered_labels(rows, OURS)
+    return [lab for lab in labels if lab == OURS] + [lab for lab in labels if lab != OURS and has_modifiers(lab)]
+
+
+_PCT_KEYS = ("mean_ours", "mean_theirs", "mean_diff", "ci_low", "ci_high", "boot_std", "fold_mean_diff", "fold_t_low",
+             "fold_t_high", "proc_boot_low", "proc_boot_high")
+
+
 def statistics_rows(rows: Sequence[Row], metric: str = "tip_dice", n_boot: int = 10000,
                     seed: int = 0) -> list[dict[str, Any]]:
-    """:func:`~tipseg.engine.statistics.compare` rows in percent, each with the seed spread
+    """:func:`~tipseg.engine.statistics.compare` rows of every :func:`statistics_anchors` label, in percent, each with the seed spread
     (``seed_spread_ours`` / ``_theirs``, None below 2 seeds) and the empty-mask share
     (``empty_share_ours`` / ``_theirs``, a fraction) of both labels over all their rows in the same
     fold ("all": pooled)."""
@@ -214,10 +232,13 @@ def statistics_rows(rows: Sequence[Row], metric: str = "tip_dice", n_boot: int =
         sub = rows if fold == "all" else [r for r in rows if r["fold"] == fold]
         spread_cache[fold] = {s["label"]: s["spread"] for s in seed_spread(sub, metric)}
         empty_cache[fold] = {e["label"]: e["share"] for e in empty_share(sub)}
-    for c in compare(rows, OURS, metric, n_boot=n_boot, seed=seed):
+    for c in (c for anchor in statistics_anchors(rows) for c in compare(rows, anchor, metric, n_boot=n_boot, seed=seed)):
         row = dict(c)
-        for k in ("mean_ours", "mean_theirs", "mean_diff", "ci_low", "ci_high", "boot_std"):
-            row[k] = pct(row[k])
+        for k in _PCT_KEYS:
+            if k in row:
+                row[k] = pct(row[k])
+        if "fold_diffs" in row:
+            row["fold_diffs"] = {f: pct(v) for f, v in row["fold_diffs"].items()}
         f = row["fold"]
         row["seed_spread_ours"] = pct(spread_cache[f].get(row["ours"]))
         row["seed_spread_theirs"] = pct(spread_cache[f].get(row["theirs"]))

@@ -26,6 +26,16 @@ Input: per-image result rows (dicts), one per (run, test frame), with keys ``met
   meaningless with a handful of folds; hence :func:`compare` also gives the per-fold view, where a
   margin that holds in every held-out procedure says more than a narrow pooled CI.
 
+* **Over procedures** (:func:`fold_level`; the headline interval, issue 20's "statistics that hold"). With ``D_f`` the
+  mean paired difference on the images of held-out procedure ``f``, ``f = 1..k``::
+
+      t interval        mean_f D_f  +-  t_{(1+c)/2, k-1} s_D / sqrt(k)          (s_D: sample std, ddof 1)
+      procedure bootstrap   percentiles of (1/k) sum_j D_{F_bj},  F_bj ~ Uniform{1..k}
+
+  Both treat each procedure as one observation, which is what generalising to a new procedure asks; with five
+  folds they are wide, and the bootstrap's is too narrow for so few (it cannot see beyond the five D_f). Neither
+  includes training noise beyond what the folds' own trainings carry; set them beside the seed spread.
+
 * **Seed noise** (:func:`seed_spread`): per label with >= 2 seeds, the mean per seed
   ``m_s = mean over the seed's test images`` and the spread ``max_s m_s - min_s m_s``, to be set next
   to the margins: a margin smaller than the seed spread is within training noise.
@@ -107,6 +117,33 @@ def paired_bootstrap(ours: Sequence[float] | np.ndarray, theirs: Sequence[float]
         "boot_std": float(means.std()),
         "share_positive": float((means > 0).mean()),
     }
+
+
+def t_interval_over(values: Sequence[float] | np.ndarray, ci: float = 0.95) -> tuple[float, float | None, float | None]:
+    """``(mean, low, high)``: the t interval of the mean of ``values`` (df = k - 1; None bounds for k = 1)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        raise ValueError("a t interval needs at least one value")
+    if len(v) == 1:
+        return float(v[0]), None, None
+    half = float(stats.t.ppf((1 + ci) / 2, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+    return float(v.mean()), float(v.mean()) - half, float(v.mean()) + half
+
+
+def fold_level(p: Pairs, n_boot: int = 10000, seed: int = 0, ci: float = 0.95) -> dict[str, Any]:
+    """The module docstring's over-procedures statistics of paired scores ``p``: ``folds`` (k), ``fold_diffs``
+    (``{fold: D_f}``), ``fold_mean_diff``, ``fold_t_low`` / ``fold_t_high`` (df = k - 1), ``proc_boot_low`` /
+    ``proc_boot_high`` (the procedure bootstrap) and ``folds_ahead`` (how many D_f > 0)."""
+    folds = sorted(set(p.folds))
+    diffs = {f: float((p.a[p.folds == f] - p.b[p.folds == f]).mean()) for f in folds}
+    d = np.array(list(diffs.values()))
+    mean, low, high = t_interval_over(d, ci)
+    boot = paired_bootstrap(d, np.zeros(len(d)), n_boot=n_boot, seed=seed, ci=ci) if len(d) > 1 else None
+    return {"folds": len(d), "fold_diffs": diffs, "fold_mean_diff": mean, "fold_t_low": low, "fold_t_high": high,
+            "fold_df": len(d) - 1, "proc_boot_low": boot and boot["ci_low"], "proc_boot_high": boot and boot["ci_high"],
+            "folds_ahead": int((d > 0).sum())}
 
 
 def label_method(rows: Iterable[Row], label: str, info: Mapping[str, Mapping[str, Any]] | None = None) -> str:
@@ -202,7 +239,7 @@ def compare(rows: Sequence[Row], ours: str = "vkgl", metric: str = "tip_dice", n
 
     One dict per (other label, fold), labels in display order, folds sorted, "all" last: the bootstrap
     result (``mean_ours``, ``mean_theirs``, ``mean_diff``, ``ci_low``, ``ci_high``, ``share_positive``,
-    ...) plus ``ours``, ``theirs`` (the labels), ``metric``, ``fold``, ``pairing`` ("seed" or
+    ...; the "all" row also the over-procedures statistics of :func:`fold_level`) plus ``ours``, ``theirs`` (the labels), ``metric``, ``fold``, ``pairing`` ("seed" or
     "seed_mean") and the label-level ``unpaired_ours`` / ``unpaired_theirs`` counts. The pooled means
     are over the paired images (not the mean of per-fold means). A label sharing no frame with ours
     gets one "all" row with ``n = 0`` and None statistics. Every bootstrap uses the same ``seed``.
@@ -225,6 +262,8 @@ def compare(rows: Sequence[Row], ours: str = "vkgl", metric: str = "tip_dice", n
         for fold in [*sorted(set(p.folds)), "all"]:
             keep = np.ones(len(p.a), bool) if fold == "all" else p.folds == fold
             res = paired_bootstrap(p.a[keep], p.b[keep], n_boot=n_boot, seed=seed, ci=ci)
+            if fold == "all":
+                res |= fold_level(p, n_boot, seed, ci)
             out.append({**head, "fold": fold, **res, **tail})
     return out
 
