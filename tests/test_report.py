@@ -250,3 +250,27 @@ def test_two_writers_of_one_report_never_collide(tmp_path):
     assert errors == []
     assert sorted(p.name for p in (tmp_path / "report").iterdir() if p.name.startswith(".")) == []
     assert json.loads((tmp_path / "report" / "table1.json").read_text())["rows"]
+
+
+def test_versus_image_only_takes_the_best_image_only_method_and_a_t_interval_over_the_folds():
+    from scipy import stats
+
+    from tipseg.engine.report_markdown import robustness_table
+    from tipseg.engine.robustness import fold_means, versus_image_only
+
+    rows = [{"label": "unet", "fold": f, "seed": s, "tip_dice": v} for f, s, v in
+            (("a", 0, 0.5), ("a", 1, 0.7), ("b", 0, 0.4), ("c", 0, 0.5))]
+    rows += [{"label": "swin", "fold": f, "seed": 0, "tip_dice": 0.3} for f in "abc"]
+    unet = fold_means(rows, "unet")
+    assert unet == {"a": pytest.approx(0.6), "b": 0.4, "c": 0.5}  # fold a: the mean of its two seeds
+    kin = {("colleoni", 1.0): {"a": 0.7, "b": 0.5, "c": 0.5}, ("colleoni", 3.0): {"a": 0.5, "b": 0.3}}
+    (x1, x3) = versus_image_only(kin, {"unet": unet, "swin": fold_means(rows, "swin")})
+    assert x1["versus"] == "unet" and x1["folds"] == 3 and x1["ahead"] == 2
+    d = np.array([0.1, 0.1, 0.0])
+    half = stats.t.ppf(0.975, 2) * d.std(ddof=1) / np.sqrt(3)
+    assert x1["mean_diff"] == pytest.approx(d.mean()) and x1["t_low"] == pytest.approx(d.mean() - half)
+    assert x3["folds"] == 2 and x3["mean_diff"] == pytest.approx(-0.1) and x3["ahead"] == 0
+    assert versus_image_only(kin, {}) == []
+    pts = [{"label": "colleoni", "scale": s, "tip_dice": 0.5} for s in (1.0, 3.0)]
+    md = robustness_table(pts, versus=[x1, x3])
+    assert "| colleoni | +6.7 [" in md and "-10.0 [" in md and ", 0/2 |" in md

@@ -160,6 +160,11 @@ def test_robustness_sweep_scores_the_fold_models_on_scaled_kinematics_errors(tin
     assert by[("colleoni", 1.0)] * 100 == pytest.approx(t2["colleoni"]["tip_dice"], abs=1e-2)
     assert (out / "robustness.png").stat().st_size > 5000 and "image only" in (out / "robustness.md").read_text()
     assert next(out.glob("runs/colleoni-*/*/robustness/scale-0.csv")).is_file()
+    # each kinematics row against the best image-only method over procedures (one fold here: no interval)
+    versus = {v["scale"]: v for v in json.loads((out / "robustness.json").read_text())["versus_image_only"]}
+    assert set(versus) == {0.0, 1.0} and versus[1.0]["versus"] == "unet" and versus[1.0]["folds"] == 1
+    assert versus[1.0]["mean_diff"] == pytest.approx(by[("colleoni", 1.0)] - by[("unet", 1.0)], abs=1e-9)
+    assert "Against the best image-only method (unet)" in (out / "robustness.md").read_text()
     # with --correct-kinematics the kinematics method gets a closed-loop row at every scale (unet does not)
     code, _, err = tipseg_main("cv", tiny_dataset, "--out", out, "--fold", fold, "--methods", "colleoni",
                                "--methods", "unet", *FAST, "--robustness", f"0={exact}", "--robustness",

@@ -198,9 +198,11 @@ def _level(stats: Sequence[Mapping[str, Any]]) -> str:
 
 
 def robustness_table(points: Sequence[Mapping[str, Any]], flat_labels: Collection[str] = frozenset(),
-                     made_by: str | None = None) -> str:
+                     made_by: str | None = None, versus: Sequence[Mapping[str, Any]] = ()) -> str:
     """Markdown: tip Dice x100 per label (rows) and kinematics-error scale (columns), "[low, high]" CI
-    when given. A ``flat_labels`` label measured at one scale only shows that value in every column."""
+    when given. A ``flat_labels`` label measured at one scale only shows that value in every column. With
+    ``versus`` (:func:`tipseg.engine.robustness.versus_image_only` rows) a second table: each label against the best
+    image-only method, over procedures."""
     check_robustness_points(points)
     lines = [f"<!-- made by: {one_line(made_by)} -->", ""] if made_by else []
     lines += ["# Robustness to kinematics errors (tip Dice x100)", ""]
@@ -226,4 +228,21 @@ def robustness_table(points: Sequence[Mapping[str, Any]], flat_labels: Collectio
     lines += _md_table(["Label", *[scale_name(s) for s in scales]], body)
     if any(lab in flat_labels for lab in labels):
         lines += ["Image-only labels do not use kinematics: their value does not depend on the scale.", ""]
+    if versus:
+        lines += [f"## Against the best image-only method ({versus[0]['versus']}), over procedures", "",
+                  ("Δ = the mean over the held-out procedures of (label - image-only) tip Dice x100, [t interval over "
+                   "the procedures, df = procedures - 1], and the procedures where the label is ahead."), ""]
+        body = []
+        for label in dict.fromkeys(v["label"] for v in versus):
+            by = {float(v["scale"]): v for v in versus if v["label"] == label}
+            cells = []
+            for sc in scales:
+                v = by.get(sc)
+                if v is None:
+                    cells.append("-")
+                    continue
+                ci = "" if v["t_low"] is None else f" [{100 * v['t_low']:+.1f}, {100 * v['t_high']:+.1f}]"
+                cells.append(f"{100 * v['mean_diff']:+.1f}{ci}, {v['ahead']}/{v['folds']}")
+            body.append([label, *cells])
+        lines += _md_table(["Label", *[scale_name(sc) for sc in scales]], body)
     return "\n".join(lines)

@@ -5,7 +5,9 @@ and labels, only kinematics.csv differs); the models of the cross-validation are
 image-only methods, which do not read the kinematics, are drawn as a flat reference at their
 cross-validation score. With a CorrectionConfig (``tipseg cv --robustness ... --correct-kinematics``) each
 kinematics method is scored at every scale with the loop closed too, as a row of its own ("<label> + closed
-loop"). Writes robustness.json / .md / .png.
+loop"). Writes robustness.json / .md / .png. Each kinematics row is also set against the best image-only method
+over procedures at every scale (:func:`versus_image_only`): issue 20's "kinematics never make it worse than
+ignoring them", with the t interval over the folds' mean differences.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from tipseg.engine.cv_closed_loop import correction_key
 from tipseg.engine.cv_runs import Run
 from tipseg.engine.evaluate import evaluate_network, read_rows, write_rows
 from tipseg.engine.report import robustness_plot, robustness_table
-from tipseg.engine.statistics import paired_bootstrap
+from tipseg.engine.statistics import paired_bootstrap, t_interval_over
 from tipseg.errors import TipsegError
 from tipseg.models.registry import IMAGE_ONLY_LABELS, uses_kinematics
 
@@ -56,6 +58,37 @@ def check_scale_datasets(dataset, scales: dict[float, str], procedures: list[str
 CLOSED_LOOP = " + closed loop"
 
 
+def fold_means(rows, label: str) -> dict[str, float]:
+    """``{fold: mean tip Dice}`` of ``label``'s rows, each fold's mean averaged over the seeds that scored it."""
+    acc: dict[str, dict[int, list[float]]] = {}
+    for r in rows:
+        if r["label"] == label:
+            acc.setdefault(r["fold"], {}).setdefault(int(r["seed"]), []).append(float(r["tip_dice"]))
+    return {f: float(np.mean([np.mean(v) for v in by_seed.values()])) for f, by_seed in sorted(acc.items())}
+
+
+def versus_image_only(kin: dict[tuple[str, float], dict[str, float]], image_only: dict[str, dict[str, float]]) -> list[dict]:
+    """Each kinematics label at each scale against the image-only label with the highest mean over procedures.
+
+    ``kin``: ``{(label, scale): {fold: mean}}``; ``image_only``: ``{label: {fold: mean}}``. Per row: ``label``,
+    ``scale``, ``versus``, ``folds``, ``mean_diff`` (mean over the common folds of label - versus), ``t_low`` /
+    ``t_high`` (t interval over the folds, df = folds - 1; None for one fold) and ``ahead`` (folds where the label
+    is higher). Empty without an image-only label."""
+    if not image_only:
+        return []
+    best = max(image_only, key=lambda lab: np.mean(list(image_only[lab].values())))
+    out = []
+    for (label, scale), per_fold in kin.items():
+        folds = sorted(per_fold.keys() & image_only[best].keys())
+        if not folds:
+            continue
+        d = np.array([per_fold[f] - image_only[best][f] for f in folds])
+        mean, low, high = t_interval_over(d)
+        out.append({"label": label, "scale": scale, "versus": best, "folds": len(folds), "mean_diff": mean,
+                    "t_low": low, "t_high": high, "ahead": int((d > 0).sum())})
+    return out
+
+
 def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[dict], made_by: str,
                    cache_dir=None, log=print, correction=None) -> list[Path]:
     """Score each kinematics method's fold models on the same images with scaled kinematics errors.
@@ -77,7 +110,7 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
         for scale, ds_s in datasets.items():
             for loop in loops:
                 name = f"scale-{scale:g}.csv" if loop is None else f"scale-{scale:g}-closed-loop-{correction_key(loop)}.csv"
-                scores = []
+                scores, per_fold = [], {}
                 for fold in folds:
                     fdir = out / "runs" / run.run_id / fold.test
                     csv_path = fdir / "robustness" / name
@@ -93,13 +126,15 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
                                                 RenderCache(ds_s, run.cfg.render, cache_dir), run.cfg.test_time,
                                                 correction=loop)
                         write_rows(csv_path, r)
-                    scores += [x["tip_dice"] for x in read_rows(csv_path)]
+                    fold_scores = [x["tip_dice"] for x in read_rows(csv_path)]
+                    scores += fold_scores
+                    per_fold[fold.test] = float(np.mean(fold_scores))
                 if scores:
                     ci = paired_bootstrap(scores, [0.0] * len(scores), n_boot=2000)
                     label = run.cfg.label + ("" if loop is None else CLOSED_LOOP)
                     points.append({"label": label, "seed": run.cfg.seed, "scale": scale,
                                    "tip_dice": float(np.mean(scores)), "tip_dice_ci_low": ci["ci_low"],
-                                   "tip_dice_ci_high": ci["ci_high"], "images": len(scores)})
+                                   "tip_dice_ci_high": ci["ci_high"], "images": len(scores), "folds": per_fold})
     # one point per label and scale: mean over seeds
     merged: dict[tuple, list] = {}
     for pt in points:
@@ -108,14 +143,19 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
               "tip_dice_ci_low": float(np.mean([p["tip_dice_ci_low"] for p in v])),
               "tip_dice_ci_high": float(np.mean([p["tip_dice_ci_high"] for p in v])), "seeds": len(v)}
              for k, v in merged.items()]
+    kin = {k: {f: float(np.mean([p["folds"][f] for p in v if f in p["folds"]])) for f in {f for p in v for f in p["folds"]}}
+           for k, v in merged.items()}
     flat |= {r["label"] for r in rows if r["label"] in IMAGE_ONLY_LABELS}
+    image_only = {}
     for lab in sorted(flat):
         vals = [r["tip_dice"] for r in rows if r["label"] == lab]
         if vals:
             final += [{"label": lab, "scale": s, "tip_dice": float(np.mean(vals))} for s in datasets]
+            image_only[lab] = fold_means(rows, lab)
     if not final:
         return []
+    versus = versus_image_only(kin, image_only)
     write_json_atomic(out / "robustness.json", {"made_by": made_by, "scales": {str(k): str(v.root) for k, v in datasets.items()},
-                                                "points": final})
-    write_text_atomic(out / "robustness.md", robustness_table(final, flat, made_by))
+                                                "points": final, "versus_image_only": versus})
+    write_text_atomic(out / "robustness.md", robustness_table(final, flat, made_by, versus))
     return [out / "robustness.json", out / "robustness.md", robustness_plot(final, out / "robustness.png", flat, made_by)]
