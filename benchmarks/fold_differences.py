@@ -21,6 +21,8 @@ from tipseg.bench.intervals import t_interval
 def fold_means(run: Path) -> dict[float, dict[str, float]]:
     out: dict[float, dict[str, float]] = {}
     for f in sorted(run.glob("*/robustness/scale-*.csv")):
+        if "closed-loop" in f.stem:  # scale-S-closed-loop-<hash>.csv: the loop closed, not this table's rows
+            continue
         scale = float(f.stem.removeprefix("scale-"))
         with f.open() as fh:
             out.setdefault(scale, {})[f.parent.parent.name] = float(np.mean([float(r["tip_dice"]) for r in csv.DictReader(fh)]))
@@ -41,8 +43,8 @@ def main(args: list[str]) -> None:
             if scale in data[n]:
                 d = [data[first][scale][f] - data[n][scale][f] for f in folds]
                 t = t_interval(d)
-                print(f"    {first} - {n}: {100 * t['mean']:+.1f} [{100 * t['t_low']:+.1f}, {100 * t['t_high']:+.1f}], "
-                      f"ahead on {sum(x > 0 for x in d)} of {len(d)}")
+                ci = "" if t["t_low"] is None else f" [{100 * t['t_low']:+.1f}, {100 * t['t_high']:+.1f}]"
+                print(f"    {first} - {n}: {100 * t['mean']:+.1f}{ci}, ahead on {sum(x > 0 for x in d)} of {len(d)}")
 
 
 if __name__ == "__main__":

@@ -143,6 +143,8 @@ def test_trust_diagnostics_report_the_spread_the_link_to_r_and_the_three_interve
 def test_selection_diagnostics_report_the_fallback_weight_and_what_fixing_it_costs(tiny_dataset):
     """A +fallback network reports its R-guided weight s (all pixels, on R's parts, spread over images, Spearman
     with R's Dice) and the tip Dice with s fixed at its mean, at 1 (R-guided alone) and at 0 (image alone)."""
+    import numpy as np
+    import pytest
     import yaml
 
     from tipseg.config import train_config
@@ -175,5 +177,15 @@ def test_selection_diagnostics_report_the_fallback_weight_and_what_fixing_it_cos
         with replace_output(net.select, torch.zeros(())), capture_output(net.select, store):
             out = net(image, render)
         assert torch.allclose(out.logits.softmax(1), out.logits_img.softmax(1), atol=1e-4)
+        assert len(store) == 1 and not store[0].any()  # the capture sees the replaced s
+    # "how right R is": the mean Dice of the parts R renders; a part R misses counts, one it lacks does not
+    from tipseg.engine.graph_diagnostics import render_dice_of_present
+
+    renders = torch.zeros(3, 4, 4, dtype=torch.long)
+    renders[0, 0, 0], renders[0, 1, 1] = 1, 3  # base and tip rendered (the tip misses: Dice 0), no wrist (Dice 1)
+    renders[1, 0, 0] = 2
+    dice = np.array([[0.8, 1.0, 0.0], [0.1, 0.6, 1.0], [1.0, 1.0, 1.0]])
+    got = render_dice_of_present(dice, renders)
+    assert got[0] == pytest.approx(0.4) and got[1] == pytest.approx(0.6) and np.isnan(got[2])
     assert "selection" not in diagnose_network(build_network("vkgl", train_config("tiny", kin_skips=True).model),
                                                cfg, ds, proc, RenderCache(ds, cfg.render), test_time="none")

@@ -140,13 +140,14 @@ def test_stream_matches_kinematics_reports_stale_frames_and_adapts_bn(ckpt, tiny
     assert any(not np.allclose(before[k], after[k]) for k in before)  # the stream's statistics are in use
 
 
-@pytest.mark.parametrize("method", ["vkgl", "unet"])
-def test_onnx_export_matches_pytorch_on_real_frames_and_predicts(method, tiny_dataset, tmp_path, tipseg_main):
+@pytest.mark.parametrize("method,model", [("vkgl", {}), ("unet", {}), ("vkgl", {"kin_skips": True, "image_fallback": True})],
+                         ids=["vkgl", "unet", "vkgl-skips-fallback"])
+def test_onnx_export_matches_pytorch_on_real_frames_and_predicts(method, model, tiny_dataset, tmp_path, tipseg_main):
     from tipseg.config import train_config
     from tipseg.engine.train import train
 
     procs = yaml.safe_load((tiny_dataset / "dataset.yaml").read_text())["procedures"]
-    run = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method=method, epochs=1), "tiny",
+    run = train(tiny_dataset, procs[:1], tmp_path / "run", train_config("tiny", method=method, epochs=1, **model), "tiny",
                 progress=False, limit_train_batches=1)
     onnx = tmp_path / "m.onnx"
     code, stdout, err = tipseg_main("export", run.best, "--onnx", onnx, "--dataset", tiny_dataset, "-p", procs[1])

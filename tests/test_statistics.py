@@ -210,7 +210,7 @@ def test_the_statistics_page_compares_every_label_beyond_the_paper_and_leads_wit
     assert "vkgl, colleoni[kinaug] against every other label" in md
     header = next(line for line in md.splitlines() if line.startswith("| Ours | Other | Procedures"))
     assert header.index("t CI") < header.index("CI (images)")  # the headline interval comes first
-    assert "| colleoni[kinaug] | vkgl | 2 |" in md
+    assert "| vkgl | colleoni[kinaug] | 2 |" in md and "| colleoni[kinaug] | vkgl | 2 |" not in md  # each pair once
     import csv
 
     with (tmp_path / "statistics.csv").open() as fh:

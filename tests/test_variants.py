@@ -302,6 +302,13 @@ def test_fallback_mixes_an_image_only_answer_with_the_r_guided_one_as_the_select
     expected = FALLBACK_BRANCH_WEIGHT * (loss.seg_loss(out.logits_kin, render[:, None])
                                          + loss.seg_loss(out.logits_img, render[:, None]))
     assert torch.allclose(with_branches - plain, expected, atol=1e-5)
+    # the selector chooses, it does not reshape the branches: no gradient reaches them through s
+    net.train()
+    out = net(image, render)
+    out.select.sum().backward()
+    assert all(p.grad is None or not p.grad.any() for p in net.image_head.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in net.head.parameters())
+    net.zero_grad()
     # the selector learns: one step of its loss moves s
     net.train()
     opt = torch.optim.SGD(net.select.parameters(), lr=1.0)

@@ -162,22 +162,33 @@ def trust_diagnostics(trust: torch.Tensor, render_dice: np.ndarray, normal: np.n
     return {"parts": parts, "tip_dice_change_with_trust": changes}
 
 
+def render_dice_of_present(render_dice: np.ndarray, renders: torch.Tensor) -> np.ndarray:
+    """(N,): per frame the mean Dice of the parts R renders (``render_dice`` (N, 3); ``renders`` (N, H, W) labels),
+    NaN where R renders none. A part R misses entirely counts (Dice 0); one absent from R does not, even where the
+    label lacks it too (Dice 1 by convention)."""
+    present = np.stack([(renders == v + 1).flatten(1).any(1).cpu().numpy() for v in range(NUM_PARTS)], axis=1)
+    total = np.where(present, render_dice, 0.0).sum(1)
+    count = present.sum(1)
+    return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
 def selection_diagnostics(selects: torch.Tensor, frames: FrameSet, render_dice: np.ndarray, normal: np.ndarray,
                           score, module) -> dict:
     """The module docstring's selection measures: ``selects`` (N, 1, H, W) captured on the normal pass."""
     s = selects[:, 0].double()
-    on_r = torch.stack([frames[i]["render"] > 0 for i in range(len(frames))]).to(s.device)
+    renders = torch.stack([frames[i]["render"] for i in range(len(frames))]).to(s.device)
+    on_r = renders > 0
     per_image = torch.where(on_r.any((1, 2)), (s * on_r).sum((1, 2)) / on_r.sum((1, 2)).clamp_min(1), s.mean((1, 2)))
-    dice = np.nanmean(np.where(render_dice > 0, render_dice, np.nan), axis=1)
-    dice = np.where(np.isnan(dice), 0.0, dice)
+    dice = render_dice_of_present(render_dice, renders)
     changes = {}
     for label, value in (("mean", s.mean().float()), ("one", torch.ones(())), ("zero", torch.zeros(()))):
         with replace_output(module, value):
             changes[label] = _paired(normal, score())
     m = per_image.numpy()
+    has = ~np.isnan(dice)
     return {"mean": round(float(s.mean()), 4), "mean_on_render": round(float(m.mean()), 4),
             "std_on_render_over_images": round(float(m.std()), 4), "min_on_render": round(float(m.min()), 4),
-            "max_on_render": round(float(m.max()), 4), "spearman_with_render_dice": _spearman(m, dice),
+            "max_on_render": round(float(m.max()), 4), "spearman_with_render_dice": _spearman(m[has], dice[has]),
             "tip_dice_change_with_selection": changes}
 
 

@@ -161,7 +161,7 @@ def statistics_md(stats: Sequence[Mapping[str, Any]], spreads: Sequence[Mapping[
         body = [[s["ours"], s["theirs"], s["fold"], s["n"], _f(s["mean_ours"]), _f(s["mean_theirs"]),
                  _f(s["mean_diff"], True), _ci(s), _num(s["share_positive"], 3)]
                 for s in stats if s["fold"] != "all"]
-        lines += _md_table(["Ours", "Other", "Procedure", "Pairs", "Ours", "Other", "Δ", f"{level} CI",
+        lines += _md_table(["Ours", "Other", "Procedure", "Pairs", "Ours (mean)", "Other (mean)", "Δ", f"{level} CI",
                             "P(Δ*>0)"], body)
     lines += ["## Seed spread", ""]
     if not spreads:
@@ -229,7 +229,8 @@ def robustness_table(points: Sequence[Mapping[str, Any]], flat_labels: Collectio
     if any(lab in flat_labels for lab in labels):
         lines += ["Image-only labels do not use kinematics: their value does not depend on the scale.", ""]
     if versus:
-        lines += [f"## Against the best image-only method ({versus[0]['versus']}), over procedures", "",
+        names = ", ".join(sorted({v["versus"] for v in versus}))
+        lines += [f"## Against the best image-only method ({names}), over procedures", "",
                   ("Δ = the mean over the held-out procedures of (label - image-only) tip Dice x100, [t interval over "
                    "the procedures, df = procedures - 1], and the procedures where the label is ahead."), ""]
         body = []

@@ -232,7 +232,10 @@ def statistics_rows(rows: Sequence[Row], metric: str = "tip_dice", n_boot: int =
         sub = rows if fold == "all" else [r for r in rows if r["fold"] == fold]
         spread_cache[fold] = {s["label"]: s["spread"] for s in seed_spread(sub, metric)}
         empty_cache[fold] = {e["label"]: e["share"] for e in empty_share(sub)}
-    for c in (c for anchor in statistics_anchors(rows) for c in compare(rows, anchor, metric, n_boot=n_boot, seed=seed)):
+    anchors = statistics_anchors(rows)
+    comparisons = (c for i, anchor in enumerate(anchors) for c in compare(rows, anchor, metric, n_boot=n_boot, seed=seed)
+                   if c["theirs"] not in anchors[:i])  # a pair of two anchors once, from the earlier one
+    for c in comparisons:
         row = dict(c)
         for k in _PCT_KEYS:
             if k in row:

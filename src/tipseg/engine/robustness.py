@@ -73,15 +73,17 @@ def versus_image_only(kin: dict[tuple[str, float], dict[str, float]], image_only
     ``kin``: ``{(label, scale): {fold: mean}}``; ``image_only``: ``{label: {fold: mean}}``. Per row: ``label``,
     ``scale``, ``versus``, ``folds``, ``mean_diff`` (mean over the common folds of label - versus), ``t_low`` /
     ``t_high`` (t interval over the folds, df = folds - 1; None for one fold) and ``ahead`` (folds where the label
-    is higher). Empty without an image-only label."""
-    if not image_only:
-        return []
-    best = max(image_only, key=lambda lab: np.mean(list(image_only[lab].values())))
+    is higher); the best image-only label is chosen on the folds the row shares with it. Empty without an image-only
+    label."""
     out = []
     for (label, scale), per_fold in kin.items():
-        folds = sorted(per_fold.keys() & image_only[best].keys())
-        if not folds:
+        # the best image-only label on the folds this row has (partial runs may differ in their folds)
+        common = {lab: sorted(per_fold.keys() & f.keys()) for lab, f in image_only.items()}
+        common = {lab: folds for lab, folds in common.items() if folds}
+        if not common:
             continue
+        best = max(common, key=lambda lab: np.mean([image_only[lab][f] for f in common[lab]]))
+        folds = common[best]
         d = np.array([per_fold[f] - image_only[best][f] for f in folds])
         mean, low, high = t_interval_over(d)
         out.append({"label": label, "scale": scale, "versus": best, "folds": len(folds), "mean_diff": mean,
@@ -128,7 +130,8 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
                         write_rows(csv_path, r)
                     fold_scores = [x["tip_dice"] for x in read_rows(csv_path)]
                     scores += fold_scores
-                    per_fold[fold.test] = float(np.mean(fold_scores))
+                    if fold_scores:
+                        per_fold[fold.test] = float(np.mean(fold_scores))
                 if scores:
                     ci = paired_bootstrap(scores, [0.0] * len(scores), n_boot=2000)
                     label = run.cfg.label + ("" if loop is None else CLOSED_LOOP)

@@ -14,9 +14,10 @@ encoder and the image graph alone, so a second decoder on its features is a segm
 
 Both branches are trained on their own too (:data:`tipseg.losses.FALLBACK_BRANCH_WEIGHT`), so each stays a
 complete answer; ``Select`` learns from the mixture's loss only, which of the two to believe where they differ.
-During training R is drawn with the kinematics errors of ``kin_augment`` (and corrected by ``kin_corrected``), so
-there are frames in which each branch is the right one. Written by hand: a gated mixture of two softmax outputs is
-two lines, and no segmentation library has one fed by a rendered prior.
+With ``kin_augment`` (and ``kin_corrected``) training R is drawn with kinematics errors (and corrected), so there are
+frames in which each branch is the right one; without them the selector only ever sees the logged R. Written by
+hand: a gated mixture of two softmax outputs is two lines, and no segmentation library has one fed by a rendered
+prior.
 """
 
 from __future__ import annotations
@@ -48,4 +49,6 @@ def mix_logits(logits_kin: torch.Tensor, logits_img: torch.Tensor, s: torch.Tens
     """``log(s softmax(L_kin) + (1 - s) softmax(L_img))``, computed in log space (logsumexp), so it stays finite
     where one branch is certain."""
     s = s.clamp(1e-6, 1 - 1e-6)
-    return torch.logaddexp(torch.log(s) + F.log_softmax(logits_kin, 1), torch.log1p(-s) + F.log_softmax(logits_img, 1))
+    # logsumexp of a stack rather than torch.logaddexp, which the ONNX exporter (opset 17) cannot translate
+    both = torch.stack([torch.log(s) + F.log_softmax(logits_kin, 1), torch.log1p(-s) + F.log_softmax(logits_img, 1)])
+    return torch.logsumexp(both, dim=0)
