@@ -101,3 +101,21 @@ def test_no_test_batches_is_an_error():
         adapt_bn_statistics(_model(), [])
     with pytest.raises(TipsegError, match="no test batches"):
         tent_adapt(_model(), [])
+
+
+def test_a_module_that_does_not_adapt_at_test_time_keeps_its_batchnorm(monkeypatch):
+    """The +fallback selector can be left out of the test-time BN update (OutputSelect.adapts_at_test_time)."""
+    from tipseg.config import MODEL_PRESETS
+    from tipseg.models.fallback import OutputSelect
+    from tipseg.models.registry import build_network
+
+    net = build_network("vkgl", MODEL_PRESETS["tiny"].model_copy(update={"kin_skips": True, "image_fallback": True}))
+    selector_bn = net.select.net[1]
+    assert any(bn is selector_bn for bn in batchnorm_layers(net))  # today's default: adapted like every other
+    monkeypatch.setattr(OutputSelect, "adapts_at_test_time", False)
+    layers = batchnorm_layers(net)
+    assert all(bn is not selector_bn for bn in layers) and len(layers) > 10
+    before = selector_bn.running_mean.clone()
+    batches = [(torch.randn(2, 3, 64, 64) * 3 + 1, torch.randint(0, 4, (2, 64, 64))) for _ in range(2)]
+    adapt_bn_statistics(net, batches)
+    assert torch.equal(selector_bn.running_mean, before) and not net.training

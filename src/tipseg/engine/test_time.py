@@ -36,7 +36,10 @@ from tipseg.errors import TipsegError
 
 
 def batchnorm_layers(model: nn.Module) -> list[_BatchNorm]:
-    return [m for m in model.modules() if isinstance(m, _BatchNorm)]
+    """The BatchNorm layers that test-time adaptation changes: all but those inside a module whose
+    ``adapts_at_test_time`` is False (they keep their training statistics and affine parameters)."""
+    kept = {id(b) for m in model.modules() if getattr(m, "adapts_at_test_time", True) is False for b in m.modules()}
+    return [m for m in model.modules() if isinstance(m, _BatchNorm) and id(m) not in kept]
 
 
 def _inputs(batch: Any) -> tuple[torch.Tensor, torch.Tensor | None]:

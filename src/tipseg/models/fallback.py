@@ -22,6 +22,8 @@ prior.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -31,7 +33,14 @@ class OutputSelect(nn.Module):
     """``select(logits_kin, logits_img, one_hot) -> s`` (B, 1, H, W) in (0, 1): the R-guided branch's weight.
 
     Two 3x3 convolutions at full resolution on the two branches' class probabilities and R's one-hot (all
-    detached: the selector chooses, it does not reshape the branches). Starts at s = 0.5 everywhere."""
+    detached: the selector chooses, it does not reshape the branches). Starts at s = 0.5 everywhere.
+
+    ``adapts_at_test_time``: whether the test-time BN update (and TENT) re-estimates the selector's BatchNorm
+    too (:func:`tipseg.engine.test_time.batchnorm_layers`). Its input is how far the two answers and R disagree;
+    re-normalising that on a test procedure whose R is worse could remove the very shift it should react to
+    (decision rule 20 measures it)."""
+
+    adapts_at_test_time: ClassVar[bool] = True
 
     def __init__(self, num_classes: int, width: int = 16):
         super().__init__()
