@@ -320,3 +320,16 @@ def test_fallback_mixes_an_image_only_answer_with_the_r_guided_one_as_the_select
         with pytest.raises(ValueError, match="image_fallback"):
             ModelConfig.model_validate(cfg.model_dump() | bad)
     assert build_network("vkgl", MODEL_PRESETS["tiny"]).select is None
+    # +fallbackunet: the image-only answer is a whole U-Net of the baseline's kind
+    from tipseg.engine.cv_runs import parse_method
+
+    label = "vkgl[full+skips+fallback+fallbackunet]"
+    run = parse_method(label, train_config("tiny"))
+    assert run.label == label and run.model.fallback_network == "unet"
+    net = build_network("vkgl", run.model).eval()
+    assert net.image_decoder is None and type(net.image_net).__name__ == "UNet"
+    with torch.no_grad():
+        out = net(image, render)
+        assert torch.allclose(out.logits_img, net.image_net(image).logits)
+    with pytest.raises(ValueError, match="needs image_fallback"):
+        ModelConfig.model_validate(MODEL_PRESETS["tiny"].model_dump() | {"fallback_network": "unet"})

@@ -136,7 +136,8 @@ class ModelConfig(StrictModel):
     pixels. ``early_fusion`` (VKGL variants with the kinematics branch): the image encoder takes Colleoni's input, the frame
     and the one-hot R concatenated (7 channels), so R also reaches every stage of the encoder and its skips.
     ``image_fallback`` (VKGL variants with the kinematics branch, not with ``early_fusion``): a second decoder on the
-    image branch alone and a per-pixel selector that mixes its answer with the R-guided one (:mod:`tipseg.models.fallback`).
+    image branch alone and a per-pixel selector that mixes its answer with the R-guided one (:mod:`tipseg.models.fallback`);
+    ``fallback_network`` ``unet`` makes the image-only answer a whole U-Net of the baseline's kind instead of a decoder.
     Written as run-label modifiers (:data:`VARIANT_MODIFIERS`): ``vkgl[full+skips]``, ``vkgl[full+skips+kinaug]``.
     """
 
@@ -165,6 +166,7 @@ class ModelConfig(StrictModel):
     trust_stride: Literal[4, 16] = 16
     kin_corrected: float = Field(0.0, ge=0.0, le=1.0)
     image_fallback: bool = False
+    fallback_network: Literal["decoder", "unet"] = "decoder"
     lambda_nc: float = Field(1.0, ge=0.0)
     lambda_ds: float = Field(0.05, ge=0.0)
     batch_size: int = Field(4, ge=1, le=1024)
@@ -186,6 +188,8 @@ class ModelConfig(StrictModel):
             raise ValueError(f"image_fallback needs the kinematics branch; variant {self.variant!r} has none")
         if self.image_fallback and self.early_fusion:
             raise ValueError("image_fallback needs an image branch that R does not reach; early_fusion feeds R to it")
+        if self.fallback_network != "decoder" and not self.image_fallback:
+            raise ValueError(f"fallback_network {self.fallback_network!r} needs image_fallback")
         return self
 
     @property
@@ -219,6 +223,7 @@ VARIANT_MODIFIERS: dict[str, tuple[str, object]] = {
     "finetrust": ("trust_stride", 4),
     "kincorr": ("kin_corrected", 0.3),
     "fallback": ("image_fallback", True),
+    "fallbackunet": ("fallback_network", "unet"),
 }
 
 #: The modifiers a baseline that takes R accepts (``colleoni[kinaug]``): they change its training R only; the others

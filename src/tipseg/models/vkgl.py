@@ -24,6 +24,8 @@ reaches every encoder stage and skip as in early fusion, and the kinematics bran
 
     logits    = log( s softmax(L_kin) + (1 - s) softmax(L_img) ),   s = Select(L_kin, L_img, onehot(R))
 
+(``fallback_network`` ``unet``: ``L_img`` from a whole U-Net of the baseline's kind on the image instead.)
+
 Ablations remove modules (not just losses): ``vis`` has neither the kinematics branch nor the graphs; ``vis+kin``
 fuses the raw encoder features; ``full`` has the same modules as ``vis+kin+gcn`` and adds the contrastive loss.
 """
@@ -42,6 +44,7 @@ from tipseg.models.encoder import HybridEncoder
 from tipseg.models.fallback import OutputSelect, mix_logits
 from tipseg.models.part_graph import PartGraph
 from tipseg.models.render_gate import FinePartHead, RenderTrust, gate_render
+from tipseg.models.unet import UNet
 
 
 def _encoder(cfg: ModelConfig, in_channels: int, image_first: bool | None = None) -> HybridEncoder:
@@ -82,10 +85,11 @@ class VKGL(SegmentationModel):
                                        guide_channels=NUM_CLASSES if skips else 0)
         self.head = SegmentationHead(self.decoder.out_channels, NUM_CLASSES, kernel_size=3)
         fallback = cfg.image_fallback and cfg.uses_kinematics
-        self.image_decoder = (CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels)
-                              if fallback else None)
-        self.image_head = (SegmentationHead(self.image_decoder.out_channels, NUM_CLASSES, kernel_size=3)
-                           if fallback else None)
+        own = fallback and cfg.fallback_network == "decoder"
+        self.image_decoder = CascadedDecoder(c, self.image_encoder.skip_channels, cfg.decoder_channels) if own else None
+        self.image_head = SegmentationHead(self.image_decoder.out_channels, NUM_CLASSES, kernel_size=3) if own else None
+        # fallback_network "unet": the image-only answer is the U-Net baseline itself (its own pretrained encoder)
+        self.image_net = UNet(cfg) if fallback and not own else None
         self.select = OutputSelect(NUM_CLASSES) if fallback else None
 
     @classmethod
@@ -117,7 +121,8 @@ class VKGL(SegmentationModel):
         logits = self.head(self.decoder(f, skips, image.shape[-2:], guide))
         if self.select is None:
             return VKGLOutput(logits, ds_img, ds_kin, nodes_img, nodes_kin, trust, ds_fine)
-        logits_img = self.image_head(self.image_decoder(f_img, skips, image.shape[-2:]))
+        logits_img = (self.image_net(image).logits if self.image_net is not None
+                      else self.image_head(self.image_decoder(f_img, skips, image.shape[-2:])))
         s = self.select(logits, logits_img, one_hot)
         return VKGLOutput(mix_logits(logits, logits_img, s), ds_img, ds_kin, nodes_img, nodes_kin, trust, ds_fine,
                           logits, logits_img, s)
