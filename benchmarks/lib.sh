@@ -18,8 +18,9 @@ commit() {  # message; retried because several workers commit into the same repo
 cv_unit() {  # method seed fold stderr-log: one resumable (method, seed, fold) unit of `tipseg cv`;
             # CV_ARGS: extra options (e.g. --epochs 40)
   say "start $1 seed $2 fold $3"
+  # the log keeps cv's summary line ("N fold(s) trained, ..."), not the list of files it wrote after it
   "$TIPSEG" cv "$DATA" --methods "$1" --seeds "$2" --fold "$3" --out "$OUT" --preset "${PRESET:-cpu}" ${CV_ARGS:-} 2>>"$4" \
-    | tail -1 | tee -a "$LOG"
+    | grep --line-buffered "fold(s) trained" | tee -a "$LOG"
   local rc=${PIPESTATUS[0]}
   # a failed unit stops this worker (its error is in the stderr log; every finished unit is kept and resumed):
   # going on would only fail the next units the same way and then report on too few of them
