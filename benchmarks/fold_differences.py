@@ -21,9 +21,10 @@ from tipseg.bench.intervals import t_interval
 def fold_means(run: Path) -> dict[float, dict[str, float]]:
     out: dict[float, dict[str, float]] = {}
     for f in sorted(run.glob("*/robustness/scale-*.csv")):
-        if "closed-loop" in f.stem:  # scale-S-closed-loop-<hash>.csv: the loop closed, not this table's rows
+        try:  # scale-S.csv only: not scale-S-closed-loop-<hash>.csv or other rescorings beside it
+            scale = float(f.stem.removeprefix("scale-"))
+        except ValueError:
             continue
-        scale = float(f.stem.removeprefix("scale-"))
         with f.open() as fh:
             out.setdefault(scale, {})[f.parent.parent.name] = float(np.mean([float(r["tip_dice"]) for r in csv.DictReader(fh)]))
     return out
