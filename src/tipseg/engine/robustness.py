@@ -105,6 +105,7 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
     datasets = dict(sorted(scales.items()))
     loops = (None,) if correction is None else (None, correction)
     points, flat = [], set()
+    scored: dict[tuple[str, float], list[dict]] = {}  # (label, scale) -> per-image rows, for the fold means
     for run in runs:
         if not uses_kinematics(run.cfg.method, run.cfg.model):
             flat.add(run.cfg.label)
@@ -112,7 +113,8 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
         for scale, ds_s in datasets.items():
             for loop in loops:
                 name = f"scale-{scale:g}.csv" if loop is None else f"scale-{scale:g}-closed-loop-{correction_key(loop)}.csv"
-                scores, per_fold = [], {}
+                label = run.cfg.label + ("" if loop is None else CLOSED_LOOP)
+                scores = []
                 for fold in folds:
                     fdir = out / "runs" / run.run_id / fold.test
                     csv_path = fdir / "robustness" / name
@@ -130,14 +132,13 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
                         write_rows(csv_path, r)
                     fold_scores = [x["tip_dice"] for x in read_rows(csv_path)]
                     scores += fold_scores
-                    if fold_scores:
-                        per_fold[fold.test] = float(np.mean(fold_scores))
+                    scored.setdefault((label, scale), []).extend(
+                        {"label": label, "seed": run.cfg.seed, "fold": fold.test, "tip_dice": x} for x in fold_scores)
                 if scores:
                     ci = paired_bootstrap(scores, [0.0] * len(scores), n_boot=2000)
-                    label = run.cfg.label + ("" if loop is None else CLOSED_LOOP)
                     points.append({"label": label, "seed": run.cfg.seed, "scale": scale,
                                    "tip_dice": float(np.mean(scores)), "tip_dice_ci_low": ci["ci_low"],
-                                   "tip_dice_ci_high": ci["ci_high"], "images": len(scores), "folds": per_fold})
+                                   "tip_dice_ci_high": ci["ci_high"], "images": len(scores)})
     # one point per label and scale: mean over seeds
     merged: dict[tuple, list] = {}
     for pt in points:
@@ -146,8 +147,7 @@ def run_robustness(out: Path, runs: list[Run], folds, scales: dict, rows: list[d
               "tip_dice_ci_low": float(np.mean([p["tip_dice_ci_low"] for p in v])),
               "tip_dice_ci_high": float(np.mean([p["tip_dice_ci_high"] for p in v])), "seeds": len(v)}
              for k, v in merged.items()]
-    kin = {k: {f: float(np.mean([p["folds"][f] for p in v if f in p["folds"]])) for f in {f for p in v for f in p["folds"]}}
-           for k, v in merged.items()}
+    kin = {k: fold_means(v, k[0]) for k, v in scored.items()}
     flat |= {r["label"] for r in rows if r["label"] in IMAGE_ONLY_LABELS}
     image_only = {}
     for lab in sorted(flat):
